@@ -1,0 +1,132 @@
+"""The ``avatarmav`` command line. Each subcommand is one stage; stages talk through files (docs/)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from . import __version__
+from .errors import AvatarMavError
+
+EXIT_USER_ERROR = 2
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from .synth import SynthConfig, write_synthetic_dataset
+
+    cfg = SynthConfig(frames=args.frames, size=args.size, seed=args.seed)
+    write_synthetic_dataset(cfg, Path(args.out), overwrite=args.overwrite)
+    print(f"wrote a synthetic dataset of {cfg.frames} frames at {cfg.size}x{cfg.size} px to {args.out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .model import ModelConfig
+    from .train import PRESETS, RunConfig, Trainer, resolve_device
+
+    device = resolve_device(args.device)
+    if args.resume:
+        given = [name for name in ("preset", "motion", "rays", "samples", "seed") if getattr(args, name) is not None]
+        if given:
+            raise AvatarMavError(f"--resume continues a run with its saved settings; drop --{', --'.join(given)}")
+        if args.dataset is not None:
+            raise AvatarMavError("--resume takes only the RUN folder: the dataset is read from its config.json")
+        trainer = Trainer.resume(Path(args.run), device, iterations=args.iterations)
+        print(f"resuming {args.run} at step {trainer.step}")
+    else:
+        if args.dataset is None:
+            raise AvatarMavError("give a DATASET folder to train on (or --resume to continue a run)")
+        preset = args.preset or "paper"
+        train_cfg = PRESETS[preset]
+        overrides = {"iterations": args.iterations, "rays_per_batch": args.rays, "samples_per_ray": args.samples,
+                     "seed": args.seed}
+        train_cfg = replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
+        config = RunConfig(
+            dataset=str(Path(args.dataset).resolve()), preset=preset,
+            model=ModelConfig(motion=args.motion or "concat"), train=train_cfg,
+        )
+        trainer = Trainer.create(Path(args.dataset), Path(args.run), config, device)
+    reason = trainer.train(max_minutes=args.max_minutes)
+    messages = {
+        "done": f"finished {trainer.step} iterations",
+        "budget": f"stopped at the {args.max_minutes}-minute budget after step {trainer.step}; continue with --resume",
+        "interrupted": f"interrupted at step {trainer.step}; continue with --resume",
+    }
+    print(f"{messages[reason]}. Run folder: {args.run}")
+    return 130 if reason == "interrupted" else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .model import MOTION_KINDS
+    from .train import PRESETS
+
+    parser = argparse.ArgumentParser(
+        prog="avatarmav",
+        description="Fast 3D head avatars from a monocular portrait video (AvatarMAV: motion-aware neural voxels).",
+    )
+    parser.add_argument("--version", action="version", version=f"avatarmav {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser(
+        "synth", help="write a synthetic tracked dataset with known ground truth",
+        description="Render a small analytic head whose jaw, brows, eyes and cheeks move with the first four "
+        "expression coefficients, from a fixed camera, into the tracked-dataset format (docs/dataset-format.md).",
+    )
+    p.add_argument("out", metavar="OUT", help="dataset folder to create")
+    p.add_argument("--frames", type=_positive_int, default=100, help="number of frames (default: 100)")
+    p.add_argument("--size", type=_positive_int, default=128, help="image side in pixels (default: 128)")
+    p.add_argument("--seed", type=int, default=0, help="motion seed (default: 0)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser(
+        "train", help="train an avatar on a tracked dataset",
+        description="Train motion-aware neural voxels on a tracked dataset. The run folder keeps config.json, "
+        "checkpoint.pt, metrics.jsonl and previews/; training can be stopped at any time and continued with "
+        "--resume (docs/training.md).",
+    )
+    p.add_argument("dataset", metavar="DATASET", nargs="?", help="tracked dataset folder (omit with --resume)")
+    p.add_argument("run", metavar="RUN", help="run folder to create (or to continue with --resume)")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="'paper' (default): the paper's recipe, 10k "
+                   "iterations of 4096 rays; 'cpu': 2000 iterations of 1024 rays at 256 px for a laptop CPU")
+    p.add_argument("--motion", choices=MOTION_KINDS, help="motion model: concat (paper, default), sum (authors' "
+                   "code), or an ablation: mlp, direct, none (no decoupling)")
+    p.add_argument("--iterations", type=_positive_int, help="total iterations (overrides the preset; with "
+                   "--resume, extends the run)")
+    p.add_argument("--rays", type=_positive_int, help="rays per iteration (overrides the preset)")
+    p.add_argument("--samples", type=_positive_int, help="samples per ray (overrides the preset)")
+    p.add_argument("--seed", type=int, help="random seed (default: 0)")
+    p.add_argument("--max-minutes", type=_positive_float, help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
+    p.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+    p.set_defaults(func=cmd_train)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except AvatarMavError as exc:
+        print(f"avatarmav: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,287 @@
+"""The tracked dataset: frames with alpha, one fixed camera, and per frame a head pose and an expression.
+
+On-disk format (version 1) is described in docs/dataset-format.md; conventions in docs/conventions.md.
+Loading validates everything and raises :class:`DatasetError` naming the problem. Frames are decoded once
+into one ``uint8`` tensor; resized copies for other training resolutions are made once and cached.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from tqdm import tqdm
+
+from .errors import DatasetError
+from .fileio import atomic_folder, write_json
+from .geometry import HeadPose, Intrinsics
+
+FORMAT_NAME = "avatarmav-tracked-dataset"
+FORMAT_VERSION = 1
+DATASET_FILE = "dataset.json"
+DEFAULT_EVAL_FRACTION = 0.15
+
+
+@dataclass
+class TrackedDataset:
+    """A tracked dataset held in memory.
+
+    Attributes:
+        intrinsics: the fixed camera at the native resolution.
+        images: ``(N, H, W, 4)`` uint8, RGB composited over white plus alpha.
+        rotations: ``(N, 3, 3)``, translations: ``(N, 3)``, scales: ``(N,)``: head poses (canonical -> camera).
+        expressions: ``(N, E)`` expression coefficients.
+        bbox_min, bbox_max: ``(3,)`` canonical bounding box of the head.
+        eval_fraction: share of frames held out at the end of the video.
+        fps: frame rate of the source video (informative).
+        extra: further JSON fields written by the producer (tracker settings, etc.), kept as they are.
+    """
+
+    intrinsics: Intrinsics
+    images: torch.Tensor
+    rotations: torch.Tensor
+    translations: torch.Tensor
+    scales: torch.Tensor
+    expressions: torch.Tensor
+    bbox_min: torch.Tensor
+    bbox_max: torch.Tensor
+    eval_fraction: float = DEFAULT_EVAL_FRACTION
+    fps: float = 25.0
+    extra: dict = field(default_factory=dict)
+    _resized: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def num_frames(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def expression_dim(self) -> int:
+        return self.expressions.shape[1]
+
+    @property
+    def resolution(self) -> int:
+        """The native image width (datasets are square in practice, but need not be)."""
+        return self.intrinsics.width
+
+    @property
+    def eval_indices(self) -> list[int]:
+        n_eval = math.ceil(self.eval_fraction * self.num_frames)
+        return list(range(self.num_frames - n_eval, self.num_frames))
+
+    @property
+    def train_indices(self) -> list[int]:
+        return list(range(self.num_frames - len(self.eval_indices)))
+
+    def pose(self, index: int, device=None) -> HeadPose:
+        return HeadPose(
+            self.rotations[index].to(device), self.translations[index].to(device), float(self.scales[index])
+        )
+
+    def intrinsics_at(self, width: int) -> Intrinsics:
+        """Intrinsics at a training width (height follows the aspect ratio)."""
+        height = round(width * self.intrinsics.height / self.intrinsics.width)
+        return self.intrinsics.scaled_to(width, height)
+
+    def images_at(self, width: int) -> torch.Tensor:
+        """``(N, h, w, 4)`` uint8 images at ``width`` (area-averaged when smaller), computed once."""
+        if width == self.intrinsics.width:
+            return self.images
+        if width not in self._resized:
+            height = self.intrinsics_at(width).height
+            out = torch.empty((self.num_frames, height, width, 4), dtype=torch.uint8)
+            for start in range(0, self.num_frames, 64):
+                chunk = self.images[start : start + 64].permute(0, 3, 1, 2).float()
+                mode = "area" if width < self.intrinsics.width else "bilinear"
+                resized = F.interpolate(chunk, size=(height, width), mode=mode)
+                out[start : start + 64] = resized.round().clamp(0, 255).byte().permute(0, 2, 3, 1)
+            self._resized[width] = out
+        return self._resized[width]
+
+    def save(self, path: Path, overwrite: bool = False) -> None:
+        """Write the dataset folder atomically: it appears under ``path`` only once complete."""
+        with atomic_folder(Path(path), overwrite=overwrite) as tmp:
+            (tmp / "frames").mkdir()
+            frames = []
+            for i in range(self.num_frames):
+                name = f"frames/{i:06d}.png"
+                Image.fromarray(self.images[i].numpy()).save(tmp / name, compress_level=1)
+                frames.append(
+                    {
+                        "image": name,
+                        "rotation": self.rotations[i].tolist(),
+                        "translation": self.translations[i].tolist(),
+                        "scale": float(self.scales[i]),
+                        "expression": self.expressions[i].tolist(),
+                    }
+                )
+            intr = self.intrinsics
+            meta = {
+                "format": FORMAT_NAME,
+                "version": FORMAT_VERSION,
+                "width": intr.width,
+                "height": intr.height,
+                "camera": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy},
+                "bbox_min": self.bbox_min.tolist(),
+                "bbox_max": self.bbox_max.tolist(),
+                "expression_dim": self.expression_dim,
+                "eval_fraction": self.eval_fraction,
+                "fps": self.fps,
+                **self.extra,
+                "frames": frames,
+            }
+            write_json(tmp / DATASET_FILE, meta)
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+
+def _require(cond: bool, message: str) -> None:
+    if not cond:
+        raise DatasetError(message)
+
+
+def _number_array(value, shape: tuple[int, ...], what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{what} is not a list of numbers") from None
+    _require(arr.shape == shape, f"{what} has shape {list(arr.shape)}, expected {list(shape)}")
+    _require(bool(np.isfinite(arr).all()), f"{what} contains NaN or infinity")
+    return arr
+
+
+def _read_meta(root: Path) -> dict:
+    _require(root.exists(), f"dataset folder {root} does not exist")
+    _require(root.is_dir(), f"{root} is not a folder (a dataset is a folder with {DATASET_FILE})")
+    meta_path = root / DATASET_FILE
+    _require(meta_path.exists(), f"{meta_path} is missing: {root} is not a tracked dataset")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{meta_path} is not valid JSON: {exc}") from None
+    _require(isinstance(meta, dict), f"{meta_path} must hold a JSON object")
+    _require(meta.get("format") == FORMAT_NAME, f"{meta_path}: 'format' must be '{FORMAT_NAME}'")
+    version = meta.get("version")
+    _require(
+        version == FORMAT_VERSION,
+        f"{meta_path}: format version {version!r} is not supported (this avatarmav reads version {FORMAT_VERSION})",
+    )
+    for key in ("width", "height", "camera", "bbox_min", "bbox_max", "expression_dim", "frames"):
+        _require(key in meta, f"{meta_path}: required field '{key}' is missing")
+    return meta
+
+
+def _parse_camera(meta: dict) -> Intrinsics:
+    width, height = meta["width"], meta["height"]
+    _require(
+        isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0,
+        f"width and height must be positive integers, got {width!r} x {height!r}",
+    )
+    cam = meta["camera"]
+    _require(isinstance(cam, dict), "'camera' must be an object with fx, fy, cx, cy")
+    values = [_number_array(cam.get(k), (), f"camera.{k}") for k in ("fx", "fy", "cx", "cy")]
+    _require(values[0] > 0 and values[1] > 0, "camera focal lengths fx, fy must be positive")
+    return Intrinsics(*(float(v) for v in values), width=width, height=height)
+
+
+def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
+    frames = meta["frames"]
+    _require(isinstance(frames, list) and len(frames) > 0, "'frames' must be a non-empty list")
+    rot, trans, scale, expr = [], [], [], []
+    for i, fr in enumerate(frames):
+        where = f"frame {i}"
+        _require(isinstance(fr, dict), f"{where}: must be an object")
+        for key in ("image", "rotation", "translation", "scale", "expression"):
+            _require(key in fr, f"{where}: field '{key}' is missing")
+        r = _number_array(fr["rotation"], (3, 3), f"{where}: rotation")
+        _require(
+            np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0,
+            f"{where}: rotation is not a rotation matrix (orthonormal, determinant +1)",
+        )
+        rot.append(r)
+        trans.append(_number_array(fr["translation"], (3,), f"{where}: translation"))
+        s = _number_array(fr["scale"], (), f"{where}: scale")
+        _require(s > 0, f"{where}: scale must be positive, got {float(s)}")
+        scale.append(s)
+        n_expr = len(fr["expression"]) if isinstance(fr["expression"], list) else None
+        _require(
+            n_expr == expression_dim,
+            f"{where}: expression has {n_expr} coefficients but expression_dim is {expression_dim}",
+        )
+        expr.append(_number_array(fr["expression"], (expression_dim,), f"{where}: expression"))
+    return {
+        "rotations": np.stack(rot),
+        "translations": np.stack(trans),
+        "scales": np.stack(scale),
+        "expressions": np.stack(expr),
+    }
+
+
+def _decode_frame(root: Path, name, index: int, width: int, height: int) -> np.ndarray:
+    _require(isinstance(name, str), f"frame {index}: 'image' must be a file name")
+    path = root / name
+    _require(path.exists(), f"frame {index}: image file {path} is missing")
+    try:
+        with Image.open(path) as img:
+            img.load()
+            has_alpha = img.mode in ("RGBA", "LA") or "transparency" in img.info
+            rgba = np.asarray(img.convert("RGBA"))
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise DatasetError(f"frame {index}: cannot read image {path}: {exc}") from None
+    _require(has_alpha, f"frame {index}: image {path} has no alpha channel (frames are RGBA PNGs)")
+    _require(
+        rgba.shape[:2] == (height, width),
+        f"frame {index}: image {path} is {rgba.shape[1]}x{rgba.shape[0]}, the dataset says {width}x{height}",
+    )
+    return rgba
+
+
+def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
+    """Read and validate a tracked dataset folder. Raises :class:`DatasetError` on any problem."""
+    root = Path(path)
+    meta = _read_meta(root)
+    intr = _parse_camera(meta)
+    expression_dim = meta["expression_dim"]
+    _require(
+        isinstance(expression_dim, int) and expression_dim > 0, "expression_dim must be a positive integer"
+    )
+    bbox_min = _number_array(meta["bbox_min"], (3,), "bbox_min")
+    bbox_max = _number_array(meta["bbox_max"], (3,), "bbox_max")
+    _require(bool((bbox_max > bbox_min).all()), "bbox_max must be larger than bbox_min on every axis")
+    eval_fraction = float(_number_array(meta.get("eval_fraction", DEFAULT_EVAL_FRACTION), (), "eval_fraction"))
+    _require(0.0 <= eval_fraction < 1.0, f"eval_fraction must be in [0, 1), got {eval_fraction}")
+    arrays = _parse_frames(meta, expression_dim)
+    n = len(meta["frames"])
+    _require(n - math.ceil(eval_fraction * n) >= 1, f"{n} frame(s) leave no training frame after the split")
+
+    images = torch.empty((n, intr.height, intr.width, 4), dtype=torch.uint8)
+
+    def decode(i: int) -> None:
+        images[i] = torch.from_numpy(_decode_frame(root, meta["frames"][i]["image"], i, intr.width, intr.height))
+
+    # PIL releases the GIL while decoding, so threads decode PNGs in parallel.
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        list(tqdm(pool.map(decode, range(n)), total=n, desc="loading frames", unit="frame", disable=not progress))
+
+    known = {"format", "version", "width", "height", "camera", "bbox_min", "bbox_max", "expression_dim",
+             "eval_fraction", "fps", "frames"}
+    return TrackedDataset(
+        intrinsics=intr,
+        images=images,
+        rotations=torch.from_numpy(arrays["rotations"]).float(),
+        translations=torch.from_numpy(arrays["translations"]).float(),
+        scales=torch.from_numpy(arrays["scales"]).float(),
+        expressions=torch.from_numpy(arrays["expressions"]).float(),
+        bbox_min=torch.from_numpy(bbox_min).float(),
+        bbox_max=torch.from_numpy(bbox_max).float(),
+        eval_fraction=eval_fraction,
+        fps=float(meta.get("fps", 25.0)),
+        extra={k: v for k, v in meta.items() if k not in known},
+    )

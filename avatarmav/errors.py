@@ -1,0 +1,13 @@
+"""Errors a user can cause and fix. The CLI prints them as one line, without a traceback."""
+
+
+class AvatarMavError(Exception):
+    """Base class of every error caused by input the user gave (files, arguments)."""
+
+
+class DatasetError(AvatarMavError):
+    """A tracked dataset is missing, unreadable or inconsistent."""
+
+
+class RunError(AvatarMavError):
+    """A run folder is missing, incomplete or incompatible with the requested action."""

@@ -1,0 +1,250 @@
+"""The AvatarMAV field: an expression-driven motion field and a canonical appearance field.
+
+    offsets   = motion(x, theta)                     (eq. 3-6 of the paper)
+    rgb, sigma = appearance(x + offsets, d, theta)   (eq. 2, 7)
+
+Every motion variant and ablation is a small module with the same interface, chosen by
+``ModelConfig.motion``:
+
+- ``concat``: the paper's weighted concatenation of the motion-voxel-grid (MVG) basis, ``f_d`` on the
+  K-distance features.
+- ``sum``: the authors' code: mean grid + theta-weighted sum of the basis (done once on the grids),
+  positional encoding of the features before ``f_d``, offsets scaled by 0.1.
+- ``mlp``: ablation "MLP deformation": a 4-layer, 128-unit MLP on gamma(x) and theta.
+- ``direct``: ablation "direct motion voxels": the basis stores offsets (3 channels), no ``f_d``.
+- ``none``: ablation "without decoupling": no motion; the appearance grid itself is a theta-weighted
+  concatenation of a basis of appearance grids (plus one constant grid, so theta = 0 still has features).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .encoding import encoded_dim, positional_encoding
+from .grids import grid_vertices, multi_distance_sample, normalise_points, sample_blocks, sample_grid
+
+MotionKind = Literal["concat", "sum", "mlp", "direct", "none"]
+MOTION_KINDS: tuple[str, ...] = ("concat", "sum", "mlp", "direct", "none")
+
+
+@dataclass
+class ModelConfig:
+    """Model hyper-parameters; defaults are the paper's (section 4.1). Resolutions count cells per axis."""
+
+    motion: MotionKind = "concat"
+    expression_dim: int = 32
+    appearance_channels: int = 4
+    appearance_resolution: int = 64
+    motion_channels: int = 2
+    motion_resolution: int = 16
+    interp_levels: int = 3  # K of K-distance interpolation
+    n_freqs: int = 4  # positional encoding frequencies, for features and view directions
+    mlp_width: int = 64
+    mlp_depth: int = 1  # hidden layers: the paper's "2-layer" MLPs are two linear layers (as the authors' code)
+    deform_mlp_width: int = 128  # the "mlp" ablation's deformation network: "4-layer", 128 units
+    deform_mlp_depth: int = 3
+    sum_offset_scale: float = 0.1  # the "sum" variant scales f_d's output, as the authors' code does
+    density_shift: float = -1.0  # sigma = softplus(raw + shift): a thin fog at start, no dead ReLU
+
+    def __post_init__(self) -> None:
+        if self.motion not in MOTION_KINDS:
+            raise ValueError(f"unknown motion variant {self.motion!r}; choose one of {', '.join(MOTION_KINDS)}")
+
+
+class MLP(nn.Module):
+    """A small MLP on channel-first sample blocks: ``(B, D_in, N) -> (B, D_out, N)``, ``depth`` hidden ReLU
+    layers of ``width`` units.
+
+    Inputs shared by many samples are not copied out to every sample. The first layer's input is
+    ``[x | ray_input | cond]``: ``ray_input`` ``(B, D_ray, R)`` is shared by the ``N / R`` consecutive samples
+    of each ray (a view direction), ``cond`` ``(D_cond,)`` by all samples (a frame's expression); their part
+    of the first layer is computed once per ray or once per call and added as a bias.
+    ``zero_last`` starts the output at exactly zero (offsets: the avatar starts undeformed) while the hidden
+    layers still get gradients once the output layer moves.
+    """
+
+    def __init__(
+        self, in_dim: int, width: int, depth: int, out_dim: int, ray_dim: int = 0, cond_dim: int = 0,
+        zero_last: bool = False,
+    ):
+        super().__init__()
+        dims = [in_dim + ray_dim + cond_dim] + [width] * depth + [out_dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.in_dim, self.ray_dim = in_dim, ray_dim
+        if zero_last:
+            nn.init.zeros_(self.layers[-1].weight)
+            nn.init.zeros_(self.layers[-1].bias)
+
+    def forward(
+        self, x: torch.Tensor, ray_input: torch.Tensor | None = None, cond: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        first = self.layers[0]
+        d, r = self.in_dim, self.ray_dim
+        bias = first.bias
+        if cond is not None:
+            bias = bias + first.weight[:, d + r :] @ cond
+        if ray_input is None:
+            h = torch.baddbmm(bias[:, None], _batched(first.weight[:, :d], x), x)
+        else:
+            per_ray = torch.baddbmm(bias[:, None], _batched(first.weight[:, d : d + r], ray_input), ray_input)
+            h = _batched(first.weight[:, :d], x) @ x
+            blocks, width, n = h.shape
+            h = (h.view(blocks, width, per_ray.shape[2], -1) + per_ray[..., None]).view(blocks, width, n)
+        for layer in self.layers[1:]:
+            h = torch.baddbmm(layer.bias[:, None], _batched(layer.weight, h), torch.relu_(h))
+        return h
+
+
+def _batched(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """A weight matrix as a batch of ``x.shape[0]`` equal matrices (an expanded view) for ``bmm``."""
+    return weight.expand(x.shape[0], -1, -1)
+
+
+def _zero_grid(channels: int, cells: int, levels: int) -> nn.Parameter:
+    n = grid_vertices(cells, levels)
+    return nn.Parameter(torch.zeros(channels, n, n, n))
+
+
+class ConcatMotion(nn.Module):
+    """Paper eq. 4-6: V_d(theta) = theta_1 V_1 (+) ... (+) theta_N V_N, offsets = f_d(T_K(x, V_d(theta)))."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.levels, self.channels = cfg.interp_levels, cfg.motion_channels
+        self.basis = _zero_grid(cfg.expression_dim * cfg.motion_channels, cfg.motion_resolution, cfg.interp_levels)
+        self.f_d = MLP(self.basis.shape[0] * self.levels, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True)
+
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        # Interpolation is linear, so weighting the grids once equals weighting every sample's features.
+        grid = self.basis * expression.repeat_interleave(self.channels)[:, None, None, None]
+        return self.f_d(multi_distance_sample(grid, points_norm, self.levels))
+
+
+class SumMotion(nn.Module):
+    """Authors' code: V_d(theta) = V_mean + sum_i theta_i V_i, offsets = 0.1 * f_d(gamma(T_K(x, V_d)))."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.levels, self.n_freqs, self.offset_scale = cfg.interp_levels, cfg.n_freqs, cfg.sum_offset_scale
+        n = grid_vertices(cfg.motion_resolution, cfg.interp_levels)
+        self.basis = nn.Parameter(torch.zeros(cfg.expression_dim, cfg.motion_channels, n, n, n))
+        self.mean = _zero_grid(cfg.motion_channels, cfg.motion_resolution, cfg.interp_levels)
+        in_dim = encoded_dim(cfg.motion_channels * self.levels, self.n_freqs)
+        self.f_d = MLP(in_dim, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True)
+
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        grid = self.mean + torch.einsum("n,ncxyz->cxyz", expression, self.basis)  # once per frame, on the grids
+        feats = multi_distance_sample(grid, points_norm, self.levels)
+        return self.offset_scale * self.f_d(positional_encoding(feats, self.n_freqs))
+
+
+class MLPMotion(nn.Module):
+    """Ablation "MLP deformation": offsets = MLP(gamma(x), theta), 4 linear layers of 128 units."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.n_freqs = cfg.n_freqs
+        self.net = MLP(
+            encoded_dim(3, cfg.n_freqs), cfg.deform_mlp_width, cfg.deform_mlp_depth, 3,
+            cond_dim=cfg.expression_dim, zero_last=True,
+        )
+
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        return self.net(positional_encoding(points_norm.transpose(1, 2), self.n_freqs), cond=expression)
+
+
+class DirectMotion(nn.Module):
+    """Ablation "direct motion voxels": offsets = sum_i theta_i V_i(x), with 3-channel offset grids."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        n = grid_vertices(cfg.motion_resolution, cfg.interp_levels)
+        self.basis = nn.Parameter(torch.zeros(cfg.expression_dim, 3, n, n, n))
+
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        return sample_grid(torch.einsum("n,ncxyz->cxyz", expression, self.basis), points_norm)
+
+
+MOTION_MODULES = {"concat": ConcatMotion, "sum": SumMotion, "mlp": MLPMotion, "direct": DirectMotion}
+
+
+@dataclass
+class FieldOutput:
+    """Per-sample outputs: ``rgb`` ``(P, 3)`` in [0, 1], ``density`` ``(P,)`` >= 0 (per canonical unit),
+    ``offsets`` ``(P, 3)`` canonical motion offsets (zeros for the ``none`` variant)."""
+
+    rgb: torch.Tensor
+    density: torch.Tensor
+    offsets: torch.Tensor
+
+
+class AvatarField(nn.Module):
+    """Colour and density of the avatar at canonical points, for one frame's expression."""
+
+    def __init__(self, cfg: ModelConfig, bbox_min: torch.Tensor, bbox_max: torch.Tensor):
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer("bbox_min", torch.as_tensor(bbox_min, dtype=torch.float32).clone())
+        self.register_buffer("bbox_max", torch.as_tensor(bbox_max, dtype=torch.float32).clone())
+        self.motion = MOTION_MODULES[cfg.motion](cfg) if cfg.motion != "none" else None
+        # Without decoupling the appearance is a theta-weighted basis (+ one constant grid) of appearance grids.
+        n_app = cfg.expression_dim + 1 if cfg.motion == "none" else 1
+        self.appearance = _zero_grid(n_app * cfg.appearance_channels, cfg.appearance_resolution, cfg.interp_levels)
+        feat_dim = self.appearance.shape[0] * cfg.interp_levels
+        self.f_a = MLP(
+            encoded_dim(feat_dim, cfg.n_freqs), cfg.mlp_width, cfg.mlp_depth, 4,
+            ray_dim=encoded_dim(3, cfg.n_freqs), cond_dim=cfg.expression_dim,
+        )
+
+    def grid_parameters(self) -> list[nn.Parameter]:
+        """Voxel grids (learning rate 1e-2 in the paper); :meth:`mlp_parameters` are the rest (1e-3)."""
+        return [p for name, p in self.named_parameters() if _is_grid(name)]
+
+    def mlp_parameters(self) -> list[nn.Parameter]:
+        return [p for name, p in self.named_parameters() if not _is_grid(name)]
+
+    def appearance_grid(self, expression: torch.Tensor) -> torch.Tensor:
+        if self.motion is not None:
+            return self.appearance
+        weights = torch.cat([expression.new_ones(1), expression]).repeat_interleave(self.cfg.appearance_channels)
+        return self.appearance * weights[:, None, None, None]
+
+    def forward(self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor) -> FieldOutput:
+        """Query the field at the samples of a bundle of rays.
+
+        Args:
+            points_can: ``(R, S, 3)`` canonical sample points, ``S`` per ray;
+            dirs_can: ``(R, 3)`` unit view directions of the rays; expression: ``(E,)`` the frame's theta.
+        Returns:
+            per-sample outputs, flattened to ``P = R * S`` samples in ray-major order.
+        """
+        n_rays, n_samples = points_can.shape[:2]
+        blocks = sample_blocks(n_rays, points_can.device)
+        points_norm = normalise_points(points_can, self.bbox_min, self.bbox_max).reshape(blocks, -1, 3)
+        if self.motion is not None:
+            offsets = self.motion(points_norm, expression).transpose(1, 2)  # (B, N, 3)
+            # Offsets live in canonical units; the grids are sampled in normalised box coordinates.
+            warped_norm = points_norm + offsets * (2.0 / (self.bbox_max - self.bbox_min))
+        else:
+            offsets, warped_norm = torch.zeros_like(points_norm), points_norm
+        feats = multi_distance_sample(self.appearance_grid(expression), warped_norm, self.cfg.interp_levels)
+        n_freqs = self.cfg.n_freqs
+        dirs_enc = positional_encoding(dirs_can.reshape(blocks, -1, 3).transpose(1, 2), n_freqs)
+        # eq. 7: F_a(gamma(v_a), gamma(d), theta); d is per ray and theta per frame, so they enter as biases.
+        raw = self.f_a(positional_encoding(feats, n_freqs), ray_input=dirs_enc, cond=expression)  # (B, 4, N)
+        inside = (warped_norm.abs() <= 1.0).all(dim=-1)  # (B, N): nothing exists outside the canonical box
+        density = F.softplus(raw[:, 3] + self.cfg.density_shift) * inside
+        return FieldOutput(
+            rgb=torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3),
+            density=density.reshape(-1),
+            offsets=offsets.reshape(-1, 3),
+        )
+
+
+def _is_grid(name: str) -> bool:
+    return name in ("appearance", "motion.basis", "motion.mean")

@@ -1,0 +1,146 @@
+"""Volume rendering of the avatar field: rays, samples in the canonical box, alpha compositing over white.
+
+Rays are cast from the camera (docs/conventions.md), mapped into canonical head space with the frame's head
+pose and clipped to the canonical box; the field is only evaluated between a ray's entry and exit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
+from .model import AvatarField
+
+
+@dataclass
+class Rays:
+    """Rays in canonical space, clipped to the box: ``origins`` ``(R, 3)``, unit ``dirs`` ``(R, 3)``,
+    ``near``/``far`` ``(R,)`` canonical distances, ``scale`` (canonical -> camera distance factor)."""
+
+    origins: torch.Tensor
+    dirs: torch.Tensor
+    near: torch.Tensor
+    far: torch.Tensor
+    scale: float
+
+    def __getitem__(self, idx) -> "Rays":
+        return Rays(self.origins[idx], self.dirs[idx], self.near[idx], self.far[idx], self.scale)
+
+    def __len__(self) -> int:
+        return self.dirs.shape[0]
+
+
+@dataclass
+class RenderOutput:
+    """Per-ray results: ``rgb`` ``(R, 3)`` over white, ``alpha`` ``(R,)`` opacity, ``depth`` ``(R,)``
+    alpha-normalised expected camera distance (0 where nothing was hit), ``offset_norms`` ``(R,)`` sum over the
+    ray's samples of ``||delta x||_2`` (the paper's regulariser, eq. 8)."""
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    depth: torch.Tensor
+    offset_norms: torch.Tensor
+
+
+def frame_rays(
+    intr: Intrinsics, pose: HeadPose, pixels_uv: torch.Tensor, bbox_min: torch.Tensor, bbox_max: torch.Tensor
+) -> tuple[Rays, torch.Tensor]:
+    """Rays through ``(R, 2)`` pixel positions, in canonical space and clipped to the box.
+
+    Returns the rays and an ``(R,)`` bool mask of those that cross the box.
+    """
+    dirs_cam = camera_rays(intr, pixels_uv)
+    origin_can, dirs_can = pose.rays_to_canonical(dirs_cam)
+    origins = origin_can.expand_as(dirs_can)
+    near, far, hit = ray_box_intersect(origins, dirs_can, bbox_min, bbox_max)
+    return Rays(origins, dirs_can, near, far, pose.scale), hit
+
+
+def sample_along_rays(
+    near: torch.Tensor, far: torch.Tensor, n_samples: int, stratified: bool, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n_samples`` distances per ray in equal bins between near and far.
+
+    Stratified sampling jitters each sample uniformly inside its bin; otherwise samples sit at bin centres.
+    Returns ``t`` ``(R, S)`` and ``deltas`` ``(R, S)``, the bin widths used as integration intervals.
+    """
+    bins = (far - near)[:, None] / n_samples
+    index = torch.arange(n_samples, device=near.device, dtype=near.dtype)
+    if stratified:
+        jitter = torch.rand(near.shape[0], n_samples, device=near.device, generator=generator)
+    else:
+        jitter = torch.full((near.shape[0], n_samples), 0.5, device=near.device)
+    t = near[:, None] + (index + jitter) * bins
+    return t, bins.expand_as(t)
+
+
+def composite(
+    rgb: torch.Tensor, density: torch.Tensor, deltas: torch.Tensor, background: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Emission-absorption compositing (NeRF's quadrature).
+
+    alpha_i = 1 - exp(-sigma_i delta_i), T_i = exp(-sum_{j<i} sigma_j delta_j), w_i = T_i alpha_i,
+    C = sum_i w_i c_i + (1 - sum_i w_i) * background.
+
+    Args:
+        rgb: ``(R, S, 3)``; density: ``(R, S)``; deltas: ``(R, S)``.
+    Returns:
+        ``rgb`` ``(R, 3)``, ``alpha`` ``(R,)`` = sum of weights, ``weights`` ``(R, S)``.
+    """
+    optical = density * deltas
+    transmittance = torch.exp(-(torch.cumsum(optical, dim=-1) - optical))  # exclusive cumulative sum
+    weights = transmittance * (1.0 - torch.exp(-optical))
+    alpha = weights.sum(dim=-1)
+    color = (weights[..., None] * rgb).sum(dim=-2) + (1.0 - alpha[..., None]) * background
+    return color, alpha, weights
+
+
+def render_rays(
+    field: AvatarField,
+    rays: Rays,
+    expression: torch.Tensor,
+    n_samples: int,
+    stratified: bool = False,
+    generator: torch.Generator | None = None,
+) -> RenderOutput:
+    """Render rays that cross the canonical box, for one frame's ``(E,)`` expression."""
+    t, deltas = sample_along_rays(rays.near, rays.far, n_samples, stratified, generator)
+    points = rays.origins[:, None, :] + t[..., None] * rays.dirs[:, None, :]  # (R, S, 3)
+    out = field(points, rays.dirs, expression)
+    n_rays = len(rays)
+    rgb, alpha, weights = composite(
+        out.rgb.reshape(n_rays, n_samples, 3), out.density.view(n_rays, n_samples), deltas
+    )
+    depth = (weights * t).sum(dim=-1) * rays.scale / alpha.clamp_min(1e-6)
+    offset_norms = out.offsets.norm(dim=-1).view(n_rays, n_samples).sum(dim=-1)
+    return RenderOutput(rgb=rgb, alpha=alpha, depth=torch.where(alpha > 1e-6, depth, 0.0), offset_norms=offset_norms)
+
+
+@torch.no_grad()
+def render_image(
+    field: AvatarField,
+    intr: Intrinsics,
+    pose: HeadPose,
+    expression: torch.Tensor,
+    n_samples: int = 64,
+    chunk: int = 8192,
+) -> dict[str, torch.Tensor]:
+    """Render a full ``intr.height x intr.width`` image in chunks of rays (bounded memory).
+
+    Returns ``rgb`` ``(H, W, 3)``, ``alpha`` ``(H, W)`` and ``depth`` ``(H, W)`` on the field's device; pixels
+    whose ray misses the canonical box are white with zero alpha and depth.
+    """
+    device = field.bbox_min.device
+    h, w = intr.height, intr.width
+    rays, hit = frame_rays(intr, pose, pixel_grid(h, w, device), field.bbox_min, field.bbox_max)
+    hit_idx = hit.nonzero().squeeze(-1)
+    rgb = torch.ones(h * w, 3, device=device)
+    alpha = torch.zeros(h * w, device=device)
+    depth = torch.zeros(h * w, device=device)
+    for start in range(0, hit_idx.numel(), chunk):
+        idx = hit_idx[start : start + chunk]
+        out = render_rays(field, rays[idx], expression, n_samples)
+        rgb[idx], alpha[idx], depth[idx] = out.rgb, out.alpha, out.depth
+    return {"rgb": rgb.view(h, w, 3), "alpha": alpha.view(h, w), "depth": depth.view(h, w)}

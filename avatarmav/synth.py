@@ -1,0 +1,165 @@
+"""A synthetic ground-truth tracked dataset: an analytic "head" whose shape and colour move with theta.
+
+The scene lives in canonical head space (docs/conventions.md). Only the first four expression coefficients
+act on it, each on its own part, so tests can check that driving moves the right parts:
+
+- theta_0 opens the jaw: the lower head drops (shape) and the mouth darkens and grows (colour);
+- theta_1 raises the eyebrows; theta_2 closes the eyes (blink); theta_3 flushes the cheeks (colour only).
+
+The remaining coefficients are smooth noise with no effect, like the weak coefficients of a real tracker.
+Frames are rendered by ray marching the analytic density with the project's own compositing, from a fixed
+camera, while the head turns and nods.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from .dataset import DEFAULT_EVAL_FRACTION, TrackedDataset
+from .fileio import check_writable
+from .geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid
+from .render import composite, frame_rays, sample_along_rays
+
+BBOX_MIN = (-1.2, -1.3, -1.2)
+BBOX_MAX = (1.2, 1.3, 1.2)
+ACTIVE_COEFFICIENTS = 4  # theta_0..theta_3 act on the scene, the rest do not
+
+
+@dataclass
+class SynthConfig:
+    """Settings of ``avatarmav synth``."""
+
+    frames: int = 100
+    size: int = 128  # square image side, pixels
+    expression_dim: int = 32
+    fov_degrees: float = 30.0
+    camera_distance: float = 4.5
+    max_yaw_degrees: float = 20.0
+    max_pitch_degrees: float = 10.0
+    samples: int = 128  # ray-marching samples per ray for the ground truth
+    fps: float = 25.0
+    seed: int = 0
+    eval_fraction: float = DEFAULT_EVAL_FRACTION
+
+
+def _ellipsoid_sdf(p: torch.Tensor, centre, radii) -> torch.Tensor:
+    """Approximate signed distance to an ellipsoid (scaled sphere distance), ``(..., 3) -> (...)``."""
+    q = (p - torch.tensor(centre)) / torch.tensor(radii)
+    return (q.norm(dim=-1) - 1.0) * min(radii)
+
+
+def _blob(p: torch.Tensor, centre, radii) -> torch.Tensor:
+    """Soft indicator in [0, 1] of an ellipsoidal region (used to paint features)."""
+    q = (p - torch.tensor(centre)) / torch.tensor(radii)
+    return torch.sigmoid((1.0 - q.square().sum(dim=-1)) * 8.0)
+
+
+def scene_density_colour(points: torch.Tensor, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The analytic scene at canonical points for one expression.
+
+    Args:
+        points: ``(P, 3)`` canonical points; theta: ``(E,)`` with ``E >= 4``.
+    Returns:
+        density ``(P,)`` and colour ``(P, 3)``.
+    """
+    jaw, brow, blink, flush = (torch.tanh(theta[i] / 1.5) for i in range(ACTIVE_COEFFICIENTS))
+    jaw_open = 0.5 * (jaw + 1.0)  # in [0, 1]
+    # Shape: the jaw region (below the mouth) is displaced downwards; a backward warp of the query points.
+    below = torch.sigmoid((-0.35 - points[:, 1]) * 12.0)
+    warped = points.clone()
+    warped[:, 1] = points[:, 1] + 0.2 * jaw_open * below
+    sdf = torch.minimum(
+        _ellipsoid_sdf(warped, (0.0, 0.05, 0.0), (0.72, 0.95, 0.8)),
+        _ellipsoid_sdf(warped, (0.0, 0.0, 0.78), (0.1, 0.16, 0.14)),  # nose
+    )
+    density = 40.0 * torch.sigmoid(-sdf / 0.02)
+
+    x, y, z = warped.unbind(-1)
+    skin = torch.stack([0.85 + 0.08 * torch.sin(5 * y), 0.62 + 0.1 * torch.sin(4 * x + 2 * z), 0.5 + 0.05 * torch.cos(3 * z)], -1)
+    hair = torch.tensor([0.25, 0.16, 0.1]).expand_as(skin)
+    colour = torch.lerp(skin, hair, torch.sigmoid((y - 0.55 + 0.3 * z.clamp(max=0)) * 15.0)[:, None])
+    dark = torch.tensor([0.08, 0.05, 0.05])
+    eye_h = 0.07 * (1.0 - 0.85 * 0.5 * (blink + 1.0)) + 0.01
+    for side in (-1.0, 1.0):
+        colour = torch.lerp(colour, dark, _blob(warped, (side * 0.28, 0.28, 0.7), (0.11, eye_h, 0.2))[:, None])
+        brow_y = 0.47 + 0.1 * brow
+        colour = torch.lerp(colour, hair, _blob(warped, (side * 0.28, brow_y, 0.68), (0.16, 0.035, 0.2))[:, None])
+        cheek = _blob(warped, (side * 0.42, -0.05, 0.6), (0.18, 0.15, 0.25))[:, None]
+        colour = torch.lerp(colour, torch.tensor([0.9, 0.2, 0.25]), cheek * 0.5 * (flush + 1.0) * 0.8)
+    mouth = _blob(warped, (0.0, -0.38, 0.68), (0.24, 0.03 + 0.12 * jaw_open, 0.25))[:, None]
+    colour = torch.lerp(colour, torch.tensor([0.45, 0.08, 0.1]), mouth)
+    return density, colour.clamp(0, 1)
+
+
+def synth_motion(cfg: SynthConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Deterministic smooth motion: ``(N, E)`` expressions, ``(N, 3, 3)`` rotations, ``(N, 3)`` translations."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    t = torch.arange(cfg.frames, dtype=torch.float32) / cfg.fps
+    freqs = 0.2 + 0.6 * torch.rand(cfg.expression_dim, generator=gen)
+    phases = 2 * math.pi * torch.rand(cfg.expression_dim, generator=gen)
+    amplitude = torch.full((cfg.expression_dim,), 0.3)
+    amplitude[:ACTIVE_COEFFICIENTS] = 1.6
+    expressions = amplitude * torch.sin(2 * math.pi * freqs * t[:, None] + phases)
+    yaw = math.radians(cfg.max_yaw_degrees) * torch.sin(2 * math.pi * 0.23 * t + 0.3)
+    pitch = math.radians(cfg.max_pitch_degrees) * torch.sin(2 * math.pi * 0.31 * t + 1.1)
+    roll = 0.05 * torch.sin(2 * math.pi * 0.17 * t)
+    head_rot = axis_angle_to_matrix(torch.stack([pitch, yaw, roll], dim=-1))  # in canonical axes
+    rotations = torch.tensor(FRONTAL_ROTATION) @ head_rot
+    translations = torch.stack(
+        [0.05 * torch.sin(2 * math.pi * 0.13 * t), 0.03 * torch.sin(2 * math.pi * 0.19 * t),
+         torch.full_like(t, cfg.camera_distance)], dim=-1,
+    )
+    return expressions, rotations, translations
+
+
+@torch.no_grad()
+def render_scene(intr: Intrinsics, pose: HeadPose, theta: torch.Tensor, samples: int) -> torch.Tensor:
+    """Ground-truth ``(H, W, 4)`` uint8 RGBA frame of the analytic scene, composited over white."""
+    bbox_min, bbox_max = torch.tensor(BBOX_MIN), torch.tensor(BBOX_MAX)
+    rays, hit = frame_rays(intr, pose, pixel_grid(intr.height, intr.width), bbox_min, bbox_max)
+    rgba = torch.ones(intr.height * intr.width, 4)
+    rgba[:, 3] = 0.0
+    rays = rays[hit]
+    t, deltas = sample_along_rays(rays.near, rays.far, samples, stratified=False)
+    points = rays.origins[:, None] + t[..., None] * rays.dirs[:, None]
+    density, colour = scene_density_colour(points.reshape(-1, 3), theta)
+    rgb, alpha, _ = composite(colour.view(*t.shape, 3), density.view(t.shape), deltas)
+    rgba[hit] = torch.cat([rgb, alpha[:, None]], dim=-1)
+    return (rgba.view(intr.height, intr.width, 4) * 255).round().byte()
+
+
+def make_synthetic_dataset(cfg: SynthConfig, progress: bool = True) -> TrackedDataset:
+    if cfg.expression_dim < ACTIVE_COEFFICIENTS:
+        raise ValueError(f"the synthetic scene needs expression_dim >= {ACTIVE_COEFFICIENTS}")
+    focal = 0.5 * cfg.size / math.tan(math.radians(cfg.fov_degrees) / 2)
+    intr = Intrinsics(focal, focal, cfg.size / 2, cfg.size / 2, cfg.size, cfg.size)
+    expressions, rotations, translations = synth_motion(cfg)
+    images = torch.stack(
+        [
+            render_scene(intr, HeadPose(rotations[i], translations[i], 1.0), expressions[i], cfg.samples)
+            for i in tqdm(range(cfg.frames), desc="rendering synthetic frames", unit="frame", disable=not progress)
+        ]
+    )
+    return TrackedDataset(
+        intrinsics=intr,
+        images=images,
+        rotations=rotations,
+        translations=translations,
+        scales=torch.ones(cfg.frames),
+        expressions=expressions,
+        bbox_min=torch.tensor(BBOX_MIN),
+        bbox_max=torch.tensor(BBOX_MAX),
+        eval_fraction=cfg.eval_fraction,
+        fps=cfg.fps,
+        extra={"source": {"kind": "synthetic", "config": asdict(cfg)}},
+    )
+
+
+def write_synthetic_dataset(cfg: SynthConfig, out: Path, overwrite: bool = False, progress: bool = True) -> None:
+    check_writable(out, overwrite)
+    make_synthetic_dataset(cfg, progress).save(out, overwrite=overwrite)
