@@ -42,9 +42,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     device = resolve_device(args.device)
     if args.resume:
-        given = [name for name in ("preset", "motion", "rays", "samples", "seed") if getattr(args, name) is not None]
+        given = [
+            "--" + name.replace("_", "-") for name in ("preset", "motion", "rays", "samples", "seed", "checkpoint_every")
+            if getattr(args, name) is not None
+        ]
         if given:
-            raise AvatarMavError(f"--resume continues a run with its saved settings; drop --{', --'.join(given)}")
+            raise AvatarMavError(f"--resume continues a run with its saved settings; drop {', '.join(given)}")
         if args.dataset is not None:
             raise AvatarMavError("--resume takes only the RUN folder: the dataset is read from its config.json")
         trainer = Trainer.resume(Path(args.run), device, iterations=args.iterations)
@@ -55,7 +58,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         preset = args.preset or "paper"
         train_cfg = PRESETS[preset]
         overrides = {"iterations": args.iterations, "rays_per_batch": args.rays, "samples_per_ray": args.samples,
-                     "seed": args.seed}
+                     "seed": args.seed, "checkpoint_every": args.checkpoint_every}
         train_cfg = replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
         config = RunConfig(
             dataset=str(Path(args.dataset).resolve()), preset=preset,
@@ -112,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rays", type=_positive_int, help="rays per iteration (overrides the preset)")
     p.add_argument("--samples", type=_positive_int, help="samples per ray (overrides the preset)")
     p.add_argument("--seed", type=int, help="random seed (default: 0)")
+    p.add_argument("--checkpoint-every", type=_positive_int, help="iterations between checkpoints (overrides the "
+                   "preset; a checkpoint is also written every 2 minutes and on stop)")
     p.add_argument("--max-minutes", type=_positive_float, help="stop (with a checkpoint) after this many minutes")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")

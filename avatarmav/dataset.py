@@ -29,6 +29,11 @@ DATASET_FILE = "dataset.json"
 DEFAULT_EVAL_FRACTION = 0.15
 
 
+def num_eval_frames(eval_fraction: float, num_frames: int) -> int:
+    """``ceil(eval_fraction * num_frames)``, immune to float round-off (0.14 * 100 is 14.000000000000002)."""
+    return math.ceil(round(eval_fraction * num_frames, 6))
+
+
 @dataclass
 class TrackedDataset:
     """A tracked dataset held in memory.
@@ -72,7 +77,7 @@ class TrackedDataset:
 
     @property
     def eval_indices(self) -> list[int]:
-        n_eval = math.ceil(self.eval_fraction * self.num_frames)
+        n_eval = num_eval_frames(self.eval_fraction, self.num_frames)
         return list(range(self.num_frames - n_eval, self.num_frames))
 
     @property
@@ -232,7 +237,7 @@ def _decode_frame(root: Path, name, index: int, width: int, height: int) -> np.n
         with Image.open(path) as img:
             img.load()
             has_alpha = img.mode in ("RGBA", "LA") or "transparency" in img.info
-            rgba = np.asarray(img.convert("RGBA"))
+            rgba = np.array(img.convert("RGBA"))  # a writable copy for torch
     except (OSError, SyntaxError, ValueError) as exc:
         raise DatasetError(f"frame {index}: cannot read image {path}: {exc}") from None
     _require(has_alpha, f"frame {index}: image {path} has no alpha channel (frames are RGBA PNGs)")
@@ -259,7 +264,7 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
     _require(0.0 <= eval_fraction < 1.0, f"eval_fraction must be in [0, 1), got {eval_fraction}")
     arrays = _parse_frames(meta, expression_dim)
     n = len(meta["frames"])
-    _require(n - math.ceil(eval_fraction * n) >= 1, f"{n} frame(s) leave no training frame after the split")
+    _require(n - num_eval_frames(eval_fraction, n) >= 1, f"{n} frame(s) leave no training frame after the split")
 
     images = torch.empty((n, intr.height, intr.width, 4), dtype=torch.uint8)
 
@@ -282,6 +287,6 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
         bbox_min=torch.from_numpy(bbox_min).float(),
         bbox_max=torch.from_numpy(bbox_max).float(),
         eval_fraction=eval_fraction,
-        fps=float(meta.get("fps", 25.0)),
+        fps=float(_number_array(meta.get("fps", 25.0), (), "fps")),
         extra={k: v for k, v in meta.items() if k not in known},
     )

@@ -39,6 +39,7 @@ class TrainConfig:
     iterations: int = 10_000
     rays_per_batch: int = 4096  # rays of one frame per iteration
     samples_per_ray: int = 64
+    ray_chunk: int | None = None  # rays per forward/backward pass; None: 1024 on a CPU, the whole batch on a GPU
     lr_grid: float = 1e-2
     lr_mlp: float = 1e-3
     lr_milestones: tuple[int, ...] = (500, 2000)
@@ -228,19 +229,32 @@ class Trainer:
         cfg = self.config.train
         width = cfg.resolution_at(self.step, self.dataset.resolution)
         rays, target, expression = self.sample_batch(width)
-        out = render_rays(
-            self.model, rays, expression, cfg.samples_per_ray, stratified=True, generator=self._device_generator()
-        )
-        # eq. 8: L1 over colour channels + lambda * sum over samples of ||delta x||, averaged over rays
-        photometric = (out.rgb - target).abs().sum(dim=-1).mean()
-        loss = photometric + cfg.offset_weight * out.offset_norms.mean()
+        n_rays = len(rays)
+        chunk = self.ray_chunk()
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss_sum, squared_error = 0.0, 0.0
+        # The batch is processed in chunks whose gradients add up to the whole batch's: the same update,
+        # with small temporaries that stay in the CPU caches and the allocator's pool.
+        for start in range(0, n_rays, chunk):
+            part = slice(start, start + chunk)
+            out = render_rays(
+                self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
+                generator=self._device_generator(),
+            )
+            # eq. 8: L1 over colour channels + lambda * sum over samples of ||delta x||, averaged over rays
+            residual = out.rgb - target[part]
+            loss = (residual.abs().sum(dim=-1).sum() + cfg.offset_weight * out.offset_norms.sum()) / n_rays
+            loss.backward()
+            loss_sum += loss.item()
+            squared_error += residual.detach().square().sum().item()
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
-        mse = (out.rgb.detach() - target).square().mean().item()
-        return {"loss": loss.item(), "psnr": psnr(mse), "resolution": width}
+        return {"loss": loss_sum, "psnr": psnr(squared_error / (3 * n_rays)), "resolution": width}
+
+    def ray_chunk(self) -> int:
+        chunk = self.config.train.ray_chunk
+        return chunk if chunk is not None else (1024 if self.device.type == "cpu" else self.config.train.rays_per_batch)
 
     def _device_generator(self) -> torch.Generator | None:
         # Stratified jitter uses the CPU sampler's stream on CPU; on a GPU the global CUDA stream is used.

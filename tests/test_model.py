@@ -1,0 +1,165 @@
+"""Model parts against slow references: encoding, grid interpolation, MLP, motion variants, field."""
+
+import itertools
+
+import pytest
+import torch
+
+import avatarmav.model.field as field_module
+from avatarmav.model import MOTION_KINDS, AvatarField, ModelConfig
+from avatarmav.model.encoding import encoded_dim, positional_encoding
+from avatarmav.model.field import MLP, ConcatMotion
+from avatarmav.model.grids import grid_vertices, multi_distance_sample, sample_grid
+
+SMALL = dict(appearance_resolution=8, motion_resolution=4, expression_dim=5)
+
+
+def reference_trilinear(grid: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+    """Slow trilinear interpolation of a (C, Lz, Ly, Lx) grid at one normalised (x, y, z) point."""
+    _, lz, ly, lx = grid.shape
+    # align_corners=True: -1 is vertex 0, +1 is vertex L-1
+    fx, fy, fz = [(c.item() + 1) / 2 * (n - 1) for c, n in zip(point, (lx, ly, lz))]
+    out = torch.zeros(grid.shape[0], dtype=torch.float64)
+    for dx, dy, dz in itertools.product((0, 1), repeat=3):
+        ix, iy, iz = int(fx) + dx, int(fy) + dy, int(fz) + dz
+        w = (1 - abs(fx - ix)) * (1 - abs(fy - iy)) * (1 - abs(fz - iz))
+        if w > 0 and ix < lx and iy < ly and iz < lz:
+            out += w * grid[:, iz, iy, ix].double()
+    return out
+
+
+def test_positional_encoding_layout_and_size():
+    x = torch.tensor([[0.5, -1.0], [2.0, 0.25]])  # (D=2, N=2)
+    enc = positional_encoding(x, 3)
+    assert enc.shape == (encoded_dim(2, 3), 2) == (14, 2)
+    assert torch.equal(enc[:2], x)
+    d, k = 1, 2  # sin(2^k x_d) sits at channel D + k * D + d, the cosine 2 * F * ... after the sines
+    assert torch.allclose(enc[2 + k * 2 + d], torch.sin(4 * x[d]))
+    assert torch.allclose(enc[2 + 6 + k * 2 + d], torch.cos(4 * x[d]))
+    assert positional_encoding(x, 0) is x
+
+
+@pytest.mark.parametrize("blocks", [1, 2])
+def test_sample_grid_matches_slow_trilinear(blocks):
+    torch.manual_seed(0)
+    grid = torch.randn(3, 5, 6, 7)
+    points = torch.rand(blocks, 8, 3) * 2 - 1
+    out = sample_grid(grid, points)
+    assert out.shape == (blocks, 3, 8)
+    for b, n in itertools.product(range(blocks), range(8)):
+        assert torch.allclose(out[b, :, n].double(), reference_trilinear(grid, points[b, n]), atol=1e-5)
+
+
+def test_sample_grid_hits_vertices_at_box_corners_and_is_zero_outside():
+    grid = torch.randn(2, 5, 5, 5)
+    corners = torch.tensor([[[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [3.0, 0.0, 0.0]]])
+    out = sample_grid(grid, corners)[0]
+    assert torch.allclose(out[:, 0], grid[:, 0, 0, 0])
+    assert torch.allclose(out[:, 1], grid[:, -1, -1, -1])
+    assert torch.allclose(out[:, 2], grid[:, 0, 0, -1])  # x indexes the last axis
+    assert torch.equal(out[:, 3], torch.zeros(2))
+
+
+def test_multi_distance_sample_concatenates_subsampled_levels():
+    torch.manual_seed(1)
+    grid = torch.randn(2, 9, 9, 9)
+    points = torch.rand(1, 6, 3) * 2 - 1
+    out = multi_distance_sample(grid, points, levels=3)
+    assert out.shape == (1, 6, 6)
+    for level, stride in enumerate((1, 2, 4)):
+        coarse = grid[:, ::stride, ::stride, ::stride]
+        for n in range(6):
+            ref = reference_trilinear(coarse, points[0, n])
+            assert torch.allclose(out[0, 2 * level : 2 * level + 2, n].double(), ref, atol=1e-5)
+
+
+def test_grid_vertices_requires_subsamplable_sizes():
+    assert grid_vertices(64, 3) == 65 and grid_vertices(16, 3) == 17
+    with pytest.raises(ValueError):
+        grid_vertices(10, 3)
+
+
+def test_mlp_shared_inputs_equal_plain_concatenation():
+    torch.manual_seed(2)
+    net = MLP(in_dim=6, width=16, depth=2, out_dim=4, ray_dim=3, cond_dim=5)
+    blocks, rays, samples = 2, 3, 4
+    x = torch.randn(blocks, 6, rays * samples)
+    ray_input = torch.randn(blocks, 3, rays)
+    cond = torch.randn(5)
+    out = net(x, ray_input=ray_input, cond=cond)
+    full = torch.cat(
+        [x, ray_input.repeat_interleave(samples, dim=2), cond[None, :, None].expand(blocks, 5, rays * samples)], 1
+    )
+    reference = full.transpose(1, 2)
+    for i, layer in enumerate(net.layers):
+        reference = layer(reference if i == 0 else torch.relu(reference))
+    assert torch.allclose(out, reference.transpose(1, 2), atol=1e-5)
+
+
+def test_concat_motion_equals_per_sample_weighting():
+    """Weighting the basis grids once (eq. 4) equals weighting each sample's interpolated features."""
+    torch.manual_seed(3)
+    cfg = ModelConfig(motion="concat", **SMALL)
+    motion = ConcatMotion(cfg)
+    with torch.no_grad():
+        motion.basis.normal_()
+        motion.f_d.layers[-1].weight.normal_()
+    theta = torch.randn(cfg.expression_dim)
+    points = torch.rand(1, 10, 3) * 2 - 1
+    feats = torch.cat([sample_grid(motion.basis[:, ::s, ::s, ::s], points) for s in (1, 2, 4)], dim=1)
+    weights = theta.repeat_interleave(cfg.motion_channels).repeat(3)
+    expected = motion.f_d(feats * weights[None, :, None])
+    assert torch.allclose(motion(points, theta), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("motion", MOTION_KINDS)
+def test_every_variant_renders_shapes_starts_undeformed_and_learns_motion(motion):
+    torch.manual_seed(4)
+    cfg = ModelConfig(motion=motion, **SMALL)
+    field = AvatarField(cfg, torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0]))
+    points = torch.rand(6, 4, 3) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.randn(6, 3), dim=-1)
+    theta = torch.randn(cfg.expression_dim)
+    out = field(points, dirs, theta)
+    assert out.rgb.shape == (24, 3) and out.density.shape == (24,) and out.offsets.shape == (24, 3)
+    assert ((out.rgb >= 0) & (out.rgb <= 1)).all() and (out.density >= 0).all()
+    assert torch.equal(out.offsets, torch.zeros(24, 3))  # starts undeformed
+    names = {n for n, _ in field.named_parameters()}
+    grids = {id(p) for p in field.grid_parameters()}
+    assert len(grids) + len(field.mlp_parameters()) == len(names)
+    if motion == "none":
+        return
+    # A loss that asks for motion must move the motion parameters away from their zero start.
+    optimizer = torch.optim.Adam(field.parameters(), lr=1e-2)
+    for _ in range(3):
+        loss = (field(points, dirs, theta).offsets - 0.1).square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert field(points, dirs, theta).offsets.abs().max() > 1e-3
+
+
+def test_density_is_zero_outside_the_box():
+    field = AvatarField(ModelConfig(motion="sum", **SMALL), torch.tensor([-1.0] * 3), torch.tensor([1.0] * 3))
+    points = torch.tensor([[[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]]])
+    out = field(points, torch.tensor([[0.0, 0.0, 1.0]]), torch.zeros(5))
+    assert out.density[0] > 0 and out.density[1] == 0
+
+
+def test_block_split_does_not_change_the_result(monkeypatch):
+    torch.manual_seed(5)
+    field = AvatarField(ModelConfig(motion="concat", **SMALL), torch.tensor([-1.0] * 3), torch.tensor([1.0] * 3))
+    for p in field.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    points, dirs, theta = torch.rand(8, 5, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(8, 3)), torch.randn(5)
+    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device: 1)
+    one = field(points, dirs, theta)
+    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device: 4)
+    four = field(points, dirs, theta)
+    for a, b in ((one.rgb, four.rgb), (one.density, four.density), (one.offsets, four.offsets)):
+        assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_unknown_variant_is_refused():
+    with pytest.raises(ValueError, match="unknown motion variant"):
+        ModelConfig(motion="warp")

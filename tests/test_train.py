@@ -1,0 +1,95 @@
+"""Training end to end on the synthetic dataset: it learns, logs, checkpoints and resumes exactly."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from avatarmav.model import ModelConfig
+from avatarmav.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.train import CHECKPOINT_FILE, METRICS_FILE, RunConfig, Trainer, TrainConfig, load_avatar
+
+# Stated threshold: 150 iterations of 256 rays on a 32 px synthetic head reach at least 20 dB held-out PSNR
+# (measured: about 23 dB; the untrained fog scores about 12 dB).
+HELD_OUT_PSNR_THRESHOLD = 20.0
+
+SMALL_TRAIN = TrainConfig(
+    iterations=150, rays_per_batch=256, samples_per_ray=32, resolution_schedule=((0, 32),), log_every=10,
+    eval_every=75, eval_frames=3, preview_every=75, checkpoint_every=50, lr_milestones=(100, 140),
+)
+
+
+@pytest.fixture(scope="module")
+def synth_dataset(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("synth") / "data"
+    write_synthetic_dataset(SynthConfig(frames=30, size=32, samples=96), path, progress=False)
+    return path
+
+
+def make_trainer(dataset: Path, run: Path, train: TrainConfig, motion: str = "sum") -> Trainer:
+    config = RunConfig(dataset=str(dataset), preset="test", model=ModelConfig(motion=motion), train=train)
+    return Trainer.create(dataset, run, config, torch.device("cpu"))
+
+
+def read_metrics(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / METRICS_FILE).read_text().splitlines()]
+
+
+def test_training_beats_untrained_model_and_threshold(synth_dataset, tmp_path):
+    trainer = make_trainer(synth_dataset, tmp_path / "run", SMALL_TRAIN)
+    untrained = trainer.evaluate(32)
+    assert trainer.train(progress=False) == "done"
+    trained = trainer.evaluate(32)
+    assert trained > untrained + 6.0
+    assert trained > HELD_OUT_PSNR_THRESHOLD
+
+    metrics = read_metrics(tmp_path / "run")
+    assert [m["step"] for m in metrics] == sorted({*range(10, 151, 10), 75})  # every 10 steps, and evaluations
+    for key in ("time_s", "loss", "psnr", "lr_grid", "lr_mlp", "resolution"):
+        assert all(key in m for m in metrics)
+    times = [m["time_s"] for m in metrics]
+    assert times == sorted(times) and times[0] > 0
+    assert [m["step"] for m in metrics if "eval_psnr" in m] == [75, 150]
+    # Learning rates are divided by 3 at each milestone (100 and 140 here).
+    by_step = {m["step"]: m for m in metrics}
+    assert by_step[90]["lr_grid"] == pytest.approx(1e-2)
+    assert by_step[110]["lr_grid"] == pytest.approx(1e-2 / 3)
+    assert by_step[150]["lr_mlp"] == pytest.approx(1e-3 / 9)
+    assert sorted(p.name for p in (tmp_path / "run" / "previews").iterdir()) == [
+        "step_000075.png", "step_000150.png"
+    ]
+    config, model = load_avatar(tmp_path / "run", torch.device("cpu"))
+    assert config.train == SMALL_TRAIN and not model.training
+
+
+def test_resume_continues_the_same_run(synth_dataset, tmp_path):
+    short = replace(SMALL_TRAIN, iterations=24, checkpoint_every=1000, eval_every=1000, preview_every=1000)
+    straight = make_trainer(synth_dataset, tmp_path / "straight", short, motion="concat")
+    straight.train(progress=False)
+
+    first = make_trainer(synth_dataset, tmp_path / "split", replace(short, iterations=10), motion="concat")
+    first.train(progress=False)
+    resumed = Trainer.resume(tmp_path / "split", torch.device("cpu"), iterations=24)
+    assert resumed.step == 10
+    assert resumed.optimizer.state_dict()["state"][0]["step"] == first.optimizer.state_dict()["state"][0]["step"]
+    resumed.train(progress=False)
+
+    assert resumed.step == straight.step == 24
+    for (name, a), (_, b) in zip(straight.model.state_dict().items(), resumed.model.state_dict().items()):
+        assert torch.allclose(a, b, atol=1e-6), name
+    assert [m["step"] for m in read_metrics(tmp_path / "split")] == [10, 20, 24]
+
+
+def test_resume_drops_metrics_written_after_the_checkpoint(synth_dataset, tmp_path):
+    trainer = make_trainer(synth_dataset, tmp_path / "run", replace(SMALL_TRAIN, iterations=20))
+    trainer.train(progress=False)
+    # As after a crash: lines beyond the checkpoint, and a line cut in half.
+    with open(tmp_path / "run" / METRICS_FILE, "a") as f:
+        f.write(json.dumps({"step": 30, "loss": 0.1}) + "\n" + '{"step": 40, "lo')
+    resumed = Trainer.resume(tmp_path / "run", torch.device("cpu"))
+    assert resumed.step == 20
+    assert [m["step"] for m in read_metrics(tmp_path / "run")] == [10, 20]
+    assert (tmp_path / "run" / CHECKPOINT_FILE).exists()
+    assert not list((tmp_path / "run").glob(".*.tmp"))  # no temporary files left behind
