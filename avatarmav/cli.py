@@ -38,7 +38,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from .model import ModelConfig
-    from .train import PRESETS, RunConfig, Trainer, resolve_device
+    from .train import PRESET_MOTION, PRESETS, RunConfig, Trainer, resolve_device
 
     device = resolve_device(args.device)
     if args.resume:
@@ -62,7 +62,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         train_cfg = replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
         config = RunConfig(
             dataset=str(Path(args.dataset).resolve()), preset=preset,
-            model=ModelConfig(motion=args.motion or "concat"), train=train_cfg,
+            model=ModelConfig(motion=args.motion or PRESET_MOTION[preset]), train=train_cfg,
         )
         trainer = Trainer.create(Path(args.dataset), Path(args.run), config, device)
     reason = trainer.train(max_minutes=args.max_minutes)
@@ -108,8 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", metavar="RUN", help="run folder to create (or to continue with --resume)")
     p.add_argument("--preset", choices=sorted(PRESETS), help="'paper' (default): the paper's recipe, 10k "
                    "iterations of 4096 rays; 'cpu': 2000 iterations of 1024 rays at 256 px for a laptop CPU")
-    p.add_argument("--motion", choices=MOTION_KINDS, help="motion model: concat (paper, default), sum (authors' "
-                   "code), or an ablation: mlp, direct, none (no decoupling)")
+    p.add_argument("--motion", choices=MOTION_KINDS, help="motion model: concat (the paper; default of the paper "
+                   "preset), sum (the authors' code; default of the cpu preset), or an ablation: mlp, direct, none "
+                   "(no decoupling)")
     p.add_argument("--iterations", type=_positive_int, help="total iterations (overrides the preset; with "
                    "--resume, extends the run)")
     p.add_argument("--rays", type=_positive_int, help="rays per iteration (overrides the preset)")

@@ -70,6 +70,10 @@ PRESETS: dict[str, TrainConfig] = {
     ),
 }
 
+# The motion variant each preset uses unless --motion says otherwise. On 2 CPU cores `sum` reached the same
+# held-out PSNR per iteration as `concat` at 1.7x fewer seconds per iteration (docs/training.md).
+PRESET_MOTION: dict[str, str] = {"paper": "concat", "cpu": "sum"}
+
 
 @dataclass
 class RunConfig:
