@@ -11,3 +11,11 @@ class DatasetError(AvatarMavError):
 
 class RunError(AvatarMavError):
     """A run folder is missing, incomplete or incompatible with the requested action."""
+
+
+class VideoError(AvatarMavError):
+    """A video cannot be opened or decoded, or holds no usable frames."""
+
+
+class PreprocessError(AvatarMavError):
+    """A video cannot be turned into a tracked dataset (no face, too few usable frames, ...)."""
