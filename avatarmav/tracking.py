@@ -1,0 +1,259 @@
+"""Face tracking without a licensed face model: a person-specific linear face model built from the video.
+
+Input: mediapipe's 478 landmarks per frame, in pixels of the square crop (x right, y down, and mediapipe's
+relative depth z in the same pixel units, larger = farther). Output, per frame: a head pose (canonical ->
+camera, docs/conventions.md) and a 32-dim expression vector; plus the face model itself
+(neutral shape + expression basis, in canonical head units), so another person's motion can later be
+transferred onto this avatar.
+
+1. Rigid alignment: each frame's 3D landmarks are aligned (similarity, Umeyama) to their mean shape on
+   landmarks that do not move with expression (forehead, nose bridge, temples, face sides).
+2. Canonical frame: from the mean shape; x from the right to the left face side, y from the chin to the
+   forehead, z out of the face. One head unit = half the distance between the face sides (landmarks 234, 454)
+   divided by ``FACE_HALF_WIDTH``.
+3. Expression basis: PCA of the aligned deformations from the neutral (mean) shape.
+4. Joint refinement by perspective reprojection: poses, coefficients, basis and neutral fitted to the 2D
+   landmarks with a fixed pinhole camera, a robust loss and temporal smoothness.
+5. Coefficients re-ordered by importance (PCA of the fitted deformations) and scaled to unit variance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .geometry import Intrinsics, axis_angle_to_matrix
+
+N_LANDMARKS = 478
+# Landmarks of mediapipe's face mesh that hardly move with expression: forehead, nose bridge and tip, temples,
+# outer face sides, outer eye corners.
+STABLE_LANDMARKS = (
+    10, 151, 9, 8, 168, 6, 197, 195, 5, 4, 1, 234, 454, 127, 356, 162, 389, 21, 251, 54, 284, 103, 332, 67, 297,
+    109, 338, 33, 263, 133, 362, 98, 327, 93, 323,
+)
+RIGHT_SIDE, LEFT_SIDE = 234, 454  # the subject's right and left face sides (image left / right when frontal)
+CHIN, FOREHEAD = 152, 10
+FACE_HALF_WIDTH = 0.75  # head units from the face centre to a face side: the head then spans about [-1, 1]
+
+
+@dataclass
+class TrackingConfig:
+    """Settings of the tracker; ``fov_degrees`` is the horizontal field of view of the square crop."""
+
+    expression_dim: int = 32
+    fov_degrees: float = 20.0
+    iterations: int = 300
+    learning_rate: float = 0.01
+    smoothness: float = 1.0  # scales the temporal second-difference penalties below
+    basis_regulariser: float = 10.0  # keeps the refined basis and neutral close to their PCA start
+    huber_px: float = 2.0  # robust loss: errors beyond this many pixels count linearly
+
+
+@dataclass
+class FaceModel:
+    """A linear face model in canonical head space: ``shape(theta) = neutral + sum_k theta_k basis_k``.
+
+    ``neutral`` ``(478, 3)``, ``basis`` ``(E, 478, 3)``; coefficients have unit variance over the video the
+    model was built from and are ordered by importance.
+    """
+
+    neutral: np.ndarray
+    basis: np.ndarray
+
+    def shape(self, expressions: np.ndarray) -> np.ndarray:
+        """``(N, E)`` coefficients -> ``(N, 478, 3)`` canonical landmark positions."""
+        return self.neutral + np.einsum("ne,evc->nvc", expressions, self.basis)
+
+    def save(self, path: Path) -> None:
+        np.savez(path, neutral=self.neutral.astype(np.float32), basis=self.basis.astype(np.float32))
+
+    @staticmethod
+    def load(path: Path) -> "FaceModel":
+        with np.load(path) as data:
+            return FaceModel(neutral=data["neutral"], basis=data["basis"])
+
+
+@dataclass
+class TrackingResult:
+    """Per frame: ``rotations`` ``(N, 3, 3)``, ``translations`` ``(N, 3)`` (scale is 1: camera units are head
+    units), ``expressions`` ``(N, E)``, ``reprojection_px`` ``(N,)`` mean landmark reprojection error in crop
+    pixels, ``projected`` ``(N, 478, 2)`` model landmarks projected into the crop; and the face model."""
+
+    rotations: np.ndarray
+    translations: np.ndarray
+    expressions: np.ndarray
+    reprojection_px: np.ndarray
+    projected: np.ndarray
+    face_model: FaceModel
+    intrinsics: Intrinsics
+
+
+def crop_intrinsics(size: int, fov_degrees: float) -> Intrinsics:
+    """The fixed pinhole camera of a square ``size`` crop with the given horizontal field of view."""
+    focal = 0.5 * size / math.tan(math.radians(fov_degrees) / 2)
+    return Intrinsics(focal, focal, size / 2, size / 2, size, size)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ~ s * R @ src + t`` between ``(P, 3)`` point sets (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    u, sing, vt = np.linalg.svd(cov)
+    sign = np.eye(3)
+    sign[2, 2] = np.sign(np.linalg.det(u) * np.linalg.det(vt))
+    rot = u @ sign @ vt
+    scale = float(np.trace(np.diag(sing) @ sign) / xs.var(0).sum())
+    return scale, rot, mu_d - scale * rot @ mu_s
+
+
+def align_rigidly(points: np.ndarray, rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Align every frame's ``(N, 478, 3)`` landmarks to their mean shape on the stable landmarks.
+
+    Returns the aligned shapes ``(N, 478, 3)`` (in the frame of the mean shape) and the mean ``(478, 3)``.
+    """
+    stable = list(STABLE_LANDMARKS)
+    reference = np.median(points, axis=0)
+    for _ in range(rounds):
+        aligned = np.empty_like(points)
+        for i, frame in enumerate(points):
+            s, rot, t = umeyama(frame[stable], reference[stable])
+            aligned[i] = s * frame @ rot.T + t
+        reference = aligned.mean(0)
+    return aligned, reference
+
+
+def canonical_frame(mean_shape: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Axes, origin and head unit of canonical space, from the mean shape in camera-like axes.
+
+    Returns ``axes`` ``(3, 3)`` whose columns are canonical x, y, z expressed in the input frame, the origin
+    ``(3,)`` (the midpoint of the face sides) and the length of one head unit in input units.
+    """
+    x = mean_shape[LEFT_SIDE] - mean_shape[RIGHT_SIDE]
+    x /= np.linalg.norm(x)
+    up = mean_shape[FOREHEAD] - mean_shape[CHIN]
+    y = up - x * (up @ x)
+    y /= np.linalg.norm(y)
+    z = np.cross(x, y)
+    origin = 0.5 * (mean_shape[LEFT_SIDE] + mean_shape[RIGHT_SIDE])
+    unit = 0.5 * np.linalg.norm(mean_shape[LEFT_SIDE] - mean_shape[RIGHT_SIDE]) / FACE_HALF_WIDTH
+    return np.stack([x, y, z], axis=1), origin, float(unit)
+
+
+def pca_basis(deformations: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """PCA of ``(N, 478, 3)`` deformations: unit-variance coefficients ``(N, dim)`` and basis ``(dim, 478, 3)``.
+
+    Components are ordered by explained variance; when the data has fewer than ``dim`` components the rest
+    are zero (zero coefficients, zero basis).
+    """
+    n = deformations.shape[0]
+    flat = deformations.reshape(n, -1)
+    flat = flat - flat.mean(0)
+    u, sing, vt = np.linalg.svd(flat, full_matrices=False)
+    k = min(dim, len(sing))
+    std = sing[:k] / math.sqrt(max(n - 1, 1))
+    keep = std > 1e-9 * max(std.max(initial=0.0), 1e-30)
+    coeffs = np.zeros((n, dim))
+    basis = np.zeros((dim, flat.shape[1]))
+    coeffs[:, :k][:, keep] = (u[:, :k] * math.sqrt(max(n - 1, 1)))[:, keep]
+    basis[:k][keep] = (vt[:k] * std[:, None])[keep]
+    return coeffs, basis.reshape(dim, N_LANDMARKS, 3)
+
+
+def _project(intr: Intrinsics, points_cam: torch.Tensor) -> torch.Tensor:
+    z = points_cam[..., 2:3].clamp_min(1e-6)
+    focal = torch.tensor([intr.fx, intr.fy], dtype=points_cam.dtype)
+    centre = torch.tensor([intr.cx, intr.cy], dtype=points_cam.dtype)
+    return points_cam[..., :2] / z * focal + centre
+
+
+def _second_difference(x: torch.Tensor) -> torch.Tensor:
+    return x[2:] - 2 * x[1:-1] + x[:-2] if x.shape[0] >= 3 else x.new_zeros(1)
+
+
+# Weights of the squared second differences (per frame) of rotation (radians), translation (head units) and
+# coefficients (unit variance): 0.002 rad or head units of jitter, about 0.25 px on a 512 px face, cost about
+# as much as 0.2 px of landmark error; coefficient jitter of 0.05 likewise.
+SMOOTHNESS_WEIGHTS = {"rotation": 1e4, "translation": 1e4, "coeffs": 10.0}
+
+
+def track(landmarks_px: np.ndarray, size: int, cfg: TrackingConfig = TrackingConfig()) -> TrackingResult:
+    """Fit the face model, poses and expressions to ``(N, 478, 3)`` landmarks in crop pixels (see module)."""
+    intr = crop_intrinsics(size, cfg.fov_degrees)
+    centred = landmarks_px.astype(np.float64) - np.array([intr.cx, intr.cy, 0.0])
+    aligned, mean_shape = align_rigidly(centred)
+    axes, origin, unit = canonical_frame(mean_shape)
+    to_canonical = lambda p: (p - origin) @ axes / unit  # noqa: E731  (input frame -> canonical head units)
+    canonical = to_canonical(aligned)
+    neutral = canonical.mean(0)
+    coeffs, basis = pca_basis(canonical - neutral, cfg.expression_dim)
+    rot0, trans0 = _initial_poses(centred, neutral, intr)
+
+    # Joint refinement by perspective reprojection (float64: a small problem, better conditioned). Rotations
+    # are refined as small corrections R0 @ exp(delta) of the initial ones.
+    target = torch.from_numpy(landmarks_px[..., :2].astype(np.float64))
+    rot0_t = torch.from_numpy(rot0)
+    params = {
+        "rotation": torch.zeros(len(rot0), 3, dtype=torch.float64),
+        "translation": torch.from_numpy(trans0),
+        "coeffs": torch.from_numpy(coeffs),
+        "neutral": torch.from_numpy(neutral.copy()),
+        "basis": torch.from_numpy(basis.copy()),
+    }
+    for p in params.values():
+        p.requires_grad_(True)
+    neutral0, basis0 = torch.from_numpy(neutral), torch.from_numpy(basis)
+    optimizer = torch.optim.Adam(params.values(), lr=cfg.learning_rate)
+
+    def rotations() -> torch.Tensor:
+        return rot0_t @ axis_angle_to_matrix(params["rotation"])
+
+    def reproject() -> torch.Tensor:
+        shapes = params["neutral"] + torch.einsum("ne,evc->nvc", params["coeffs"], params["basis"])
+        return _project(intr, shapes @ rotations().transpose(1, 2) + params["translation"][:, None])
+
+    for _ in range(cfg.iterations):
+        residual = reproject() - target
+        data = torch.nn.functional.huber_loss(residual, torch.zeros_like(residual), delta=cfg.huber_px)
+        smooth = sum(w * _second_difference(params[k]).square().sum(-1).mean() for k, w in SMOOTHNESS_WEIGHTS.items())
+        prior = (params["basis"] - basis0).square().mean() + (params["neutral"] - neutral0).square().mean()
+        loss = data + cfg.smoothness * smooth + cfg.basis_regulariser * prior
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    with torch.no_grad():
+        projected = reproject().numpy()
+        rot = rotations().numpy()
+        trans = params["translation"].numpy().copy()
+        fitted = np.einsum("ne,evc->nvc", params["coeffs"].numpy(), params["basis"].numpy())
+        neutral_fit = params["neutral"].numpy().copy()
+    final_coeffs, final_basis = pca_basis(fitted, cfg.expression_dim)
+    # PCA centres the deformations: fold their mean into the neutral shape so shapes are unchanged.
+    neutral_fit = neutral_fit + fitted.mean(0)
+    errors = np.linalg.norm(projected - landmarks_px[..., :2], axis=-1).mean(-1)
+    return TrackingResult(
+        rotations=rot, translations=trans, expressions=final_coeffs.astype(np.float32),
+        reprojection_px=errors, projected=projected, face_model=FaceModel(neutral_fit, final_basis),
+        intrinsics=intr,
+    )
+
+
+def _initial_poses(centred_px: np.ndarray, neutral: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame pose from a similarity fit of the neutral shape to the frame's 3D landmarks.
+
+    The similarity ``px ~ s R X + t`` (weak perspective, pixels) becomes a perspective pose: rotation ``R``,
+    depth ``f / s`` (head units), and the lateral position that projects the head centre to the same pixel.
+    """
+    stable = list(STABLE_LANDMARKS)
+    rotations, translations = [], []
+    for frame in centred_px:
+        s, rot, t = umeyama(neutral[stable], frame[stable])
+        depth = intr.fx / s
+        translations.append([t[0] * depth / intr.fx, t[1] * depth / intr.fy, depth])
+        rotations.append(rot)
+    return np.stack(rotations), np.asarray(translations)
