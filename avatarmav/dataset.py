@@ -112,36 +112,46 @@ class TrackedDataset:
     def save(self, path: Path, overwrite: bool = False) -> None:
         """Write the dataset folder atomically: it appears under ``path`` only once complete."""
         with atomic_folder(Path(path), overwrite=overwrite) as tmp:
-            (tmp / "frames").mkdir()
-            frames = []
-            for i in range(self.num_frames):
-                name = f"frames/{i:06d}.png"
-                Image.fromarray(self.images[i].numpy()).save(tmp / name, compress_level=1)
-                frames.append(
-                    {
-                        "image": name,
-                        "rotation": self.rotations[i].tolist(),
-                        "translation": self.translations[i].tolist(),
-                        "scale": float(self.scales[i]),
-                        "expression": self.expressions[i].tolist(),
-                    }
-                )
-            intr = self.intrinsics
-            meta = {
-                "format": FORMAT_NAME,
-                "version": FORMAT_VERSION,
-                "width": intr.width,
-                "height": intr.height,
-                "camera": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy},
-                "bbox_min": self.bbox_min.tolist(),
-                "bbox_max": self.bbox_max.tolist(),
-                "expression_dim": self.expression_dim,
-                "eval_fraction": self.eval_fraction,
-                "fps": self.fps,
-                **self.extra,
-                "frames": frames,
-            }
-            write_json(tmp / DATASET_FILE, meta)
+            self.write_into(tmp)
+
+    def write_into(self, folder: Path) -> None:
+        """Write ``dataset.json`` and ``frames/`` into an existing (temporary) folder."""
+        folder = Path(folder)
+        (folder / "frames").mkdir()
+        names = [f"frames/{i:06d}.png" for i in range(self.num_frames)]
+
+        def encode(i: int) -> None:
+            Image.fromarray(self.images[i].numpy()).save(folder / names[i], compress_level=1)
+
+        with ThreadPoolExecutor(max_workers=4) as pool:  # zlib releases the GIL: PNGs compress in parallel
+            list(pool.map(encode, range(self.num_frames)))
+        frames = []
+        for i, name in enumerate(names):
+            frames.append(
+                {
+                    "image": name,
+                    "rotation": self.rotations[i].tolist(),
+                    "translation": self.translations[i].tolist(),
+                    "scale": float(self.scales[i]),
+                    "expression": self.expressions[i].tolist(),
+                }
+            )
+        intr = self.intrinsics
+        meta = {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "width": intr.width,
+            "height": intr.height,
+            "camera": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy},
+            "bbox_min": self.bbox_min.tolist(),
+            "bbox_max": self.bbox_max.tolist(),
+            "expression_dim": self.expression_dim,
+            "eval_fraction": self.eval_fraction,
+            "fps": self.fps,
+            **self.extra,
+            "frames": frames,
+        }
+        write_json(folder / DATASET_FILE, meta)
 
 
 # ---------------------------------------------------------------------------------------------- loading

@@ -257,3 +257,43 @@ def _initial_poses(centred_px: np.ndarray, neutral: np.ndarray, intr: Intrinsics
         translations.append([t[0] * depth / intr.fx, t[1] * depth / intr.fy, depth])
         rotations.append(rot)
     return np.stack(rotations), np.asarray(translations)
+
+
+# Extents of the canonical box not seen in a frontal silhouette, in head units (origin between the face sides):
+# the nose tip sits about 0.7 in front, the back of the head about 1.3 behind.
+BOX_FRONT, BOX_BACK = 1.0, -1.5
+
+
+def head_box(
+    alphas: np.ndarray, rotations: np.ndarray, translations: np.ndarray, intr: Intrinsics, margin: float = 0.08
+) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical bounding box that holds the whole matted head (hair included) in every frame.
+
+    The matte's pixels (alpha > 0.5) are cast onto the canonical plane ``z = 0`` (through the face sides, facing
+    the camera) to measure the head's extent in x and y, with ``margin`` head units added; z comes from
+    ``BOX_FRONT`` / ``BOX_BACK``, widened to the measured width for voluminous hair.
+
+    Args:
+        alphas: ``(N, H, W)`` uint8 mattes; rotations ``(N, 3, 3)``, translations ``(N, 3)``: poses (scale 1).
+    Returns:
+        ``bbox_min``, ``bbox_max`` ``(3,)``.
+    """
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    step = max(1, alphas.shape[1] // 128)  # a 128 px grid of the matte is plenty for an extent
+    for alpha, rot, trans in zip(alphas, rotations, translations):
+        v, u = np.nonzero(alpha[::step, ::step] > 127)
+        if len(u) == 0:
+            continue
+        dirs_cam = np.stack([(u * step + 0.5 - intr.cx) / intr.fx, (v * step + 0.5 - intr.cy) / intr.fy,
+                             np.ones(len(u))], 1)
+        origin_can, dirs_can = -rot.T @ trans, dirs_cam @ rot
+        along = -origin_can[2] / np.where(np.abs(dirs_can[:, 2]) < 1e-6, 1e-6, dirs_can[:, 2])
+        points = origin_can[:2] + along[:, None] * dirs_can[:, :2]
+        lo = np.minimum(lo, np.percentile(points, 0.5, axis=0))
+        hi = np.maximum(hi, np.percentile(points, 99.5, axis=0))
+    if not np.isfinite(lo).all():
+        raise ValueError("no matte pixels in any frame: cannot place the head box")
+    lo, hi = lo - margin, hi + margin
+    half_width = 0.5 * (hi[0] - lo[0])
+    z_lo, z_hi = min(BOX_BACK, -1.1 * half_width), max(BOX_FRONT, 0.6 * half_width)
+    return np.array([lo[0], lo[1], z_lo]), np.array([hi[0], hi[1], z_hi])

@@ -131,3 +131,16 @@ def test_pca_basis_pads_missing_components_with_zeros():
     assert np.allclose(coeffs[:, 2:], 0) and np.allclose(basis[2:], 0)
     reconstructed = np.einsum("nk,kvc->nvc", coeffs, basis)
     assert np.allclose(reconstructed, deformations - deformations.mean(0), atol=1e-8)
+
+
+def test_head_box_holds_the_matted_head():
+    from avatarmav.synth import SynthConfig, make_synthetic_dataset
+    from avatarmav.tracking import head_box
+
+    ds = make_synthetic_dataset(SynthConfig(frames=6, size=48, samples=48), progress=False)
+    lo, hi = head_box(ds.images[..., 3].numpy(), ds.rotations.numpy(), ds.translations.numpy(), ds.intrinsics)
+    # The synthetic head is an ellipsoid of half-width 0.72 and half-height 0.95 around (0, 0.05, 0); its jaw
+    # drops by up to 0.2.
+    assert -0.95 < lo[0] < -0.72 and 0.72 < hi[0] < 0.95
+    assert -1.35 < lo[1] < -0.9 and 1.0 < hi[1] < 1.25
+    assert lo[2] <= -1.5 and hi[2] >= 1.0
