@@ -369,7 +369,7 @@ def test_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):
     calls = fail_on_second_image(monkeypatch)
     with pytest.raises(OSError, match="disk full"):
         make_dataset(n=4).save(parent / "ds")
-    assert len(calls) == 2  # it failed mid-way, after writing one frame
+    assert 2 <= len(calls) <= 4  # it failed mid-way (frames are written in parallel)
     assert list(parent.iterdir()) == []
 
 
