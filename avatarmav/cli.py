@@ -20,6 +20,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be zero or a positive whole number, got {text}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -33,6 +40,34 @@ def cmd_synth(args: argparse.Namespace) -> int:
     cfg = SynthConfig(frames=args.frames, size=args.size, seed=args.seed)
     write_synthetic_dataset(cfg, Path(args.out), overwrite=args.overwrite)
     print(f"wrote a synthetic dataset of {cfg.frames} frames at {cfg.size}x{cfg.size} px to {args.out}")
+    return 0
+
+
+def cmd_preprocess(args: argparse.Namespace) -> int:
+    from .preprocess import PreprocessConfig
+    from .prepare import PrepareConfig, prepare_dataset
+    from .tracking import TrackingConfig
+
+    if args.stop is not None and args.stop <= args.start:
+        raise AvatarMavError(f"--stop ({args.stop}) must be larger than --start ({args.start})")
+    if not 0 <= args.eval_fraction < 1:
+        raise AvatarMavError(f"--eval-fraction must be in [0, 1), got {args.eval_fraction}")
+    cfg = PrepareConfig(
+        image=PreprocessConfig(size=args.size, start=args.start, stop=args.stop, stride=args.stride,
+                               max_frames=args.max_frames),
+        tracking=TrackingConfig(fov_degrees=args.fov),
+        eval_fraction=args.eval_fraction,
+        overlay_video=not args.no_overlay_video,
+    )
+    report = prepare_dataset(Path(args.video), Path(args.out), cfg, overwrite=args.overwrite)
+    err = report["reprojection_px"]
+    print(
+        f"wrote {report['frames_kept']} of {report['frames_in']} frames to {args.out} in "
+        f"{report['seconds']['total']:.1f} s; reprojection error median {err['median']:.2f} px, "
+        f"95th percentile {err['p95']:.2f} px. Check {args.out}/contact_sheet.png"
+    )
+    if report["dropped"]:
+        print(f"dropped {len(report['dropped'])} frame(s) without a usable face: see {args.out}/report.json")
     return 0
 
 
@@ -97,6 +132,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="motion seed (default: 0)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser(
+        "preprocess", help="turn a portrait video into a tracked dataset (offline, no face-model licence)",
+        description="Decode VIDEO, crop the head, matte it (background and body removed, white background), "
+        "detect 478 face landmarks, build a person-specific face model and track head pose and 32 expression "
+        "coefficients per frame. OUT gets the tracked dataset plus report.json, contact_sheet.png and "
+        "overlay.mp4 for a check at a glance (docs/preprocessing.md). OUT appears only once complete.",
+    )
+    p.add_argument("video", metavar="VIDEO", help="input video (mp4, mov, avi, webm, ...)")
+    p.add_argument("out", metavar="OUT", help="dataset folder to create")
+    p.add_argument("--size", type=_positive_int, default=512, help="side of the square head crop, px (default: 512)")
+    p.add_argument("--start", type=_non_negative_int, default=0, help="first frame to use (default: 0)")
+    p.add_argument("--stop", type=_positive_int, help="frame to stop before (default: the end)")
+    p.add_argument("--stride", type=_positive_int, default=1, help="use every N-th frame (default: 1)")
+    p.add_argument("--max-frames", type=_positive_int, help="use at most this many frames")
+    p.add_argument("--fov", type=_positive_float, default=20.0, help="horizontal field of view of the head crop, "
+                   "degrees (default: 20, a portrait lens; the tracker is insensitive to moderate errors)")
+    p.add_argument("--eval-fraction", type=float, default=0.15, help="share of frames at the end held out for "
+                   "evaluation (default: 0.15)")
+    p.add_argument("--no-overlay-video", action="store_true", help="skip writing overlay.mp4")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.set_defaults(func=cmd_preprocess)
 
     p = sub.add_parser(
         "train", help="train an avatar on a tracked dataset",

@@ -1,0 +1,178 @@
+"""``avatarmav preprocess VIDEO OUT``: a portrait video -> a tracked dataset (docs/preprocessing.md).
+
+Runs the stages in order, each through its own module, and writes everything into OUT atomically:
+
+    video.py       decode (streamed), frame range / stride / limit
+    preprocess.py  pass 1: one fixed head crop for the video; pass 2: landmarks, matte, neck cut, white bg
+    tracking.py    person-specific face model, head poses and expressions; the canonical head box
+    dataset.py     the tracked dataset (dataset.json + frames/)
+
+plus ``face_model.npz``, ``landmarks.npz``, ``report.json``, ``contact_sheet.png`` and ``overlay.mp4``.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .dataset import DEFAULT_EVAL_FRACTION, TrackedDataset
+from .errors import PreprocessError
+from .fileio import atomic_folder, check_writable, write_json
+from .geometry import project
+from .preprocess import FrameProcessor, PreprocessConfig, draw_overlay, find_head_crop, require_enough_frames
+from .tracking import TrackingConfig, head_box, track
+from .video import VideoInfo, probe_video, read_frames, write_video
+
+REPORT_FILE = "report.json"
+CONTACT_SHEET_FILE = "contact_sheet.png"
+OVERLAY_FILE = "overlay.mp4"
+
+
+@dataclass
+class PrepareConfig:
+    """All settings of ``avatarmav preprocess``; saved in ``report.json``."""
+
+    image: PreprocessConfig = field(default_factory=PreprocessConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    eval_fraction: float = DEFAULT_EVAL_FRACTION
+    overlay_video: bool = True
+    contact_sheet_frames: int = 12
+
+
+class StageTimer:
+    """Seconds spent per stage, for the report."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str):
+        start = time.perf_counter()
+        yield
+        self.seconds[name] = round(self.seconds.get(name, 0.0) + time.perf_counter() - start, 3)
+
+
+def _frames(video: Path, cfg: PreprocessConfig):
+    return read_frames(video, cfg.start, cfg.stop, cfg.stride, cfg.max_frames)
+
+
+def _expected_frames(info: VideoInfo, cfg: PreprocessConfig) -> int | None:
+    if info.frame_count is None:
+        return None
+    stop = info.frame_count if cfg.stop is None else min(cfg.stop, info.frame_count)
+    n = max(0, -(-(stop - cfg.start) // cfg.stride))
+    return n if cfg.max_frames is None else min(n, cfg.max_frames)
+
+
+def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig(), overwrite: bool = False,
+                    progress: bool = True) -> dict:
+    """Turn ``video`` into a tracked dataset folder ``out``; returns the report (also in ``out/report.json``)."""
+    video, out = Path(video), Path(out)
+    check_writable(out, overwrite)
+    timer = StageTimer()
+    image_cfg = cfg.image
+    with timer.stage("probe"):
+        info = probe_video(video)
+    total = _expected_frames(info, image_cfg)
+    if total is not None and total < image_cfg.min_face_frames:
+        raise PreprocessError(
+            f"{video} has only {total} frame(s) in the selected range; at least {image_cfg.min_face_frames} are "
+            "needed (a few seconds of video)"
+        )
+
+    with timer.stage("crop"):
+        frames = tqdm(_frames(video, image_cfg), total=total, desc="finding the head", unit="frame",
+                      disable=not progress)
+        crop, _ = find_head_crop(frames, image_cfg, source=str(video))
+
+    kept_index, images, landmarks, dropped = [], [], [], []
+    with timer.stage("frames"), FrameProcessor(image_cfg) as processor:
+        frames = tqdm(_frames(video, image_cfg), total=total, desc="matting and landmarks", unit="frame",
+                      disable=not progress)
+        for index, rgb in frames:
+            result = processor.process(crop.crop(rgb, image_cfg.size))
+            if isinstance(result, str):
+                dropped.append({"frame": index, "reason": result})
+                continue
+            kept_index.append(index)
+            images.append(result.rgba)
+            landmarks.append(result.landmarks)
+    frames_in = len(kept_index) + len(dropped)
+    require_enough_frames(len(kept_index), frames_in, image_cfg, source=str(video))
+
+    with timer.stage("tracking"):
+        tracked = track(np.stack(landmarks), image_cfg.size, cfg.tracking)
+        alphas = np.stack([im[..., 3] for im in images])
+        bbox_min, bbox_max = head_box(alphas, tracked.rotations, tracked.translations, tracked.intrinsics)
+
+    dataset = TrackedDataset(
+        intrinsics=tracked.intrinsics,
+        images=torch.from_numpy(np.stack(images)),
+        rotations=torch.from_numpy(tracked.rotations).float(),
+        translations=torch.from_numpy(tracked.translations).float(),
+        scales=torch.ones(len(images)),
+        expressions=torch.from_numpy(tracked.expressions).float(),
+        bbox_min=torch.from_numpy(bbox_min).float(),
+        bbox_max=torch.from_numpy(bbox_max).float(),
+        eval_fraction=cfg.eval_fraction,
+        fps=info.fps / image_cfg.stride,
+        extra={"source": {"kind": "video", "video": str(video.resolve()), "frames": kept_index,
+                          "crop": crop.as_dict()}},
+    )
+    errors = tracked.reprojection_px
+    report = {
+        "video": asdict(info),
+        "frames_in": frames_in,
+        "frames_kept": len(kept_index),
+        "dropped": dropped,
+        "reprojection_px": {"median": float(np.median(errors)), "p95": float(np.percentile(errors, 95)),
+                            "per_frame": [round(float(e), 3) for e in errors]},
+        "camera": {"fov_degrees": cfg.tracking.fov_degrees, **asdict(tracked.intrinsics)},
+        "crop": crop.as_dict(),
+        "bbox_min": bbox_min.tolist(),
+        "bbox_max": bbox_max.tolist(),
+        "config": asdict(cfg),
+    }
+    with atomic_folder(out, overwrite=overwrite) as tmp:
+        with timer.stage("writing"):
+            dataset.write_into(tmp)
+            tracked.face_model.save(tmp / "face_model.npz")
+            np.savez(tmp / "landmarks.npz", detected=np.stack(landmarks), projected=tracked.projected,
+                     frames=np.asarray(kept_index))
+        with timer.stage("checks"):
+            overlay = lambda i: _overlay(dataset, i, landmarks[i], tracked.projected[i])  # noqa: E731
+            picks = np.linspace(0, len(images) - 1, cfg.contact_sheet_frames).round().astype(int)
+            sheet = _contact_sheet([overlay(i) for i in sorted(set(picks.tolist()))])
+            cv2.imwrite(str(tmp / CONTACT_SHEET_FILE), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+            if cfg.overlay_video:
+                write_video(tmp / OVERLAY_FILE, (overlay(i) for i in range(len(images))), dataset.fps)
+        report["seconds"] = {**timer.seconds, "total": round(sum(timer.seconds.values()), 3)}
+        write_json(tmp / REPORT_FILE, report)
+    return report
+
+
+def _overlay(dataset: TrackedDataset, i: int, detected: np.ndarray, projected: np.ndarray) -> np.ndarray:
+    """A frame with matte edge, detected landmarks, reprojected model points and the head pose axes."""
+    image = draw_overlay(dataset.images[i].numpy(), detected, extra_points=projected)
+    pose = dataset.pose(i)
+    axes_can = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.5]])
+    uv = project(dataset.intrinsics, pose.to_camera(axes_can)).numpy()
+    origin = tuple(int(round(c)) for c in uv[0])
+    for end, colour in zip(uv[1:], ((255, 0, 0), (0, 200, 0), (0, 0, 255))):  # x red, y green, z blue
+        cv2.line(image, origin, tuple(int(round(c)) for c in end), colour, 2, cv2.LINE_AA)
+    return image
+
+
+def _contact_sheet(frames: list[np.ndarray], columns: int = 4, tile: int = 256) -> np.ndarray:
+    tiles = [cv2.resize(f, (tile, tile), interpolation=cv2.INTER_AREA) for f in frames]
+    while len(tiles) % columns:
+        tiles.append(np.full((tile, tile, 3), 255, np.uint8))
+    rows = [np.concatenate(tiles[r : r + columns], axis=1) for r in range(0, len(tiles), columns)]
+    return np.concatenate(rows, axis=0)
