@@ -97,7 +97,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         frames = tqdm(_frames(video, image_cfg), total=total, desc="matting and landmarks", unit="frame",
                       disable=not progress)
         for index, rgb in frames:
-            result = processor.process(crop.crop(rgb, image_cfg.size))
+            result = processor.process_source(rgb, crop)
             if isinstance(result, str):
                 dropped.append({"frame": index, "reason": result})
                 continue

@@ -1,0 +1,160 @@
+"""``avatarmav preprocess`` on real videos (skipped without ../shared/data/videos) and on bad input."""
+
+import json
+import math
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from avatarmav.dataset import load_dataset
+from avatarmav.errors import AvatarMavError
+from avatarmav.model import ModelConfig
+from avatarmav.prepare import PrepareConfig, prepare_dataset
+from avatarmav.preprocess import PreprocessConfig
+from avatarmav.train import PRESETS, RunConfig, Trainer
+from avatarmav.video import probe_video, read_frames, write_video
+
+VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"
+needs_videos = pytest.mark.skipif(not VIDEOS.is_dir(), reason="../shared/data/videos not present")
+
+# Median landmark reprojection error bound at 256 px. Mediapipe's landmarks jitter by about 0.4 px per frame at
+# 512 px (0.2 px at 256); the person-specific model with 32 coefficients fits them to 0.49 px median on the whole
+# of mt_wojtek at 512 px. 1 px at 256 px leaves room for other faces while catching a broken fit (a wrong pose
+# or camera gives several px).
+MEDIAN_REPROJECTION_BOUND_PX = 1.0
+
+
+def prepared(tmp_path_factory, name: str, frames: int, size: int = 256):
+    out = tmp_path_factory.mktemp(name) / "dataset"
+    cfg = PrepareConfig(image=PreprocessConfig(size=size, max_frames=frames))
+    report = prepare_dataset(VIDEOS / name, out, cfg, progress=False)
+    return out, report
+
+
+@pytest.fixture(scope="module")
+def wojtek(tmp_path_factory):
+    return prepared(tmp_path_factory, "mt_wojtek.mp4", frames=80)
+
+
+def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1)))
+
+
+@needs_videos
+def test_wojtek_gives_a_valid_dataset_and_report(wojtek):
+    out, report = wojtek
+    ds = load_dataset(out, progress=False)
+    assert ds.num_frames == 80 and ds.images.shape[1:] == (256, 256, 4) and ds.expression_dim == 32
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk["frames_in"] == on_disk["frames_kept"] == 80 and on_disk["dropped"] == []
+    assert set(on_disk["seconds"]) >= {"crop", "frames", "tracking", "writing", "total"}
+    assert on_disk["reprojection_px"]["median"] < MEDIAN_REPROJECTION_BOUND_PX
+    assert on_disk["reprojection_px"]["p95"] < 3 * MEDIAN_REPROJECTION_BOUND_PX
+    for name in ("face_model.npz", "landmarks.npz", "contact_sheet.png"):
+        assert (out / name).stat().st_size > 0
+    assert probe_video(out / "overlay.mp4").frame_count == 80
+    # Expressions: unit variance, ordered by importance.
+    std = ds.expressions.std(0)
+    assert torch.allclose(std[:8], torch.ones(8), atol=0.02)
+
+
+@needs_videos
+def test_background_is_white_and_head_opaque(wojtek):
+    ds = load_dataset(wojtek[0], progress=False)
+    corners = ds.images[:, [0, 0, -1, -1], [0, -1, 0, -1]]
+    assert (corners[..., 3] == 0).all() and (corners[..., :3] == 255).all()
+    # The face centre (projected canonical origin) is opaque in every frame.
+    for i in range(0, ds.num_frames, 10):
+        pose = ds.pose(i)
+        centre = pose.to_camera(torch.tensor([0.0, 0.0, 0.5]))  # in front of the face-side midpoint
+        u = int(ds.intrinsics.fx * centre[0] / centre[2] + ds.intrinsics.cx)
+        v = int(ds.intrinsics.fy * centre[1] / centre[2] + ds.intrinsics.cy)
+        assert ds.images[i, v, u, 3] == 255
+
+
+@needs_videos
+def test_head_poses_change_smoothly(wojtek):
+    ds = load_dataset(wojtek[0], progress=False)
+    rot, trans = ds.rotations.numpy(), ds.translations.numpy()
+    steps = [rotation_angle_deg(rot[i + 1], rot[i]) for i in range(len(rot) - 1)]
+    assert max(steps) < 3.0  # degrees per frame at 25 fps
+    assert np.abs(np.diff(trans, axis=0)).max() < 0.05 * np.abs(trans[:, 2]).mean()
+
+
+@needs_videos
+def test_wide_shot_is_cropped_around_the_head(tmp_path_factory):
+    out, report = prepared(tmp_path_factory, "mt_duda.mp4", frames=40)
+    assert report["frames_kept"] == 40
+    assert report["crop"]["side"] < 0.5 * 1080  # a small region of the 1920x1080 frame
+    assert report["reprojection_px"]["median"] < MEDIAN_REPROJECTION_BOUND_PX
+    load_dataset(out, progress=False)
+
+
+@needs_videos
+def test_training_on_the_preprocessed_video_learns(wojtek, tmp_path):
+    """A short CPU-preset run on 80 frames: the held-out PSNR rises well above the untrained model's."""
+    out, _ = wojtek
+    train = replace(PRESETS["cpu"], iterations=200, eval_every=200, preview_every=200)
+    config = RunConfig(dataset=str(out), preset="cpu", model=ModelConfig(motion="sum"), train=train)
+    trainer = Trainer.create(out, tmp_path / "run", config, torch.device("cpu"))
+    before = trainer.evaluate(256)
+    trainer.train(progress=False)
+    after = trainer.evaluate(256)
+    assert after > before + 8.0 and after > 22.0, (before, after)
+
+
+def frames_of(name: str, count: int) -> list[np.ndarray]:
+    return [rgb for _, rgb in read_frames(VIDEOS / name, max_frames=count)]
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "avatarmav.cli", "preprocess", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def assert_clean_failure(result, out: Path, fragment: str):
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr and fragment in result.stderr
+    assert not out.exists() and not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_unreadable_inputs_fail_cleanly(tmp_path):
+    out = tmp_path / "out" / "dataset"
+    out.parent.mkdir()
+    assert_clean_failure(cli(tmp_path / "missing.mp4", out), out, "does not exist")
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    assert_clean_failure(cli(tmp_path / "empty.mp4", out), out, "empty")
+    (tmp_path / "notes.mp4").write_text("not a video at all\n")
+    assert_clean_failure(cli(tmp_path / "notes.mp4", out), out, "not a readable video")
+
+
+def test_a_video_without_a_face_fails_cleanly(tmp_path):
+    gradient = np.tile(np.linspace(0, 255, 64, dtype=np.uint8)[None, :, None], (64, 1, 3))
+    write_video(tmp_path / "noface.mp4", [np.roll(gradient, i, axis=1) for i in range(30)], fps=25)
+    out = tmp_path / "out" / "dataset"
+    out.parent.mkdir()
+    assert_clean_failure(cli(tmp_path / "noface.mp4", out), out, "no face found")
+
+
+@needs_videos
+def test_too_short_and_too_few_faces_fail_cleanly(tmp_path):
+    face = frames_of("mt_wojtek.mp4", 30)
+    write_video(tmp_path / "short.mp4", face[:5], fps=25)
+    blank = np.full_like(face[0], 200)
+    write_video(tmp_path / "mostly_blank.mp4", face[:4] + [blank] * 26, fps=25)
+    out = tmp_path / "out" / "dataset"
+    out.parent.mkdir()
+    assert_clean_failure(cli(tmp_path / "short.mp4", out), out, "has only 5 frame(s)")
+    assert_clean_failure(cli(tmp_path / "mostly_blank.mp4", out), out, "in only 4 of 30 frames")
+
+
+def test_existing_output_is_not_replaced_without_overwrite(tmp_path):
+    out = tmp_path / "dataset"
+    out.mkdir()
+    with pytest.raises(AvatarMavError, match="already exists"):
+        prepare_dataset(tmp_path / "whatever.mp4", out, progress=False)
