@@ -148,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride", type=_positive_int, default=1, help="use every N-th frame (default: 1)")
     p.add_argument("--max-frames", type=_positive_int, help="use at most this many frames")
     p.add_argument("--fov", type=_positive_float, default=20.0, help="horizontal field of view of the head crop, "
-                   "degrees (default: 20, a portrait lens; the tracker is insensitive to moderate errors)")
+                   "degrees (default: 20, a portrait lens)")
     p.add_argument("--eval-fraction", type=float, default=0.15, help="share of frames at the end held out for "
                    "evaluation (default: 0.15)")
     p.add_argument("--no-overlay-video", action="store_true", help="skip writing overlay.mp4")

@@ -17,7 +17,10 @@ Image axes follow docs/conventions.md: arrays are ``H x W x C``, pixel ``(u, v)`
 from __future__ import annotations
 
 import math
+import os
+import sys
 from collections.abc import Iterable
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import cv2
@@ -165,13 +168,38 @@ def _padded_region(rgb: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.nd
 # ---------------------------------------------------------------------------------------------- pass 1
 
 
+@contextmanager
+def quiet_native_logs():
+    """Silence stderr at the file-descriptor level while mediapipe's C++ side loads its models.
+
+    Mediapipe prints start-up INFO/W0000 lines that no setting turns off; they would garble the progress bars.
+    """
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _warmed_up(model):
+    """Run a model once on a blank image (inside :func:`quiet_native_logs`): its first call logs too."""
+    model.process(np.zeros((64, 64, 3), np.uint8))
+    return model
+
+
 def make_face_detector(cfg: PreprocessConfig):
     """Mediapipe's full-range face detector (it finds small faces in wide shots, unlike FaceMesh's own)."""
     import mediapipe as mp  # here: importing it takes a second, and the models are needed only here
 
-    return mp.solutions.face_detection.FaceDetection(
-        model_selection=1, min_detection_confidence=cfg.min_detection_confidence
-    )
+    with quiet_native_logs():
+        detector = mp.solutions.face_detection.FaceDetection(
+            model_selection=1, min_detection_confidence=cfg.min_detection_confidence
+        )
+        return _warmed_up(detector)
 
 
 def detect_face(detector, rgb: np.ndarray, detect_width: int) -> np.ndarray | None:
@@ -274,12 +302,14 @@ class FrameProcessor:
         import mediapipe as mp  # see make_face_detector
 
         self.cfg = cfg
-        self.landmarker = mp.solutions.face_mesh.FaceMesh(
-            static_image_mode=False, max_num_faces=1, refine_landmarks=True,
-            min_detection_confidence=cfg.min_detection_confidence,
-            min_tracking_confidence=cfg.min_tracking_confidence,
-        )
-        self.segmenter = mp.solutions.selfie_segmentation.SelfieSegmentation(model_selection=0)
+        with quiet_native_logs():
+            # A blank warm-up frame finds no face, so FaceMesh's video-mode tracking starts fresh.
+            self.landmarker = _warmed_up(mp.solutions.face_mesh.FaceMesh(
+                static_image_mode=False, max_num_faces=1, refine_landmarks=True,
+                min_detection_confidence=cfg.min_detection_confidence,
+                min_tracking_confidence=cfg.min_tracking_confidence,
+            ))
+            self.segmenter = _warmed_up(mp.solutions.selfie_segmentation.SelfieSegmentation(model_selection=0))
         self._coverage_key: tuple | None = None
         self._coverage: np.ndarray | None = None
 
