@@ -179,6 +179,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
     p.set_defaults(func=cmd_train)
+
+    from .evaluate import add_eval_arguments, cmd_eval
+
+    p = sub.add_parser(
+        "eval", help="score a trained run on its dataset's held-out frames (PSNR, SSIM, MSE, LPIPS)",
+        description="Render every held-out frame of RUN's dataset and write RUN/eval/: frames.csv, summary.json "
+        "and comparison.png (ground truth | render | error map). LPIPS is reported only when its network weights "
+        "are already on the machine (nothing is downloaded). See docs/evaluation.md.",
+    )
+    add_eval_arguments(p)
+    p.set_defaults(func=cmd_eval)
     return parser
 
 

@@ -1,0 +1,266 @@
+"""``avatarmav eval RUN``: score a trained run on its dataset's held-out frames (paper section 4.2).
+
+The metrics are the paper's: MSE, PSNR, SSIM and LPIPS. Results go to ``RUN/eval/``:
+    frames.csv       frame, mse, psnr, ssim of every held-out frame
+    summary.json     their means, LPIPS (or why it is unavailable), resolution, render time, checkpoint step
+    comparison.png   ground truth | render | error map of a few held-out frames
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from PIL import Image
+from skimage.metrics import structural_similarity
+from tqdm import tqdm
+
+from .dataset import TrackedDataset, load_dataset
+from .errors import AvatarMavError, RunError
+from .fileio import atomic_path, write_json
+from .model import AvatarField
+from .render import render_image
+from .train import RunConfig, load_avatar, load_checkpoint, psnr, resolve_device
+
+EVAL_DIR = "eval"
+FRAMES_FILE = "frames.csv"
+SUMMARY_FILE = "summary.json"
+COMPARISON_FILE = "comparison.png"
+SSIM_WINDOW = 11  # the 11-tap Gaussian window of sigma 1.5 (Wang et al. 2004): images need at least 11 px a side
+ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
+
+LpipsFn = Callable[[torch.Tensor, torch.Tensor], float]
+
+
+@dataclass
+class EvalConfig:
+    """Settings of ``avatarmav eval``; ``None`` means "as the run was trained"."""
+
+    resolution: int | None = None  # image width; default: the run's final training resolution
+    samples: int | None = None  # samples per ray; default: the run's samples_per_ray
+    device: str = "auto"
+    grid_frames: int = 4  # rows of comparison.png
+    chunk: int = 8192  # rays per rendering pass
+
+
+# ---------------------------------------------------------------------------------------------- metrics
+
+
+def mse(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Mean squared error of two ``(H, W, 3)`` images in [0, 1], over pixels and channels (float64)."""
+    return float((a.double() - b.double()).square().mean())
+
+
+def psnr_from_mse(value: float) -> float:
+    """PSNR in dB of images in [0, 1] (peak 1): ``-10 log10(mse)``; identical images score 100 dB."""
+    return psnr(value)
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Structural similarity of two ``(H, W, 3)`` images in [0, 1], at least 11 px a side.
+
+    The standard setting of Wang et al. (2004): an 11-tap Gaussian window of sigma 1.5, population
+    covariances, K1 = 0.01, K2 = 0.03; channels are scored separately and averaged.
+    """
+    return float(
+        structural_similarity(
+            a.detach().cpu().double().numpy(), b.detach().cpu().double().numpy(), channel_axis=-1,
+            data_range=1.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+        )
+    )
+
+
+def lpips_unavailable() -> str | None:
+    """Why LPIPS cannot be computed here without a download, or ``None`` when it can."""
+    try:
+        importlib.import_module("lpips")
+        models = importlib.import_module("torchvision.models")
+    except Exception as exc:  # missing, or broken against this torch: either way not usable
+        return f"lpips and torchvision are needed, but cannot be imported: {exc}"
+    # LPIPS ships its linear layers but takes AlexNet from torchvision, which would download it if missing.
+    name = Path(models.AlexNet_Weights.IMAGENET1K_V1.url).name
+    weights = Path(torch.hub.get_dir()) / "checkpoints" / name
+    if not weights.exists():
+        return f"the AlexNet weights are not in the torch hub cache ({weights}) and avatarmav never downloads"
+    return None
+
+
+def lpips_metric(device: torch.device | str = "cpu") -> LpipsFn | None:
+    """LPIPS (AlexNet) of two ``(H, W, 3)`` images in [0, 1], or ``None`` when unavailable (see above)."""
+    if lpips_unavailable() is not None:
+        return None
+    import lpips
+
+    net = lpips.LPIPS(net="alex", verbose=False).to(device).eval()
+
+    def metric(a: torch.Tensor, b: torch.Tensor) -> float:
+        def to_net(x: torch.Tensor) -> torch.Tensor:  # (H, W, 3) in [0, 1] -> (1, 3, H, W) in [-1, 1]
+            return x.permute(2, 0, 1)[None].float().to(device) * 2.0 - 1.0
+
+        with torch.no_grad():
+            return float(net(to_net(a), to_net(b)))
+
+    return metric
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+
+def _check_config(cfg: EvalConfig) -> None:
+    """Reject impossible settings before anything is loaded."""
+    if cfg.resolution is not None and cfg.resolution <= 0:
+        raise AvatarMavError(f"cannot evaluate at {cfg.resolution} px: the resolution must be positive")
+    for value, what in ((cfg.samples, "samples per ray"), (cfg.grid_frames, "grid_frames"), (cfg.chunk, "chunk")):
+        if value is not None and value <= 0:
+            raise AvatarMavError(f"{what} must be a positive whole number, got {value}")
+
+
+def _load_run(
+    run_dir: Path, device: torch.device, progress: bool
+) -> tuple[RunConfig, AvatarField, int, TrackedDataset]:
+    """The run's config, trained field, checkpoint step and dataset; RunError when any is missing."""
+    if not run_dir.is_dir():
+        raise RunError(f"run folder {run_dir} does not exist")
+    config, model = load_avatar(run_dir, device)
+    step = int(load_checkpoint(run_dir, torch.device("cpu"))["step"])
+    dataset_path = Path(config.dataset)
+    if not dataset_path.exists():
+        raise RunError(
+            f"the run's dataset {dataset_path} is missing (moved or deleted?): {run_dir / 'config.json'} names it"
+        )
+    dataset = load_dataset(dataset_path, progress=progress)
+    if dataset.expression_dim != config.model.expression_dim:
+        raise RunError(
+            f"the dataset has {dataset.expression_dim} expression coefficients, the model expects "
+            f"{config.model.expression_dim}"
+        )
+    return config, model, step, dataset
+
+
+def _eval_width(cfg: EvalConfig, config: RunConfig, dataset: TrackedDataset) -> int:
+    """The evaluation image width: asked for, or the run's final training resolution."""
+    native = dataset.resolution
+    width = cfg.resolution or config.train.resolution_at(config.train.iterations, native)  # None: the default
+    if width > native:
+        raise RunError(f"cannot evaluate at {width} px: the dataset is {native} px")
+    if min(width, dataset.intrinsics_at(width).height) < SSIM_WINDOW:
+        raise AvatarMavError(f"cannot evaluate at {width} px: SSIM needs images of at least {SSIM_WINDOW} px a side")
+    return width
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+
+
+def grid_rows(n_frames: int, rows: int) -> list[int]:
+    """Up to ``rows`` positions in ``range(n_frames)``, evenly spaced, first and last included."""
+    return sorted(set(np.linspace(0, n_frames - 1, min(rows, n_frames)).round().astype(int).tolist()))
+
+
+def error_map(render: torch.Tensor, target: torch.Tensor) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB colour-mapped mean absolute error; ``ERROR_MAP_FULL_SCALE`` is full brightness."""
+    error = (render - target).abs().mean(dim=-1) / ERROR_MAP_FULL_SCALE
+    grey = (error.clamp(0, 1) * 255).round().byte().numpy()
+    return cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+
+
+def write_comparison(path: Path, pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
+    """One row per ``(target, render)`` pair of ``(H, W, 3)`` images: ground truth | render | error map."""
+    rows = []
+    for target, render in pairs:
+        images = [(x.clamp(0, 1) * 255).round().byte().numpy() for x in (target, render)]
+        rows.append(np.concatenate([*images, error_map(render, target)], axis=1))
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, format="PNG")
+
+
+def write_frames_csv(path: Path, rows: list[dict]) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["frame", "mse", "psnr", "ssim"])
+            writer.writeheader()
+            writer.writerows(rows)
+
+
+def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = True) -> dict:
+    """Render every held-out frame of a run's dataset, score it, write ``RUN/eval/``; returns the summary."""
+    cfg = cfg or EvalConfig()
+    run_dir = Path(run_dir)
+    _check_config(cfg)
+    device = resolve_device(cfg.device)
+    config, model, step, dataset = _load_run(run_dir, device, progress)
+    width = _eval_width(cfg, config, dataset)
+    frames = dataset.eval_indices
+    if not frames:
+        raise RunError(f"the dataset has no held-out frames (its eval_fraction is {dataset.eval_fraction})")
+    samples = cfg.samples or config.train.samples_per_ray
+    intr, targets = dataset.intrinsics_at(width), dataset.images_at(width)
+    lpips_fn = lpips_metric(device)
+    shown = {frames[i] for i in grid_rows(len(frames), cfg.grid_frames)}
+
+    rows, lpips_values, render_ms, pairs = [], [], [], []
+    # load_avatar returns the model in eval mode and render_image runs under no_grad
+    for frame in tqdm(frames, desc="evaluating", unit="frame", disable=not progress):
+        t0 = time.perf_counter()
+        render = render_image(
+            model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk
+        )["rgb"].cpu()  # the copy to the CPU waits for the GPU, so the time is the whole render's
+        render_ms.append((time.perf_counter() - t0) * 1000.0)
+        target = targets[frame, ..., :3].float() / 255.0
+        error = mse(render, target)
+        rows.append({"frame": frame, "mse": error, "psnr": psnr_from_mse(error), "ssim": ssim(render, target)})
+        if lpips_fn is not None:
+            lpips_values.append(lpips_fn(render, target))
+        if frame in shown:
+            pairs.append((target, render))
+
+    timed = render_ms[1:] if len(render_ms) > 1 else render_ms  # the first render warms up caches and kernels
+    summary = {
+        "psnr": float(np.mean([r["psnr"] for r in rows])),
+        "ssim": float(np.mean([r["ssim"] for r in rows])),
+        "mse": float(np.mean([r["mse"] for r in rows])),
+        "lpips": float(np.mean(lpips_values)) if lpips_fn is not None else None,
+        "frames": len(rows),
+        "resolution": width,
+        "render_ms_per_frame": float(np.mean(timed)),
+        "step": step,
+        "dataset": config.dataset,
+    }
+    if lpips_fn is None:
+        summary["lpips_unavailable"] = lpips_unavailable()
+    out = run_dir / EVAL_DIR
+    write_frames_csv(out / FRAMES_FILE, rows)
+    write_comparison(out / COMPARISON_FILE, pairs)
+    write_json(out / SUMMARY_FILE, summary)
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------- command line
+
+
+def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``avatarmav eval`` (values are checked by :func:`evaluate_run`)."""
+    parser.add_argument("run", metavar="RUN", help="trained run folder (its config.json names the dataset)")
+    parser.add_argument("--resolution", type=int, help="image width in px (default: the run's final training "
+                        "resolution; at most the dataset's)")
+    parser.add_argument("--samples", type=int, help="samples per ray (default: the run's)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    cfg = EvalConfig(resolution=args.resolution, samples=args.samples, device=args.device)
+    s = evaluate_run(Path(args.run), cfg)
+    lpips_text = f"{s['lpips']:.4f}" if s["lpips"] is not None else f"unavailable ({s['lpips_unavailable']})"
+    print(
+        f"PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}, MSE {s['mse']:.5f}, LPIPS {lpips_text} on {s['frames']} "
+        f"held-out frames at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
+        f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE})"
+    )
+    return 0

@@ -1,0 +1,219 @@
+"""Evaluation of a trained run: the metrics against known values, and eval RUN end to end on a tiny run."""
+
+import argparse
+import csv
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from scipy.ndimage import gaussian_filter
+
+from avatarmav.dataset import load_dataset
+from avatarmav.errors import AvatarMavError, RunError
+from avatarmav.evaluate import (
+    EvalConfig, add_eval_arguments, cmd_eval, evaluate_run, lpips_metric, lpips_unavailable, mse, psnr_from_mse,
+    ssim,
+)
+from avatarmav.model import ModelConfig
+from avatarmav.render import render_image
+from avatarmav.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.train import RunConfig, Trainer, TrainConfig, load_avatar
+
+TINY_TRAIN = TrainConfig(
+    iterations=60, rays_per_batch=128, samples_per_ray=16, resolution_schedule=((0, 24),), log_every=1000,
+    eval_every=1000, preview_every=1000, checkpoint_every=1000,
+)
+SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset"}
+CPU = {"device": "cpu"}
+
+
+def train_run(dataset: Path, run: Path, train: TrainConfig) -> None:
+    config = RunConfig(dataset=str(dataset), preset="test", model=ModelConfig(motion="sum"), train=train)
+    Trainer.create(dataset, run, config, torch.device("cpu")).train(progress=False)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("eval") / "data"
+    write_synthetic_dataset(SynthConfig(frames=20, size=24, samples=48), path, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run(dataset, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("eval") / "run"
+    train_run(dataset, path, TINY_TRAIN)
+    return path
+
+
+@pytest.fixture(scope="module")
+def evaluated(run) -> dict:
+    return evaluate_run(run, EvalConfig(**CPU), progress=False)
+
+
+def read_rows(run: Path) -> list[dict]:
+    with open(run / "eval" / "frames.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ---------------------------------------------------------------------------------------------- metrics
+
+
+def test_identical_images_score_perfectly():
+    a = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(0))
+    assert mse(a, a) == 0.0
+    assert ssim(a, a) == pytest.approx(1.0, abs=1e-12)
+    assert psnr_from_mse(0.0) == 100.0  # capped rather than infinite
+
+
+def test_constant_offset_of_a_tenth_is_20_db():
+    a = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.8
+    assert mse(a, a + 0.1) == pytest.approx(0.01, rel=1e-12)
+    assert psnr_from_mse(0.01) == 20.0
+    assert psnr_from_mse(mse(a, a + 0.1)) == pytest.approx(20.0, abs=1e-10)
+
+
+def test_ssim_uses_a_data_range_of_one():
+    # Flat images: the contrast-structure term is 1 and SSIM is the luminance term
+    # (2 mu_a mu_b + C1) / (mu_a^2 + mu_b^2 + C1) with C1 = (0.01 * data range)^2.
+    a, b = torch.full((16, 16, 3), 0.5), torch.full((16, 16, 3), 0.6)
+    c1 = 0.01**2
+    assert ssim(a, b) == pytest.approx((2 * 0.5 * 0.6 + c1) / (0.5**2 + 0.6**2 + c1), rel=1e-6)
+
+
+def reference_ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """Wang et al. (2004) written out: local statistics under a Gaussian of sigma 1.5 cut at 11 taps,
+    population (co)variances, the 5 px border dropped, the mean over pixels and channels."""
+    def blur(x):
+        return np.stack([gaussian_filter(x[..., c], 1.5, truncate=3.5) for c in range(3)], axis=-1)
+
+    c1, c2 = 0.01**2, 0.03**2
+    mu_a, mu_b = blur(a), blur(b)
+    var_a, var_b, cov = blur(a * a) - mu_a**2, blur(b * b) - mu_b**2, blur(a * b) - mu_a * mu_b
+    s = (2 * mu_a * mu_b + c1) * (2 * cov + c2) / ((mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2))
+    return float(s[5:-5, 5:-5].mean())
+
+
+def test_ssim_is_the_standard_gaussian_ssim():
+    gen = torch.Generator().manual_seed(2)
+    a = torch.rand(20, 24, 3, generator=gen, dtype=torch.float64)
+    b = (a + 0.2 * torch.randn(20, 24, 3, generator=gen, dtype=torch.float64)).clamp(0, 1)
+    assert ssim(a, b) == pytest.approx(reference_ssim(a.numpy(), b.numpy()), abs=1e-9)
+
+
+def test_ssim_of_a_noisy_copy_is_below_one_and_symmetric():
+    gen = torch.Generator().manual_seed(1)
+    a = torch.rand(24, 24, 3, generator=gen)
+    b = (a + 0.1 * torch.randn(24, 24, 3, generator=gen)).clamp(0, 1)
+    assert 0.0 < ssim(a, b) < 0.99
+    assert ssim(a, b) == pytest.approx(ssim(b, a), abs=1e-12)
+
+
+def test_lpips_is_none_exactly_when_unavailable():
+    reason = lpips_unavailable()
+    metric = lpips_metric()
+    if reason is None:
+        a = torch.rand(32, 32, 3)
+        assert metric(a, a) == pytest.approx(0.0, abs=1e-6)
+    else:
+        assert metric is None and ("lpips" in reason or "AlexNet" in reason)
+
+
+# ---------------------------------------------------------------------------------------------- eval RUN
+
+
+def test_eval_writes_csv_summary_and_comparison(run, dataset, evaluated):
+    eval_frames = load_dataset(dataset, progress=False).eval_indices
+    assert eval_frames == [17, 18, 19]
+    rows = read_rows(run)
+    assert [int(r["frame"]) for r in rows] == eval_frames
+    assert list(rows[0]) == ["frame", "mse", "psnr", "ssim"]
+
+    expected = SUMMARY_KEYS | ({"lpips_unavailable"} if evaluated["lpips"] is None else set())
+    assert set(evaluated) == expected
+    assert json.loads((run / "eval" / "summary.json").read_text()) == evaluated
+    assert evaluated["frames"] == 3 and evaluated["resolution"] == 24 and evaluated["step"] == 60
+    assert evaluated["dataset"] == str(dataset)
+    assert evaluated["lpips_unavailable" if evaluated["lpips"] is None else "lpips"]
+    assert evaluated["psnr"] == pytest.approx(np.mean([float(r["psnr"]) for r in rows]))
+    assert evaluated["ssim"] == pytest.approx(np.mean([float(r["ssim"]) for r in rows]))
+    assert evaluated["psnr"] > 15.0 and 0.0 < evaluated["ssim"] <= 1.0 and evaluated["render_ms_per_frame"] > 0
+
+    # 3 eval frames < grid_frames = 4: one row each, columns ground truth | render | error map.
+    grid = np.array(Image.open(run / "eval" / "comparison.png"))
+    assert grid.shape == (3 * 24, 3 * 24, 3)
+    ground_truth = load_dataset(dataset, progress=False).images[eval_frames[-1], ..., :3].numpy()
+    assert np.array_equal(grid[48:, :24], ground_truth)
+    assert not list((run / "eval").glob(".*.tmp"))
+
+
+def test_rendering_a_runs_own_eval_split_matches_what_eval_scores(run, dataset, evaluated):
+    config, model = load_avatar(run, torch.device("cpu"))
+    data = load_dataset(dataset, progress=False)
+    frame = data.eval_indices[1]
+    render = render_image(
+        model, data.intrinsics_at(24), data.pose(frame), data.expressions[frame], config.train.samples_per_ray
+    )["rgb"]
+    target = data.images[frame, ..., :3].float() / 255.0
+    row = next(r for r in read_rows(run) if int(r["frame"]) == frame)
+    assert psnr_from_mse(mse(render, target)) == pytest.approx(float(row["psnr"]), abs=1e-4)
+    assert ssim(render, target) == pytest.approx(float(row["ssim"]), abs=1e-6)
+
+
+def test_eval_at_another_resolution_and_sample_count(run, evaluated, tmp_path):
+    copy = shutil.copytree(run, tmp_path / "run")  # leaves the shared run's evaluation alone
+    summary = evaluate_run(copy, EvalConfig(resolution=16, samples=8, grid_frames=2, **CPU), progress=False)
+    assert summary["resolution"] == 16 and summary["psnr"] != evaluated["psnr"]
+    assert len(read_rows(copy)) == 3
+    assert np.array(Image.open(copy / "eval" / "comparison.png")).shape == (2 * 16, 3 * 16, 3)
+
+
+def test_cmd_eval_prints_a_one_line_summary(run, evaluated, tmp_path, capsys):
+    copy = shutil.copytree(run, tmp_path / "run")
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    assert cmd_eval(parser.parse_args([str(copy), "--device", "cpu"])) == 0
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1
+    for fragment in ("PSNR", "SSIM", "MSE", "LPIPS", "3 held-out frames", "24 px", "ms/frame", str(copy / "eval")):
+        assert fragment in out
+    assert ("unavailable (" in out) == (evaluated["lpips"] is None)
+
+
+# ---------------------------------------------------------------------------------------------- errors
+
+
+def test_missing_run_folder(tmp_path):
+    with pytest.raises(RunError, match="run folder .*missing_run does not exist"):
+        evaluate_run(tmp_path / "missing_run", EvalConfig(**CPU))
+
+
+def test_run_without_checkpoint(dataset, tmp_path):
+    config = RunConfig(dataset=str(dataset), preset="test", train=TINY_TRAIN)
+    Trainer.create(dataset, tmp_path / "run", config, torch.device("cpu"))
+    with pytest.raises(RunError, match="has no checkpoint"):
+        evaluate_run(tmp_path / "run", EvalConfig(**CPU))
+
+
+@pytest.mark.parametrize(
+    "resolution, error",
+    [(32, "cannot evaluate at 32 px: the dataset is 24 px"), (0, "cannot evaluate at 0 px: .*positive"),
+     (8, "cannot evaluate at 8 px: SSIM needs .*11 px")],
+)
+def test_impossible_resolutions(run, resolution, error):
+    with pytest.raises(AvatarMavError, match=error):
+        evaluate_run(run, EvalConfig(resolution=resolution, **CPU))
+
+
+def test_dataset_deleted_after_training(dataset, tmp_path):
+    copy = tmp_path / "data"
+    shutil.copytree(dataset, copy)
+    train_run(copy, tmp_path / "run", replace(TINY_TRAIN, iterations=2))
+    shutil.rmtree(copy)
+    with pytest.raises(RunError, match=r"the run's dataset .*data is missing \(moved or deleted\?\)"):
+        evaluate_run(tmp_path / "run", EvalConfig(**CPU))
