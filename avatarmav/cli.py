@@ -8,30 +8,10 @@ from dataclasses import replace
 from pathlib import Path
 
 from . import __version__
+from .argtypes import non_negative_int, positive_float, positive_int
 from .errors import AvatarMavError
 
 EXIT_USER_ERROR = 2
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be zero or a positive whole number, got {text}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
@@ -127,8 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
         "expression coefficients, from a fixed camera, into the tracked-dataset format (docs/dataset-format.md).",
     )
     p.add_argument("out", metavar="OUT", help="dataset folder to create")
-    p.add_argument("--frames", type=_positive_int, default=100, help="number of frames (default: 100)")
-    p.add_argument("--size", type=_positive_int, default=128, help="image side in pixels (default: 128)")
+    p.add_argument("--frames", type=positive_int, default=100, help="number of frames (default: 100)")
+    p.add_argument("--size", type=positive_int, default=128, help="image side in pixels (default: 128)")
     p.add_argument("--seed", type=int, default=0, help="motion seed (default: 0)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.set_defaults(func=cmd_synth)
@@ -142,12 +122,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("video", metavar="VIDEO", help="input video (mp4, mov, avi, webm, ...)")
     p.add_argument("out", metavar="OUT", help="dataset folder to create")
-    p.add_argument("--size", type=_positive_int, default=512, help="side of the square head crop, px (default: 512)")
-    p.add_argument("--start", type=_non_negative_int, default=0, help="first frame to use (default: 0)")
-    p.add_argument("--stop", type=_positive_int, help="frame to stop before (default: the end)")
-    p.add_argument("--stride", type=_positive_int, default=1, help="use every N-th frame (default: 1)")
-    p.add_argument("--max-frames", type=_positive_int, help="use at most this many frames")
-    p.add_argument("--fov", type=_positive_float, default=20.0, help="horizontal field of view of the head crop, "
+    p.add_argument("--size", type=positive_int, default=512, help="side of the square head crop, px (default: 512)")
+    p.add_argument("--start", type=non_negative_int, default=0, help="first frame to use (default: 0)")
+    p.add_argument("--stop", type=positive_int, help="frame to stop before (default: the end)")
+    p.add_argument("--stride", type=positive_int, default=1, help="use every N-th frame (default: 1)")
+    p.add_argument("--max-frames", type=positive_int, help="use at most this many frames")
+    p.add_argument("--fov", type=positive_float, default=20.0, help="horizontal field of view of the head crop, "
                    "degrees (default: 20, a portrait lens)")
     p.add_argument("--eval-fraction", type=float, default=0.15, help="share of frames at the end held out for "
                    "evaluation (default: 0.15)")
@@ -168,14 +148,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion", choices=MOTION_KINDS, help="motion model: concat (the paper; default of the paper "
                    "preset), sum (the authors' code; default of the cpu preset), or an ablation: mlp, direct, none "
                    "(no decoupling)")
-    p.add_argument("--iterations", type=_positive_int, help="total iterations (overrides the preset; with "
+    p.add_argument("--iterations", type=positive_int, help="total iterations (overrides the preset; with "
                    "--resume, extends the run)")
-    p.add_argument("--rays", type=_positive_int, help="rays per iteration (overrides the preset)")
-    p.add_argument("--samples", type=_positive_int, help="samples per ray (overrides the preset)")
+    p.add_argument("--rays", type=positive_int, help="rays per iteration (overrides the preset)")
+    p.add_argument("--samples", type=positive_int, help="samples per ray (overrides the preset)")
     p.add_argument("--seed", type=int, help="random seed (default: 0)")
-    p.add_argument("--checkpoint-every", type=_positive_int, help="iterations between checkpoints (overrides the "
+    p.add_argument("--checkpoint-every", type=positive_int, help="iterations between checkpoints (overrides the "
                    "preset; a checkpoint is also written every 2 minutes and on stop)")
-    p.add_argument("--max-minutes", type=_positive_float, help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--max-minutes", type=positive_float, help="stop (with a checkpoint) after this many minutes")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
     p.set_defaults(func=cmd_train)
@@ -190,6 +170,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_eval_arguments(p)
     p.set_defaults(func=cmd_eval)
+
+    from .reenact import add_render_arguments, cmd_render
+
+    p = sub.add_parser(
+        "render", help="render a trained avatar driven by a tracked sequence, or orbiting around the head",
+        description="--drive DATASET: render RUN along a tracked sequence: its own held-out frames (self "
+        "reenactment) or another person's preprocessed video (cross-identity: expressions transferred through "
+        "the two face models, head motion optional). --orbit: a yaw/pitch sweep around the head at one "
+        "expression. See docs/rendering.md.",
+    )
+    add_render_arguments(p)
+    p.set_defaults(func=cmd_render)
     return parser
 
 

@@ -37,7 +37,7 @@ def assert_user_error(result, *fragments):
 def test_help_explains_every_command():
     result = run_cli("--help")
     assert result.returncode == 0
-    for command in ("synth", "preprocess", "train", "eval"):
+    for command in ("synth", "preprocess", "train", "eval", "render"):
         assert command in result.stdout
     train_help = run_cli("train", "--help").stdout
     for option in ("--preset", "--motion", "--max-minutes", "--resume", "--iterations"):

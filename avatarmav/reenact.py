@@ -1,0 +1,457 @@
+"""``avatarmav render``: use a trained avatar. Drive it along a tracked sequence, or orbit a camera around it.
+
+Driving (``render_driven``):
+
+- **Self reenactment**: the driver is the run's own dataset. Its frames (by default the held-out ones) are
+  rendered with their own poses and expressions, the frames an evaluation compares with the ground truth.
+- **Another sequence**: expressions are transferred through the two face models when both datasets have a
+  ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`transfer_expressions`. When
+  either has none (synthetic datasets), the coefficients are passed through unchanged, which needs equal
+  expression dims: every synthetic dataset shares the same expression semantics (theta_0 jaw, theta_1 brows,
+  theta_2 blink, theta_3 cheeks). The head stays at the avatar's mean pose unless ``head_motion``, which
+  applies the driver's motion relative to its own mean pose (:func:`driven_poses`).
+
+Novel views (``render_view``, ``render_orbit``): the head turns about its canonical origin, starting from the
+avatar's mean pose; equivalently the camera orbits that origin (:func:`view_pose` for the sign convention).
+
+Frames are rendered with the avatar dataset's camera scaled to the output resolution, at the run's final
+training resolution unless told otherwise (never above the dataset's own), with the run's samples per ray.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+import torch
+from PIL import Image
+from tqdm import tqdm
+
+from .argtypes import positive_int
+from .dataset import TrackedDataset, load_dataset
+from .errors import AvatarMavError, DatasetError, RunError
+from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
+from .model import AvatarField
+from .render import render_image
+from .tracking import FaceModel
+from .train import RunConfig, load_avatar, resolve_device
+from .video import write_video
+
+FACE_MODEL_FILE = "face_model.npz"
+# Transferred coefficients are clipped to this range: tracker coefficients have unit variance over their video,
+# so |theta| > 4 is far outside anything the avatar was trained on.
+THETA_LIMIT = 4.0
+TRANSFER_RIDGE = 1e-3  # relative to the mean squared norm of the avatar's basis vectors
+
+
+@dataclass
+class RenderConfig:
+    """Settings shared by every render: output size, quality, device, extra PNGs."""
+
+    resolution: int | None = None  # output width; None: the run's final training width
+    samples: int | None = None  # samples per ray; None: the run's training samples
+    device: str = "auto"
+    png_dir: Path | None = None  # also write every frame as PNG here
+    progress: bool = True
+
+
+@dataclass
+class DriveConfig(RenderConfig):
+    """Settings of :func:`render_driven`."""
+
+    frames: str | None = None  # "eval" | "all"; None: "eval" for self reenactment, "all" for another driver
+    head_motion: bool | None = None  # None: True for self reenactment (own poses), False for another driver
+    side_by_side: bool = False  # the driver's ground-truth frame on the left, resized to the render's size
+
+
+# ---------------------------------------------------------------------------------------------- poses
+
+
+def mean_pose(rotations: torch.Tensor, translations: torch.Tensor, scales: torch.Tensor) -> HeadPose:
+    """The average of ``(N, 3, 3)`` rotations, ``(N, 3)`` translations and ``(N,)`` scales.
+
+    The mean rotation is the rotation nearest (Frobenius norm) to the mean matrix: its SVD projection.
+    """
+    u, _, vh = torch.linalg.svd(rotations.double().mean(0))
+    fix = torch.ones(3, dtype=torch.float64)
+    fix[2] = torch.linalg.det(u @ vh).sign()  # a reflection would have determinant -1
+    return HeadPose((u * fix @ vh).float(), translations.mean(0), float(scales.mean()))
+
+
+def dataset_mean_pose(dataset: TrackedDataset, indices: list[int]) -> HeadPose:
+    return mean_pose(dataset.rotations[indices], dataset.translations[indices], dataset.scales[indices])
+
+
+def driven_poses(avatar_mean: HeadPose, driver: TrackedDataset, indices: list[int]) -> list[HeadPose]:
+    """The driver's head motion relative to its mean pose, applied on top of the avatar's mean pose.
+
+    The relative rotation ``R_rel = R_i R_mean^T`` acts in camera space, so the avatar's head turns the same
+    way on screen as the driver's; translation offsets are scaled by the ratio of the mean depths (the same
+    apparent motion at another distance) and scales by the driver's relative scale.
+    """
+    drv = dataset_mean_pose(driver, list(range(driver.num_frames)))
+    depth_ratio = float(avatar_mean.translation[2] / drv.translation[2])
+    rot_to_avatar = drv.rotation.T @ avatar_mean.rotation
+    return [
+        HeadPose(
+            driver.rotations[i] @ rot_to_avatar,
+            avatar_mean.translation + (driver.translations[i] - drv.translation) * depth_ratio,
+            avatar_mean.scale * float(driver.scales[i]) / drv.scale,
+        )
+        for i in indices
+    ]
+
+
+def view_pose(mean: HeadPose, yaw_degrees: float, pitch_degrees: float) -> HeadPose:
+    """The pose seen by a camera orbiting the canonical origin, relative to ``mean``.
+
+    The orbit is about the head's own axes: yaw about canonical ``y`` (up), pitch about canonical ``x``.
+    Positive yaw moves the camera towards the head's left (canonical ``+x``), so the head's left side comes
+    into view and the nose moves towards the image's left; positive pitch moves the camera up, so the head is
+    seen from above and the nose moves down in the image. Yaw 0, pitch 0 is ``mean`` itself.
+    Moving the camera by ``Q = R_y(yaw) R_x(-pitch)`` (canonical space) is turning the head by ``Q^T``.
+    """
+    yaw, pitch = math.radians(yaw_degrees), math.radians(pitch_degrees)
+    camera_orbit = axis_angle_to_matrix(torch.tensor([0.0, yaw, 0.0])) @ axis_angle_to_matrix(
+        torch.tensor([-pitch, 0.0, 0.0])
+    )
+    rotation = mean.rotation @ camera_orbit.to(mean.rotation).T
+    return HeadPose(rotation, mean.translation, mean.scale)
+
+
+def orbit_angles(frames: int, yaw_degrees: float, pitch_degrees: float) -> list[tuple[float, float]]:
+    """``(yaw, pitch)`` per frame of a seamless loop that starts at the mean pose: yaw sweeps 0 -> +yaw ->
+    -yaw -> 0 once, pitch nods twice as fast with its own (smaller) amplitude."""
+    phases = [2 * math.pi * i / frames for i in range(frames)]
+    return [(yaw_degrees * math.sin(p), pitch_degrees * math.sin(2 * p)) for p in phases]
+
+
+# ---------------------------------------------------------------------------------------------- expressions
+
+
+def _face_size(neutral: np.ndarray) -> float:
+    """RMS distance of the ``(478, 3)`` neutral landmarks from their centroid."""
+    return float(np.sqrt(np.square(neutral - neutral.mean(0)).sum(-1).mean()))
+
+
+def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.ndarray) -> np.ndarray:
+    """Map ``(N, E_d)`` coefficients of the driver's face model to ``(N, E_a)`` of the avatar's.
+
+    Each frame's landmark deformation from the driver's neutral, ``d = driver.shape(theta) - driver.neutral``,
+    is scaled by the ratio of the face sizes (about 1: both models are in head units normalised by the face
+    width) and projected onto the avatar's basis ``B`` ``(E_a, 478 * 3)`` by ridge regression,
+    ``theta_a = argmin ||B^T theta_a - d||^2 + lambda ||theta_a||^2`` with ``lambda = TRANSFER_RIDGE`` times the
+    mean squared norm of the basis vectors (zero basis vectors, from short videos, get zero coefficients),
+    then clipped to ``|theta_a| <= THETA_LIMIT``.
+    """
+    scale = _face_size(avatar.neutral) / _face_size(driver.neutral)
+    deform = scale * np.einsum("ne,evc->nvc", expressions.astype(np.float64), driver.basis)
+    deform = deform.reshape(len(expressions), -1)
+    basis = avatar.basis.reshape(avatar.basis.shape[0], -1).astype(np.float64)
+    gram = basis @ basis.T
+    ridge = TRANSFER_RIDGE * max(np.trace(gram) / len(gram), 1e-12)
+    theta = np.linalg.solve(gram + ridge * np.eye(len(gram)), basis @ deform.T).T
+    return np.clip(theta, -THETA_LIMIT, THETA_LIMIT)
+
+
+def _face_model(dataset_dir: Path) -> FaceModel | None:
+    path = Path(dataset_dir) / FACE_MODEL_FILE
+    return FaceModel.load(path) if path.exists() else None
+
+
+# ---------------------------------------------------------------------------------------------- the avatar
+
+
+@dataclass
+class Avatar:
+    """A trained avatar ready to render: its field, its dataset (camera, poses, expressions), its mean pose
+    (the average of its training poses) and the run's samples per ray."""
+
+    config: RunConfig
+    field: AvatarField
+    dataset: TrackedDataset
+    mean_pose: HeadPose
+    samples: int
+    device: torch.device
+
+    @staticmethod
+    def load(run_dir: Path, device: str = "auto", samples: int | None = None, progress: bool = True) -> "Avatar":
+        dev = resolve_device(device)
+        config, field = load_avatar(Path(run_dir), dev)
+        try:
+            dataset = load_dataset(Path(config.dataset), progress=progress)
+        except DatasetError as exc:
+            raise RunError(f"cannot load the dataset of run {run_dir}: {exc}") from None
+        pose = dataset_mean_pose(dataset, dataset.train_indices)
+        return Avatar(config, field, dataset, pose, samples or config.train.samples_per_ray, dev)
+
+    @property
+    def dataset_dir(self) -> Path:
+        return Path(self.config.dataset)
+
+    def intrinsics(self, resolution: int | None) -> Intrinsics:
+        """The dataset's camera at an output width (default: the run's final training width)."""
+        native = self.dataset.resolution
+        if resolution is None:
+            resolution = self.config.train.resolution_at(self.config.train.iterations - 1, native)
+        if not 0 < resolution <= native:
+            raise AvatarMavError(
+                f"resolution {resolution} is not possible: it must be positive and at most the avatar dataset's "
+                f"own width, {native} px"
+            )
+        return self.dataset.intrinsics_at(resolution)
+
+    def expression(self, spec: str | int | torch.Tensor | None) -> torch.Tensor:
+        """``(E,)`` expression: None or ``"neutral"`` (zeros), a frame index of the avatar's dataset, or theta."""
+        dim = self.dataset.expression_dim
+        if isinstance(spec, torch.Tensor):
+            if spec.shape != (dim,):
+                raise AvatarMavError(f"an expression has {dim} coefficients, got shape {list(spec.shape)}")
+            return spec.float()
+        if spec is None or spec == "neutral":
+            return torch.zeros(dim)
+        if isinstance(spec, int) and 0 <= spec < self.dataset.num_frames:
+            return self.dataset.expressions[spec]
+        raise AvatarMavError(
+            f"expression {spec!r} is neither 'neutral' nor a frame index in 0..{self.dataset.num_frames - 1}"
+        )
+
+    def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
+        """``(H, W, 3)`` float image in [0, 1] over white, on the CPU."""
+        pose = HeadPose(pose.rotation.to(self.device), pose.translation.to(self.device), pose.scale)
+        out = render_image(self.field, intr, pose, expression.to(self.device), self.samples)
+        return out["rgb"].clamp(0, 1).cpu()
+
+
+def _to_uint8(rgb: torch.Tensor) -> np.ndarray:
+    return (rgb * 255).round().byte().numpy()
+
+
+def _write_frames(
+    frames: Iterable[tuple[int, np.ndarray]], count: int, out_path: Path, fps: float, cfg: RenderConfig
+) -> dict:
+    """Render (lazily, through ``frames``: ``(index, H x W x 3 uint8)`` pairs) into an mp4 and optional PNGs."""
+    png_dir = Path(cfg.png_dir) if cfg.png_dir is not None else None
+    if png_dir is not None:
+        png_dir.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=count, desc="rendering", unit="frame", disable=not cfg.progress)
+
+    def stream() -> Iterator[np.ndarray]:
+        for index, rgb in frames:
+            if png_dir is not None:
+                Image.fromarray(rgb).save(png_dir / f"{index:06d}.png")
+            bar.update(1)
+            yield rgb
+
+    start = time.perf_counter()
+    try:
+        written = write_video(out_path, stream(), fps)
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - start
+    return {"frames": written, "seconds": round(seconds, 3), "ms_per_frame": round(1000 * seconds / written, 1),
+            "out": str(out_path)}
+
+
+def _check_out(out_path: Path) -> Path:
+    out_path = Path(out_path)
+    if out_path.suffix.lower() != ".mp4":
+        raise AvatarMavError(f"the output {out_path} must be an .mp4 file")
+    return out_path
+
+
+# ---------------------------------------------------------------------------------------------- driving
+
+
+def _frame_selection(driver: TrackedDataset, frames: str) -> list[int]:
+    if frames == "all":
+        return list(range(driver.num_frames))
+    if frames != "eval":
+        raise AvatarMavError(f"frames must be 'eval' or 'all', got {frames!r}")
+    if not driver.eval_indices:
+        raise AvatarMavError("the driving dataset holds no held-out frames (eval_fraction 0): use frames 'all'")
+    return driver.eval_indices
+
+
+def driving_expressions(
+    avatar: Avatar, driver: TrackedDataset, driver_dir: Path, same: bool
+) -> tuple[torch.Tensor, str]:
+    """The avatar's ``(N, E)`` expressions for every driver frame, and how they were obtained."""
+    if same:
+        return driver.expressions, "own"
+    drv_model, av_model = _face_model(driver_dir), _face_model(avatar.dataset_dir)
+    if drv_model is not None and av_model is not None:
+        if av_model.basis.shape[0] != avatar.dataset.expression_dim:
+            raise RunError(
+                f"{avatar.dataset_dir / FACE_MODEL_FILE} has {av_model.basis.shape[0]} coefficients, the avatar "
+                f"{avatar.dataset.expression_dim}"
+            )
+        theta = transfer_expressions(drv_model, av_model, driver.expressions.numpy())
+        return torch.from_numpy(theta).float(), "face models"
+    if driver.expression_dim != avatar.dataset.expression_dim:
+        missing = driver_dir if drv_model is None else avatar.dataset_dir
+        raise RunError(
+            f"the driving dataset has {driver.expression_dim} expression coefficients and the avatar "
+            f"{avatar.dataset.expression_dim}, and they cannot be mapped: {missing / FACE_MODEL_FILE} is missing"
+        )
+    return driver.expressions, "passed through"
+
+
+def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: DriveConfig = DriveConfig()) -> dict:
+    """Render the avatar driven by a tracked sequence into an mp4 at the driver's fps (module docstring).
+
+    Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``, ``expressions`` (``own``, ``face models`` or
+    ``passed through``) and ``head_motion``.
+    """
+    out_path = _check_out(out_path)
+    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
+    intr = avatar.intrinsics(cfg.resolution)
+    same = Path(drive_dataset_dir).resolve() == avatar.dataset_dir.resolve()
+    driver = avatar.dataset if same else load_dataset(Path(drive_dataset_dir), progress=cfg.progress)
+    indices = _frame_selection(driver, cfg.frames or ("eval" if same else "all"))
+    expressions, mode = driving_expressions(avatar, driver, Path(drive_dataset_dir), same)
+    head_motion = same if cfg.head_motion is None else cfg.head_motion
+    if not head_motion:
+        poses = [avatar.mean_pose] * len(indices)
+    elif same:
+        poses = [driver.pose(i) for i in indices]
+    else:
+        poses = driven_poses(avatar.mean_pose, driver, indices)
+
+    def frames() -> Iterator[tuple[int, np.ndarray]]:
+        for i, pose in zip(indices, poses):
+            rgb = _to_uint8(avatar.render(intr, pose, expressions[i]))
+            if cfg.side_by_side:
+                truth = cv2.resize(driver.images[i, ..., :3].numpy(), (intr.width, intr.height),
+                                   interpolation=cv2.INTER_AREA)
+                rgb = np.concatenate([truth, rgb], axis=1)
+            yield i, rgb
+
+    report = _write_frames(frames(), len(indices), out_path, driver.fps, cfg)
+    return {**report, "expressions": mode, "head_motion": head_motion}
+
+
+# ---------------------------------------------------------------------------------------------- novel views
+
+
+def render_view(
+    run_dir: Path, yaw: float = 0.0, pitch: float = 0.0, expression: str | int | torch.Tensor | None = None,
+    resolution: int | None = None, device: str = "auto",
+) -> torch.Tensor:
+    """``(H, W, 3)`` render from a free camera: yaw and pitch in degrees about the canonical origin, relative
+    to the mean pose (:func:`view_pose`); expression as :meth:`Avatar.expression`."""
+    avatar = Avatar.load(run_dir, device, progress=False)
+    pose = view_pose(avatar.mean_pose, yaw, pitch)
+    return avatar.render(avatar.intrinsics(resolution), pose, avatar.expression(expression))
+
+
+def render_orbit(
+    run_dir: Path, out_path: Path, cfg: RenderConfig = RenderConfig(), expression: str | int | None = None,
+    yaw_degrees: float = 30.0, pitch_degrees: float = 10.0, frames: int = 60,
+) -> dict:
+    """An mp4 of ``frames`` views sweeping around the head (:func:`orbit_angles`) at one expression, at the
+    avatar dataset's fps. Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``."""
+    out_path = _check_out(out_path)
+    if frames < 1:
+        raise AvatarMavError(f"an orbit needs at least one frame, got {frames}")
+    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
+    intr = avatar.intrinsics(cfg.resolution)
+    theta = avatar.expression(expression)
+    views = (
+        (k, _to_uint8(avatar.render(intr, view_pose(avatar.mean_pose, yaw, pitch), theta)))
+        for k, (yaw, pitch) in enumerate(orbit_angles(frames, yaw_degrees, pitch_degrees))
+    )
+    return _write_frames(views, frames, out_path, avatar.dataset.fps, cfg)
+
+
+def time_render(
+    run_dir: Path, resolutions: Iterable[int] = (256, 512), frames: int = 2, device: str = "auto"
+) -> dict[int, float]:
+    """Milliseconds per rendered frame at each width (mean pose, neutral face), after one warm-up render.
+
+    Any width is allowed here, above the dataset's own too: this measures cost, not quality.
+    """
+    avatar = Avatar.load(run_dir, device, progress=False)
+    theta = avatar.expression("neutral")
+    timings = {}
+    for width in resolutions:
+        intr = avatar.dataset.intrinsics_at(width)
+        avatar.render(intr, avatar.mean_pose, theta)
+        start = time.perf_counter()
+        for _ in range(frames):
+            avatar.render(intr, avatar.mean_pose, theta)  # returns on the CPU: GPU work has finished
+        timings[width] = round(1000 * (time.perf_counter() - start) / frames, 1)
+    return timings
+
+
+# ---------------------------------------------------------------------------------------------- command line
+
+DRIVE_ONLY = ("frames", "head_motion", "side_by_side")
+ORBIT_ONLY = ("yaw", "pitch", "expression", "views")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``avatarmav render``; drive-only and orbit-only options default to None so that
+    :func:`cmd_render` can tell which were given."""
+    parser.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
+    parser.add_argument("--drive", metavar="DATASET", help="tracked dataset to drive the avatar with (the run's "
+                        "own dataset: self reenactment)")
+    parser.add_argument("--orbit", action="store_true", help="render a camera sweep around the head instead")
+    parser.add_argument("--out", required=True, metavar="OUT.mp4", help="video to write")
+    parser.add_argument("--frames", choices=("eval", "all"), help="with --drive: the held-out frames or all "
+                        "(default: eval for self reenactment, all for another dataset)")
+    parser.add_argument("--head-motion", action=argparse.BooleanOptionalAction, help="with --drive: apply the "
+                        "driver's head motion (default for self reenactment) or keep the avatar's mean pose")
+    parser.add_argument("--side-by-side", action="store_true", default=None, help="with --drive: the driver's "
+                        "frame on the left")
+    parser.add_argument("--yaw", type=float, help="with --orbit: yaw amplitude, degrees (default: 30; positive "
+                        "shows the head's left side)")
+    parser.add_argument("--pitch", type=float, help="with --orbit: pitch amplitude, degrees (default: 10)")
+    parser.add_argument("--expression", help="with --orbit: 'neutral' (default) or a frame index of the avatar's "
+                        "dataset")
+    parser.add_argument("--views", type=positive_int, help="with --orbit: number of frames (default: 60)")
+    parser.add_argument("--png-dir", metavar="DIR", help="also write every frame as a PNG into DIR")
+    parser.add_argument("--resolution", type=positive_int, help="output width in pixels (default: the run's "
+                        "final training width; at most the dataset's)")
+    parser.add_argument("--samples", type=positive_int, help="samples per ray (default: the run's)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+
+
+def _orbit_expression(text: str | None) -> str | int | None:
+    if text is None or text == "neutral":
+        return text
+    if text.isdigit():
+        return int(text)
+    raise AvatarMavError(f"--expression must be 'neutral' or a frame index, got {text!r}")
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    if (args.drive is None) == (not args.orbit):
+        raise AvatarMavError("give exactly one of --drive DATASET and --orbit")
+    wrong = DRIVE_ONLY if args.orbit else ORBIT_ONLY
+    given = [_flag(name) for name in wrong if getattr(args, name) is not None]
+    if given:
+        raise AvatarMavError(f"{', '.join(given)} cannot be used with {'--orbit' if args.orbit else '--drive'}")
+    common = {"resolution": args.resolution, "samples": args.samples, "device": args.device, "png_dir": args.png_dir}
+    if args.orbit:
+        report = render_orbit(
+            Path(args.run), Path(args.out), RenderConfig(**common), expression=_orbit_expression(args.expression),
+            yaw_degrees=30.0 if args.yaw is None else args.yaw,
+            pitch_degrees=10.0 if args.pitch is None else args.pitch, frames=args.views or 60,
+        )
+    else:
+        cfg = DriveConfig(**common, frames=args.frames, head_motion=args.head_motion,
+                          side_by_side=bool(args.side_by_side))
+        report = render_driven(Path(args.run), Path(args.drive), Path(args.out), cfg)
+    print(f"wrote {report['frames']} frames to {report['out']} ({report['ms_per_frame']:.0f} ms per frame)")
+    return 0

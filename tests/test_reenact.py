@@ -1,0 +1,284 @@
+"""Rendering a trained avatar: driven by a sequence (self and cross reenactment), novel views, the command."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from avatarmav.dataset import TrackedDataset
+from avatarmav.errors import AvatarMavError
+from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
+from avatarmav.model import ModelConfig
+from avatarmav.reenact import (
+    FACE_MODEL_FILE, THETA_LIMIT, Avatar, DriveConfig, RenderConfig, add_render_arguments, cmd_render, driven_poses,
+    mean_pose, orbit_angles, render_driven, render_orbit, render_view, transfer_expressions, view_pose,
+)
+from avatarmav.render import render_image
+from avatarmav.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
+from avatarmav.tracking import FaceModel
+from avatarmav.train import RunConfig, Trainer, TrainConfig
+from avatarmav.video import probe_video
+
+SIZE = 24
+EXPRESSION_DIM = 4  # only the four active coefficients of the scene (below)
+# 24 frames at 5 fps (not 25) and motion seed 1: over the 20 training frames each of the four coefficients
+# sweeps its whole range and no two correlate by more than 0.32, so the avatar can tell the jaw from the brows.
+# With 32 coefficients (28 of them noise) 20 frames cannot separate them.
+SYNTH = SynthConfig(frames=24, size=SIZE, samples=48, fps=5.0, seed=1, expression_dim=EXPRESSION_DIM)
+TRAIN = TrainConfig(
+    iterations=150, rays_per_batch=256, samples_per_ray=24, resolution_schedule=((0, SIZE),), log_every=50,
+    eval_every=1000, preview_every=1000, checkpoint_every=1000,
+)
+# A 32-cell appearance grid: 3x cheaper iterations than 64 cells, and enough for a 24 px head.
+MODEL = ModelConfig(motion="sum", expression_dim=EXPRESSION_DIM, appearance_resolution=32)
+CPU = {"device": "cpu", "progress": False}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> tuple[Path, Path]:
+    """(dataset, run) of an avatar trained for 150 iterations on the synthetic head."""
+    root = tmp_path_factory.mktemp("reenact")
+    write_synthetic_dataset(SYNTH, root / "data", progress=False)
+    config = RunConfig(dataset=str(root / "data"), preset="test", model=MODEL, train=TRAIN)
+    Trainer.create(root / "data", root / "run", config, torch.device("cpu")).train(progress=False)
+    return root / "data", root / "run"
+
+
+def write_driver(path: Path, active: int, expression_dim: int = EXPRESSION_DIM, frames: int = 12) -> Path:
+    """Another synthetic sequence (motion seed 5, 16 px) in which only coefficient ``active`` moves."""
+    cfg = SynthConfig(frames=frames, size=16, samples=16, fps=5.0, seed=5, expression_dim=expression_dim)
+    expressions, rotations, translations = synth_motion(cfg)
+    held = torch.zeros_like(expressions)  # every other coefficient stays at 0
+    held[:, active] = expressions[:, active]  # sweeps about -1.6..1.6 over the 12 frames
+    focal = 0.5 * cfg.size / math.tan(math.radians(cfg.fov_degrees) / 2)
+    intr = Intrinsics(focal, focal, cfg.size / 2, cfg.size / 2, cfg.size, cfg.size)
+    images = torch.stack(
+        [render_scene(intr, HeadPose(rotations[i], translations[i], 1.0), held[i], cfg.samples) for i in range(frames)]
+    )
+    TrackedDataset(
+        intr, images, rotations, translations, torch.ones(frames), held, torch.tensor(BBOX_MIN),
+        torch.tensor(BBOX_MAX), eval_fraction=0.0, fps=cfg.fps,
+    ).save(path)
+    return path
+
+
+def read_pngs(folder: Path) -> tuple[list[str], np.ndarray]:
+    files = sorted(folder.glob("*.png"))
+    return [f.name for f in files], np.stack([np.asarray(Image.open(f)) for f in files])
+
+
+def face_box_variance(variance: np.ndarray, avatar: Avatar, y_range: tuple[float, float]) -> float:
+    """Mean of an ``(H, W)`` map over the image box of the canonical face slab ``|x| <= 0.5``, ``y`` in
+    ``y_range``, ``z = 0.7`` (the face surface), seen at the avatar's mean pose."""
+    corners = torch.tensor([[-0.5, y_range[0], 0.7], [0.5, y_range[1], 0.7]])
+    uv = project(avatar.intrinsics(None), avatar.mean_pose.to_camera(corners))
+    (u0, u1), (v0, v1) = sorted(uv[:, 0].tolist()), sorted(uv[:, 1].tolist())
+    v, u = np.mgrid[: variance.shape[0], : variance.shape[1]] + 0.5
+    return float(variance[(u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)].mean())
+
+
+UPPER_FACE = (0.15, 0.7)  # eyes (y = 0.28) and brows (y = 0.47)
+LOWER_FACE = (-0.75, -0.2)  # mouth (y = -0.38) and jaw, short of the chin's outline (y = -0.9)
+
+
+def driven_variance(trained, tmp_path: Path, active: int) -> tuple[float, float, dict]:
+    """Upper- and lower-face temporal variance of the avatar driven by a sequence that moves ``active`` only."""
+    _, run = trained
+    driver = write_driver(tmp_path / f"driver{active}", active)
+    report = render_driven(run, driver, tmp_path / f"drive{active}.mp4",
+                           DriveConfig(head_motion=False, png_dir=tmp_path / f"png{active}", **CPU))
+    _, frames = read_pngs(tmp_path / f"png{active}")
+    variance = (frames.astype(np.float64) / 255).var(axis=0).sum(axis=-1)  # (H, W), summed over RGB
+    avatar = Avatar.load(run, "cpu", progress=False)
+    return face_box_variance(variance, avatar, UPPER_FACE), face_box_variance(variance, avatar, LOWER_FACE), report
+
+
+def test_driving_moves_the_parts_the_driver_moves(trained, tmp_path):
+    # Measured over training seeds 0-3: lower/upper 7.5-12.6 for the jaw drive, 0.16-0.58 for the brow drive
+    # (the jaw drive's lower-face variance 0.0056-0.0067). With the driver's expressions ignored every frame is
+    # the same and the variances are 0; with theta_0 and theta_1 swapped the jaw drive's lower face stays still.
+    upper, lower, report = driven_variance(trained, tmp_path, active=0)  # the jaw
+    assert report["frames"] == 12 and report["expressions"] == "passed through" and not report["head_motion"]
+    assert lower > 2e-3, "the jaw drive hardly changes the lower face"
+    assert lower / upper > 3
+    upper, lower, _ = driven_variance(trained, tmp_path, active=1)  # the brows
+    assert upper > 1e-4, "the brow drive hardly changes the upper face"
+    assert lower / upper < 1
+
+
+def test_view_at_zero_angles_is_the_render_at_the_mean_pose(trained):
+    _, run = trained
+    avatar = Avatar.load(run, "cpu", progress=False)
+    intr = avatar.dataset.intrinsics_at(SIZE)
+    expected = render_image(avatar.field, intr, avatar.mean_pose, torch.zeros(EXPRESSION_DIM), TRAIN.samples_per_ray)
+    view = render_view(run, yaw=0.0, pitch=0.0, expression="neutral", device="cpu")
+    assert view.shape == (SIZE, SIZE, 3)
+    assert torch.allclose(view, expected["rgb"].clamp(0, 1))
+    assert not torch.allclose(render_view(run, yaw=30.0, pitch=0.0, device="cpu"), view, atol=0.05)
+
+
+def test_mean_pose_averages_rotations_and_translations():
+    base = torch.tensor(FRONTAL_ROTATION)
+    turns = torch.tensor([[0.0, 0.3, 0.0], [0.0, -0.3, 0.0], [0.2, 0.0, 0.1], [-0.2, 0.0, -0.1]])
+    rotations = base @ axis_angle_to_matrix(turns)
+    pose = mean_pose(rotations, torch.tensor([[0.0, 0.0, 4.0], [0.2, 0.0, 5.0]]).repeat(2, 1), torch.ones(4))
+    assert torch.allclose(pose.rotation, base, atol=1e-6)
+    assert torch.allclose(pose.translation, torch.tensor([0.1, 0.0, 4.5]))
+
+
+def test_view_sign_convention():
+    mean = HeadPose(torch.tensor(FRONTAL_ROTATION), torch.tensor([0.0, 0.0, 4.5]), 1.0)
+    intr = Intrinsics(50.0, 50.0, 16.0, 16.0, 32, 32)
+    nose = torch.tensor([0.0, 0.0, 0.8])
+    centre = project(intr, mean.to_camera(nose))
+    # Positive yaw shows the head's left side: the nose turns towards the image's left.
+    assert project(intr, view_pose(mean, 30.0, 0.0).to_camera(nose))[0] < centre[0] - 1
+    # Positive pitch looks from above: the nose moves down in the image.
+    assert project(intr, view_pose(mean, 0.0, 10.0).to_camera(nose))[1] > centre[1] + 1
+    # The canonical origin stays where it is: the camera orbits it.
+    origin = view_pose(mean, 25.0, -10.0).to_camera(torch.zeros(3))
+    assert torch.allclose(origin, mean.translation)
+
+
+def test_orbit_writes_the_requested_frames(trained, tmp_path):
+    _, run = trained
+    report = render_orbit(run, tmp_path / "orbit.mp4", RenderConfig(**CPU), expression=3, frames=8)
+    info = probe_video(tmp_path / "orbit.mp4")
+    assert report["frames"] == info.frame_count == 8
+    assert (info.width, info.height, info.fps) == (SIZE, SIZE, SYNTH.fps)
+    angles = orbit_angles(8, 30.0, 10.0)
+    assert angles[0] == (0.0, 0.0)
+    assert max(a[0] for a in angles) == pytest.approx(30.0) and min(a[0] for a in angles) == pytest.approx(-30.0)
+    assert max(abs(a[1]) for a in angles) <= 10.0
+
+
+def test_self_reenactment_renders_the_held_out_frames(trained, tmp_path):
+    dataset, run = trained
+    plain = render_driven(run, dataset, tmp_path / "self.mp4", DriveConfig(**CPU))
+    assert plain["frames"] == probe_video(tmp_path / "self.mp4").frame_count == 4  # ceil(0.15 * 24)
+    assert (plain["expressions"], plain["head_motion"]) == ("own", True)
+    paired = render_driven(run, dataset, tmp_path / "pair.mp4",
+                           DriveConfig(side_by_side=True, png_dir=tmp_path / "png", **CPU))
+    assert probe_video(tmp_path / "pair.mp4").width == 2 * probe_video(tmp_path / "self.mp4").width == 2 * SIZE
+    names, frames = read_pngs(tmp_path / "png")
+    assert paired["frames"] == 4 and names == [f"{i:06d}.png" for i in range(20, 24)]
+    # Left: the ground truth; right: the frame rendered with its own pose and expression.
+    avatar = Avatar.load(run, "cpu", progress=False)
+    ds = avatar.dataset
+    assert np.array_equal(frames[0, :, :SIZE], ds.images[20, ..., :3].numpy())
+    own = render_image(avatar.field, ds.intrinsics_at(SIZE), ds.pose(20), ds.expressions[20], TRAIN.samples_per_ray)
+    assert np.array_equal(frames[0, :, SIZE:], (own["rgb"].clamp(0, 1) * 255).round().byte().numpy())
+
+
+def test_head_motion_is_relative_to_the_drivers_mean_pose():
+    turns = torch.tensor([[0.0, 0.2, 0.0], [0.0, -0.2, 0.0], [0.1, 0.0, 0.0], [-0.1, 0.0, 0.0]])
+    rotations = torch.tensor(FRONTAL_ROTATION) @ axis_angle_to_matrix(turns)  # mean: frontal
+    translations = torch.tensor([[0.4, 0.0, 9.0], [-0.4, 0.0, 9.0], [0.0, 0.2, 9.2], [0.0, -0.2, 8.8]])
+    driver = TrackedDataset(
+        Intrinsics(20.0, 20.0, 8.0, 8.0, 16, 16), torch.zeros(4, 16, 16, 4, dtype=torch.uint8), rotations,
+        translations, torch.ones(4), torch.zeros(4, 2), torch.tensor(BBOX_MIN), torch.tensor(BBOX_MAX), 0.0,
+    )
+    tilted = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 0.3])) @ torch.tensor(FRONTAL_ROTATION)
+    avatar_mean = HeadPose(tilted, torch.tensor([0.1, 0.0, 4.5]), 1.0)
+    poses = driven_poses(avatar_mean, driver, [0, 2])
+    for pose, i in zip(poses, [0, 2]):
+        # The same rotation relative to the mean, in camera space: the head turns the same way on screen.
+        assert torch.allclose(pose.rotation @ tilted.T, rotations[i] @ torch.tensor(FRONTAL_ROTATION).T, atol=1e-6)
+    # Offsets from the driver's mean translation (0, 0, 9) scaled by the depth ratio 4.5 / 9.
+    assert torch.allclose(poses[0].translation, torch.tensor([0.3, 0.0, 4.5]))
+    assert torch.allclose(poses[1].translation, torch.tensor([0.1, 0.1, 4.6]))
+
+
+def random_face_model(gen: torch.Generator, dim: int) -> FaceModel:
+    neutral = torch.randn(478, 3, generator=gen, dtype=torch.float64).numpy()
+    return FaceModel(neutral, 0.02 * torch.randn(dim, 478, 3, generator=gen, dtype=torch.float64).numpy())
+
+
+def test_expression_transfer_recovers_a_rotated_basis():
+    gen = torch.Generator().manual_seed(0)
+    avatar = random_face_model(gen, 6)
+    mix, _ = torch.linalg.qr(torch.randn(6, 6, generator=gen, dtype=torch.float64))  # orthogonal
+    mix = mix.numpy()
+    # The driver's face is twice as large and its coefficient k moves the face like row k of the mix.
+    driver = FaceModel(2.0 * avatar.neutral + 1.0, 2.0 * np.einsum("de,evc->dvc", mix, avatar.basis))
+    theta = torch.randn(5, 6, generator=gen, dtype=torch.float64).numpy()
+    assert np.allclose(transfer_expressions(driver, avatar, theta), theta @ mix, atol=1e-2)
+    # Far outside the training range: clipped.
+    assert np.abs(transfer_expressions(driver, avatar, 100.0 * theta)).max() == THETA_LIMIT
+
+
+def test_expression_transfer_handles_other_dims_and_empty_components():
+    gen = torch.Generator().manual_seed(1)
+    avatar = random_face_model(gen, 4)
+    avatar.basis[3] = 0.0  # a short video leaves components empty
+    driver = FaceModel(avatar.neutral, np.concatenate([avatar.basis[:3], avatar.basis[:3] * 0.5]))
+    theta = np.array([[1.0, -1.0, 0.5, 0.0, 0.0, 2.0]])
+    assert np.allclose(transfer_expressions(driver, avatar, theta), [[1.0, -1.0, 1.5, 0.0]], atol=1e-2)
+
+
+def test_face_models_drive_a_driver_with_other_expression_dims(trained, tmp_path):
+    dataset, run = trained
+    driver = write_driver(tmp_path / "driver", active=0, expression_dim=6, frames=3)
+    gen = torch.Generator().manual_seed(2)
+    random_face_model(gen, 6).save(driver / FACE_MODEL_FILE)
+    with pytest.raises(AvatarMavError, match="cannot be mapped"):
+        render_driven(run, driver, tmp_path / "x.mp4", DriveConfig(**CPU))
+    try:
+        random_face_model(gen, EXPRESSION_DIM).save(dataset / FACE_MODEL_FILE)
+        report = render_driven(run, driver, tmp_path / "fm.mp4", DriveConfig(head_motion=True, **CPU))
+    finally:
+        (dataset / FACE_MODEL_FILE).unlink()
+    assert (report["frames"], report["expressions"], report["head_motion"]) == (3, "face models", True)
+
+
+def test_bad_arguments_give_clear_errors(trained, tmp_path):
+    dataset, run = trained
+    out = tmp_path / "out.mp4"
+    with pytest.raises(AvatarMavError, match="not a run folder"):
+        render_driven(tmp_path / "no_run", dataset, out, DriveConfig(**CPU))
+    with pytest.raises(AvatarMavError, match="does not exist"):
+        render_driven(run, tmp_path / "no_data", out, DriveConfig(**CPU))
+    with pytest.raises(AvatarMavError, match="at most the avatar dataset's own width, 24 px"):
+        render_driven(run, dataset, out, DriveConfig(resolution=48, **CPU))
+    with pytest.raises(AvatarMavError, match="frames must be 'eval' or 'all'"):
+        render_driven(run, dataset, out, DriveConfig(frames="some", **CPU))
+    with pytest.raises(AvatarMavError, match="must be an .mp4 file"):
+        render_orbit(run, tmp_path / "out.gif", RenderConfig(**CPU))
+    with pytest.raises(AvatarMavError, match="neither 'neutral' nor a frame index"):
+        render_view(run, expression=99, device="cpu")
+    assert not out.exists()
+
+
+def parse(*argv) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_render_arguments(parser)
+    return parser.parse_args([str(a) for a in argv])
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ([], "exactly one of --drive DATASET and --orbit"),
+        (["--orbit", "--drive", "D"], "exactly one of"),
+        (["--orbit", "--frames", "all", "--side-by-side"], "--frames, --side-by-side cannot be used with --orbit"),
+        (["--drive", "D", "--yaw", "10", "--views", "5"], "--yaw, --views cannot be used with --drive"),
+        (["--orbit", "--expression", "smile"], "--expression must be 'neutral' or a frame index"),
+    ],
+)
+def test_command_rejects_option_combinations(extra, message):
+    with pytest.raises(AvatarMavError, match=message):
+        cmd_render(parse("RUN", "--out", "o.mp4", *extra))
+
+
+def test_command_renders_an_orbit(trained, tmp_path, capsys):
+    _, run = trained
+    args = parse(run, "--orbit", "--out", tmp_path / "o.mp4", "--views", 2, "--expression", 5, "--device", "cpu")
+    assert cmd_render(args) == 0
+    assert probe_video(tmp_path / "o.mp4").frame_count == 2
+    assert "wrote 2 frames" in capsys.readouterr().out
