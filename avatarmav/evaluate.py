@@ -28,7 +28,7 @@ from .errors import AvatarMavError, RunError
 from .fileio import atomic_path, write_json
 from .model import AvatarField
 from .render import render_image
-from .train import RunConfig, load_avatar, load_checkpoint, psnr, resolve_device
+from .train import RunConfig, load_avatar, psnr, resolve_device
 
 EVAL_DIR = "eval"
 FRAMES_FILE = "frames.csv"
@@ -129,8 +129,7 @@ def _load_run(
     """The run's config, trained field, checkpoint step and dataset; RunError when any is missing."""
     if not run_dir.is_dir():
         raise RunError(f"run folder {run_dir} does not exist")
-    config, model = load_avatar(run_dir, device)
-    step = int(load_checkpoint(run_dir, torch.device("cpu"))["step"])
+    config, model, step = load_avatar(run_dir, device)
     dataset_path = Path(config.dataset)
     if not dataset_path.exists():
         raise RunError(

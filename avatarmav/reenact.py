@@ -183,7 +183,7 @@ class Avatar:
     @staticmethod
     def load(run_dir: Path, device: str = "auto", samples: int | None = None, progress: bool = True) -> "Avatar":
         dev = resolve_device(device)
-        config, field = load_avatar(Path(run_dir), dev)
+        config, field, _ = load_avatar(Path(run_dir), dev)
         try:
             dataset = load_dataset(Path(config.dataset), progress=progress)
         except DatasetError as exc:

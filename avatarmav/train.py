@@ -368,11 +368,11 @@ def load_checkpoint(run_dir: Path, device: torch.device) -> dict:
         raise RunError(f"cannot read {path}: {exc}") from None
 
 
-def load_avatar(run_dir: Path, device: torch.device) -> tuple[RunConfig, AvatarField]:
-    """The trained field of a run, for rendering and evaluation."""
+def load_avatar(run_dir: Path, device: torch.device) -> tuple[RunConfig, AvatarField, int]:
+    """The trained field of a run (in eval mode) with its config and checkpoint step, for rendering and evaluation."""
     config = load_run_config(run_dir)
     state = load_checkpoint(run_dir, device)
     model = AvatarField(config.model, state["model"]["bbox_min"], state["model"]["bbox_max"]).to(device)
     model.load_state_dict(state["model"])
-    return config, model.eval()
+    return config, model.eval(), int(state["step"])
 

@@ -153,7 +153,7 @@ def test_eval_writes_csv_summary_and_comparison(run, dataset, evaluated):
 
 
 def test_rendering_a_runs_own_eval_split_matches_what_eval_scores(run, dataset, evaluated):
-    config, model = load_avatar(run, torch.device("cpu"))
+    config, model, _ = load_avatar(run, torch.device("cpu"))
     data = load_dataset(dataset, progress=False)
     frame = data.eval_indices[1]
     render = render_image(
