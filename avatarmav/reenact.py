@@ -36,6 +36,7 @@ from tqdm import tqdm
 from .argtypes import positive_int
 from .dataset import TrackedDataset, load_dataset
 from .errors import AvatarMavError, DatasetError, RunError
+from .fileio import atomic_path
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
 from .render import render_image
@@ -342,11 +343,11 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
 
 def render_view(
     run_dir: Path, yaw: float = 0.0, pitch: float = 0.0, expression: str | int | torch.Tensor | None = None,
-    resolution: int | None = None, device: str = "auto",
+    resolution: int | None = None, device: str = "auto", samples: int | None = None,
 ) -> torch.Tensor:
     """``(H, W, 3)`` render from a free camera: yaw and pitch in degrees about the canonical origin, relative
     to the mean pose (:func:`view_pose`); expression as :meth:`Avatar.expression`."""
-    avatar = Avatar.load(run_dir, device, progress=False)
+    avatar = Avatar.load(run_dir, device, samples, progress=False)
     pose = view_pose(avatar.mean_pose, yaw, pitch)
     return avatar.render(avatar.intrinsics(resolution), pose, avatar.expression(expression))
 
@@ -394,6 +395,7 @@ def time_render(
 
 DRIVE_ONLY = ("frames", "head_motion", "side_by_side")
 ORBIT_ONLY = ("yaw", "pitch", "expression", "views")
+VIEW_ONLY = ("yaw", "pitch", "expression")  # --view: one free-camera image
 
 
 def _flag(name: str) -> str:
@@ -407,24 +409,41 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drive", metavar="DATASET", help="tracked dataset to drive the avatar with (the run's "
                         "own dataset: self reenactment)")
     parser.add_argument("--orbit", action="store_true", help="render a camera sweep around the head instead")
-    parser.add_argument("--out", required=True, metavar="OUT.mp4", help="video to write")
+    parser.add_argument("--view", action="store_true", help="render one image from a free camera at --yaw and "
+                        "--pitch degrees (default 0: the mean pose) instead; --out must be a .png")
+    parser.add_argument("--out", required=True, metavar="OUT.mp4", help="video to write (a .png with --view)")
     parser.add_argument("--frames", choices=("eval", "all"), help="with --drive: the held-out frames or all "
                         "(default: eval for self reenactment, all for another dataset)")
     parser.add_argument("--head-motion", action=argparse.BooleanOptionalAction, help="with --drive: apply the "
                         "driver's head motion (default for self reenactment) or keep the avatar's mean pose")
     parser.add_argument("--side-by-side", action="store_true", default=None, help="with --drive: the driver's "
                         "frame on the left")
-    parser.add_argument("--yaw", type=float, help="with --orbit: yaw amplitude, degrees (default: 30; positive "
-                        "shows the head's left side)")
-    parser.add_argument("--pitch", type=float, help="with --orbit: pitch amplitude, degrees (default: 10)")
-    parser.add_argument("--expression", help="with --orbit: 'neutral' (default) or a frame index of the avatar's "
-                        "dataset")
+    parser.add_argument("--yaw", type=float, help="with --orbit: yaw amplitude (default: 30), with --view: yaw "
+                        "(default: 0), degrees; positive shows the head's left side")
+    parser.add_argument("--pitch", type=float, help="with --orbit: pitch amplitude (default: 10), with --view: "
+                        "pitch (default: 0), degrees; positive looks from above")
+    parser.add_argument("--expression", help="with --orbit or --view: 'neutral' (default) or a frame index of the "
+                        "avatar's dataset")
     parser.add_argument("--views", type=positive_int, help="with --orbit: number of frames (default: 60)")
     parser.add_argument("--png-dir", metavar="DIR", help="also write every frame as a PNG into DIR")
     parser.add_argument("--resolution", type=positive_int, help="output width in pixels (default: the run's "
                         "final training width; at most the dataset's)")
     parser.add_argument("--samples", type=positive_int, help="samples per ray (default: the run's)")
     parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise AvatarMavError(f"--view writes one image: --out must be a .png file, got {out}")
+    if args.png_dir is not None:
+        raise AvatarMavError("--png-dir cannot be used with --view (--out is the PNG)")
+    image = render_view(Path(args.run), args.yaw or 0.0, args.pitch or 0.0, _orbit_expression(args.expression),
+                        args.resolution, args.device, args.samples)
+    with atomic_path(out) as tmp:
+        Image.fromarray(_to_uint8(image)).save(tmp, format="PNG")
+    print(f"wrote {out} ({image.shape[1]}x{image.shape[0]} px, yaw {args.yaw or 0.0:g}, pitch {args.pitch or 0.0:g})")
+    return 0
 
 
 def _orbit_expression(text: str | None) -> str | int | None:
@@ -436,12 +455,16 @@ def _orbit_expression(text: str | None) -> str | int | None:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    if (args.drive is None) == (not args.orbit):
-        raise AvatarMavError("give exactly one of --drive DATASET and --orbit")
-    wrong = DRIVE_ONLY if args.orbit else ORBIT_ONLY
-    given = [_flag(name) for name in wrong if getattr(args, name) is not None]
+    modes = [flag for flag, on in (("--drive", args.drive is not None), ("--orbit", args.orbit), ("--view", args.view))
+             if on]
+    if len(modes) != 1:
+        raise AvatarMavError("give exactly one of --drive DATASET, --orbit and --view")
+    allowed = {"--drive": DRIVE_ONLY, "--orbit": ORBIT_ONLY, "--view": VIEW_ONLY}[modes[0]]
+    given = [_flag(name) for name in DRIVE_ONLY + ORBIT_ONLY if name not in allowed and getattr(args, name) is not None]
     if given:
-        raise AvatarMavError(f"{', '.join(given)} cannot be used with {'--orbit' if args.orbit else '--drive'}")
+        raise AvatarMavError(f"{', '.join(given)} cannot be used with {modes[0]}")
+    if args.view:
+        return _cmd_view(args)
     common = {"resolution": args.resolution, "samples": args.samples, "device": args.device, "png_dir": args.png_dir}
     if args.orbit:
         report = render_orbit(

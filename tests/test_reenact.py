@@ -264,7 +264,8 @@ def parse(*argv) -> argparse.Namespace:
 @pytest.mark.parametrize(
     "extra, message",
     [
-        ([], "exactly one of --drive DATASET and --orbit"),
+        ([], "exactly one of --drive DATASET, --orbit and --view"),
+        (["--view", "--views", "5"], "--views cannot be used with --view"),
         (["--orbit", "--drive", "D"], "exactly one of"),
         (["--orbit", "--frames", "all", "--side-by-side"], "--frames, --side-by-side cannot be used with --orbit"),
         (["--drive", "D", "--yaw", "10", "--views", "5"], "--yaw, --views cannot be used with --drive"),
@@ -282,3 +283,15 @@ def test_command_renders_an_orbit(trained, tmp_path, capsys):
     assert cmd_render(args) == 0
     assert probe_video(tmp_path / "o.mp4").frame_count == 2
     assert "wrote 2 frames" in capsys.readouterr().out
+
+
+def test_command_renders_one_free_view(trained, tmp_path):
+    _, run = trained
+    out = tmp_path / "view.png"
+    assert cmd_render(parse(run, "--view", "--yaw", 20, "--out", out, "--device", "cpu")) == 0
+    image = np.asarray(Image.open(out))
+    expected = render_view(run, yaw=20.0, device="cpu")
+    assert image.shape == tuple(expected.shape)
+    assert np.abs(image.astype(int) - (expected.numpy() * 255).round().astype(int)).max() <= 1
+    with pytest.raises(AvatarMavError, match="must be a .png"):
+        cmd_render(parse(run, "--view", "--out", tmp_path / "view.mp4"))
