@@ -97,6 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avatarmav",
         description="Fast 3D head avatars from a monocular portrait video (AvatarMAV: motion-aware neural voxels).",
+        epilog="typical use:\n"
+        "  avatarmav preprocess my_video.mp4 my_data     # video -> tracked dataset (check my_data/contact_sheet.png)\n"
+        "  avatarmav train my_data my_run --preset cpu   # about 6 minutes on 2 CPU cores\n"
+        "  avatarmav eval my_run                         # PSNR / SSIM on the held-out frames\n"
+        "  avatarmav render my_run --orbit --out orbit.mp4\n"
+        "'avatarmav COMMAND --help' explains each command.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"avatarmav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
