@@ -1,4 +1,4 @@
-"""argparse value types that reject impossible numbers with a clear message."""
+"""argparse value types that reject impossible numbers with a clear message, and options shared by commands."""
 
 from __future__ import annotations
 
@@ -24,3 +24,11 @@ def positive_float(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
+
+
+def add_rendering_options(parser: argparse.ArgumentParser) -> None:
+    """``--resolution``, ``--samples`` and ``--device``: how the commands that render a run render it."""
+    parser.add_argument("--resolution", type=positive_int, help="image width in pixels (default: the run's final "
+                        "training width; at most the dataset's)")
+    parser.add_argument("--samples", type=positive_int, help="samples per ray (default: the run's)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")

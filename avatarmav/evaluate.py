@@ -28,6 +28,7 @@ from .errors import AvatarMavError, RunError
 from .fileio import atomic_path, write_json
 from .model import AvatarField
 from .render import render_image
+from .argtypes import add_rendering_options
 from .train import RunConfig, load_avatar, psnr, resolve_device
 
 EVAL_DIR = "eval"
@@ -247,10 +248,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``avatarmav eval`` (values are checked by :func:`evaluate_run`)."""
     parser.add_argument("run", metavar="RUN", help="trained run folder (its config.json names the dataset)")
-    parser.add_argument("--resolution", type=int, help="image width in px (default: the run's final training "
-                        "resolution; at most the dataset's)")
-    parser.add_argument("--samples", type=int, help="samples per ray (default: the run's)")
-    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+    add_rendering_options(parser)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

@@ -33,7 +33,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from .argtypes import positive_int
+from .argtypes import add_rendering_options, positive_int
 from .dataset import TrackedDataset, load_dataset
 from .errors import AvatarMavError, DatasetError, RunError
 from .fileio import atomic_path
@@ -426,10 +426,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         "avatar's dataset")
     parser.add_argument("--views", type=positive_int, help="with --orbit: number of frames (default: 60)")
     parser.add_argument("--png-dir", metavar="DIR", help="also write every frame as a PNG into DIR")
-    parser.add_argument("--resolution", type=positive_int, help="output width in pixels (default: the run's "
-                        "final training width; at most the dataset's)")
-    parser.add_argument("--samples", type=positive_int, help="samples per ray (default: the run's)")
-    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+    add_rendering_options(parser)
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
