@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 from . import __version__
@@ -20,6 +19,22 @@ def cmd_synth(args: argparse.Namespace) -> int:
     cfg = SynthConfig(frames=args.frames, size=args.size, seed=args.seed)
     write_synthetic_dataset(cfg, Path(args.out), overwrite=args.overwrite)
     print(f"wrote a synthetic dataset of {cfg.frames} frames at {cfg.size}x{cfg.size} px to {args.out}")
+    return 0
+
+
+def cmd_clip(args: argparse.Namespace) -> int:
+    from .talking import TalkingConfig, write_talking_video
+
+    cfg = TalkingConfig(seed=args.seed, seconds=args.seconds)
+    frames = write_talking_video(Path(args.out), cfg)
+    print(f"wrote {frames} frames ({cfg.seconds:g} s at {cfg.fps:g} fps) to {args.out}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    print(f"wrote {write_report(Path(args.run), Path(args.out) if args.out else None)}")
     return 0
 
 
@@ -52,8 +67,7 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .model import ModelConfig
-    from .train import PRESET_MOTION, PRESETS, RunConfig, Trainer, resolve_device
+    from .train import RunConfig, Trainer, resolve_device
 
     device = resolve_device(args.device)
     if args.resume:
@@ -70,14 +84,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         if args.dataset is None:
             raise AvatarMavError("give a DATASET folder to train on (or --resume to continue a run)")
-        preset = args.preset or "paper"
-        train_cfg = PRESETS[preset]
-        overrides = {"iterations": args.iterations, "rays_per_batch": args.rays, "samples_per_ray": args.samples,
-                     "seed": args.seed, "checkpoint_every": args.checkpoint_every}
-        train_cfg = replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
-        config = RunConfig(
-            dataset=str(Path(args.dataset).resolve()), preset=preset,
-            model=ModelConfig(motion=args.motion or PRESET_MOTION[preset]), train=train_cfg,
+        config = RunConfig.from_preset(
+            Path(args.dataset), args.preset or "paper", args.motion, iterations=args.iterations,
+            rays_per_batch=args.rays, samples_per_ray=args.samples, seed=args.seed,
+            checkpoint_every=args.checkpoint_every,
         )
         trainer = Trainer.create(Path(args.dataset), Path(args.run), config, device)
     reason = trainer.train(max_minutes=args.max_minutes)
@@ -98,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="avatarmav",
         description="Fast 3D head avatars from a monocular portrait video (AvatarMAV: motion-aware neural voxels).",
         epilog="typical use:\n"
+        "  avatarmav demo demo                           # the whole tool on a built-in clip: open demo/report.html\n"
+        "  avatarmav run my_video.mp4 my_avatar          # the same on your own video\n"
+        "or stage by stage:\n"
         "  avatarmav preprocess my_video.mp4 my_data     # video -> tracked dataset (check my_data/contact_sheet.png)\n"
         "  avatarmav train my_data my_run --preset cpu   # about 6 minutes on 2 CPU cores\n"
         "  avatarmav eval my_run                         # PSNR / SSIM on the held-out frames\n"
@@ -107,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avatarmav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_pipeline_commands(sub)
 
     p = sub.add_parser(
         "synth", help="write a synthetic tracked dataset with known ground truth",
@@ -189,7 +203,61 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_render_arguments(p)
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser(
+        "report", help="write a self-contained HTML report of a run",
+        description="One HTML file with everything known about RUN: input stills, matte and tracking overlay, "
+        "the training curve (PSNR against seconds), the eval table and comparison grid, and the videos in "
+        "RUN/renders/, all embedded (docs/pipeline.md).",
+    )
+    p.add_argument("run", metavar="RUN", help="run folder")
+    p.add_argument("--out", metavar="REPORT.html", help="file to write (default: RUN/report.html)")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "clip", help="write the built-in talking-astronaut clip (the demo's input) as an mp4",
+        description="Animate scikit-image's astronaut photograph (public domain) into a talking clip by "
+        "landmark-driven warping: speech-like mouth, blinks, brow raises, a smile, small head turns and nods. "
+        "The same seed gives the same clip.",
+    )
+    p.add_argument("out", metavar="OUT.mp4", help="video to write")
+    p.add_argument("--seed", type=int, default=0, help="motion seed (default: 0)")
+    p.add_argument("--seconds", type=positive_float, default=8.0, help="length (default: 8)")
+    p.set_defaults(func=cmd_clip)
     return parser
+
+
+def _add_pipeline_commands(sub) -> None:
+    from .pipeline import DemoConfig, PipelineConfig, add_pipeline_arguments, cmd_demo, cmd_run
+
+    p = sub.add_parser(
+        "demo", help="the whole tool on a built-in talking clip, no input needed (start here)",
+        description="Make a talking clip of scikit-image's astronaut photograph, preprocess it, train an avatar "
+        "(cpu preset: at most 8 minutes of training on a CPU), evaluate it, render a self reenactment, a yaw "
+        "sweep and the avatar driven by a second motion, and write OUT/report.html. About 10 minutes on 2 CPU "
+        "cores. Run the same command again to continue after a stop (docs/pipeline.md).",
+    )
+    p.add_argument("out", metavar="OUT", help="folder to create")
+    p.add_argument("--seed", type=int, default=0, help="motion seed of the clip (default: 0)")
+    p.add_argument("--seconds", type=positive_float, default=DemoConfig.seconds, help="length of the clip "
+                   f"(default: {DemoConfig.seconds:g})")
+    p.add_argument("--drive", default="auto", metavar="VIDEO", help="video whose expressions drive the avatar: a "
+                   "path, 'synthetic' (a second synthetic motion) or 'auto' (default: a video of "
+                   "../shared/data/videos when there is one, else synthetic)")
+    add_pipeline_arguments(p, DemoConfig().pipeline)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser(
+        "run", help="your video -> avatar, evaluation, rendered videos and an HTML report, in one command",
+        description="preprocess + train + eval + render + report into OUT: OUT/data (tracked dataset), OUT/run "
+        "(the avatar, eval/ and renders/), OUT/report.html with the timings of every stage. Run the same command "
+        "again to continue after a stop (docs/pipeline.md).",
+    )
+    p.add_argument("video", metavar="VIDEO", help="portrait video (mp4, mov, webm, ...)")
+    p.add_argument("out", metavar="OUT", help="folder to create")
+    p.add_argument("--drive", metavar="VIDEO", help="also render the avatar driven by this video's expressions")
+    add_pipeline_arguments(p, PipelineConfig())
+    p.set_defaults(func=cmd_run)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -198,7 +266,10 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except AvatarMavError as exc:
         print(f"avatarmav: error: {exc}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return getattr(exc, "exit_code", EXIT_USER_ERROR)
+    except KeyboardInterrupt:
+        print("avatarmav: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

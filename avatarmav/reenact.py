@@ -69,6 +69,7 @@ class DriveConfig(RenderConfig):
     frames: str | None = None  # "eval" | "all"; None: "eval" for self reenactment, "all" for another driver
     head_motion: bool | None = None  # None: True for self reenactment (own poses), False for another driver
     side_by_side: bool = False  # the driver's ground-truth frame on the left, resized to the render's size
+    max_frames: int | None = None  # render only the first this many of the selected frames
 
 
 # ---------------------------------------------------------------------------------------------- poses
@@ -315,7 +316,7 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     intr = avatar.intrinsics(cfg.resolution)
     same = Path(drive_dataset_dir).resolve() == avatar.dataset_dir.resolve()
     driver = avatar.dataset if same else load_dataset(Path(drive_dataset_dir), progress=cfg.progress)
-    indices = _frame_selection(driver, cfg.frames or ("eval" if same else "all"))
+    indices = _frame_selection(driver, cfg.frames or ("eval" if same else "all"))[: cfg.max_frames]
     expressions, mode = driving_expressions(avatar, driver, Path(drive_dataset_dir), same)
     head_motion = same if cfg.head_motion is None else cfg.head_motion
     if not head_motion:
@@ -393,7 +394,7 @@ def time_render(
 
 # ---------------------------------------------------------------------------------------------- command line
 
-DRIVE_ONLY = ("frames", "head_motion", "side_by_side")
+DRIVE_ONLY = ("frames", "head_motion", "side_by_side", "max_frames")
 ORBIT_ONLY = ("yaw", "pitch", "expression", "views")
 VIEW_ONLY = ("yaw", "pitch", "expression")  # --view: one free-camera image
 
@@ -418,6 +419,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         "driver's head motion (default for self reenactment) or keep the avatar's mean pose")
     parser.add_argument("--side-by-side", action="store_true", default=None, help="with --drive: the driver's "
                         "frame on the left")
+    parser.add_argument("--max-frames", type=positive_int, help="with --drive: render only the first N of "
+                        "those frames")
     parser.add_argument("--yaw", type=float, help="with --orbit: yaw amplitude (default: 30), with --view: yaw "
                         "(default: 0), degrees; positive shows the head's left side")
     parser.add_argument("--pitch", type=float, help="with --orbit: pitch amplitude (default: 10), with --view: "
@@ -471,7 +474,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         )
     else:
         cfg = DriveConfig(**common, frames=args.frames, head_motion=args.head_motion,
-                          side_by_side=bool(args.side_by_side))
+                          side_by_side=bool(args.side_by_side), max_frames=args.max_frames)
         report = render_driven(Path(args.run), Path(args.drive), Path(args.out), cfg)
     print(f"wrote {report['frames']} frames to {report['out']} ({report['ms_per_frame']:.0f} ms per frame)")
     return 0

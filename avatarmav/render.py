@@ -97,6 +97,31 @@ def composite(
     return color, alpha, weights
 
 
+def _query_samples(
+    field: AvatarField, points: torch.Tensor, dirs: torch.Tensor, expression: torch.Tensor, skip_empty: bool
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The field at ``(R, S, 3)`` samples of rays with ``(R, 3)`` directions: ``rgb`` ``(R, S, 3)``,
+    ``density`` ``(R, S)`` and offset lengths ``(R, S)``.
+
+    With ``skip_empty`` and an active occupancy grid, only samples in occupied cells are evaluated; the others
+    get zero density (and colour, offsets), which composites exactly like an empty sample.
+    """
+    n_rays, n_samples = points.shape[:2]
+    occupancy = field.occupancy
+    if not (skip_empty and occupancy.active):
+        out = field(points, dirs, expression)
+        return (out.rgb.view(n_rays, n_samples, 3), out.density.view(n_rays, n_samples),
+                out.offsets.norm(dim=-1).view(n_rays, n_samples))
+    keep = occupancy.query(points).view(-1).nonzero().squeeze(-1)
+    out = field(points.reshape(-1, 3)[keep], dirs, expression, ray_index=keep // n_samples)
+
+    def dense(values: torch.Tensor) -> torch.Tensor:
+        full = values.new_zeros(n_rays * n_samples, *values.shape[1:]).index_copy(0, keep, values)
+        return full.view(n_rays, n_samples, *values.shape[1:])
+
+    return dense(out.rgb), dense(out.density), dense(out.offsets.norm(dim=-1))
+
+
 def render_rays(
     field: AvatarField,
     rays: Rays,
@@ -104,18 +129,55 @@ def render_rays(
     n_samples: int,
     stratified: bool = False,
     generator: torch.Generator | None = None,
+    skip_empty: bool = True,
 ) -> RenderOutput:
-    """Render rays that cross the canonical box, for one frame's ``(E,)`` expression."""
+    """Render rays that cross the canonical box, for one frame's ``(E,)`` expression (differentiable).
+
+    ``skip_empty``: evaluate only samples in occupied cells of the field's occupancy grid (once it is active).
+    """
     t, deltas = sample_along_rays(rays.near, rays.far, n_samples, stratified, generator)
     points = rays.origins[:, None, :] + t[..., None] * rays.dirs[:, None, :]  # (R, S, 3)
-    out = field(points, rays.dirs, expression)
-    n_rays = len(rays)
-    rgb, alpha, weights = composite(
-        out.rgb.reshape(n_rays, n_samples, 3), out.density.view(n_rays, n_samples), deltas
-    )
+    rgb_s, density, offset_lengths = _query_samples(field, points, rays.dirs, expression, skip_empty)
+    rgb, alpha, weights = composite(rgb_s, density, deltas)
     depth = (weights * t).sum(dim=-1) * rays.scale / alpha.clamp_min(1e-6)
-    offset_norms = out.offsets.norm(dim=-1).view(n_rays, n_samples).sum(dim=-1)
-    return RenderOutput(rgb=rgb, alpha=alpha, depth=torch.where(alpha > 1e-6, depth, 0.0), offset_norms=offset_norms)
+    return RenderOutput(rgb=rgb, alpha=alpha, depth=torch.where(alpha > 1e-6, depth, 0.0),
+                        offset_norms=offset_lengths.sum(dim=-1))
+
+
+@torch.no_grad()
+def render_rays_early_stop(
+    field: AvatarField, rays: Rays, expression: torch.Tensor, n_samples: int, min_transmittance: float = 1e-3,
+    segment: int = 16, skip_empty: bool = True,
+) -> RenderOutput:
+    """:func:`render_rays` (bin-centre samples, no gradients) front to back in segments of ``segment``
+    samples, dropping a ray once its transmittance is below ``min_transmittance`` (early ray termination).
+
+    The result differs from :func:`render_rays` by at most ``min_transmittance`` per channel: what a dropped
+    ray would still have gathered is taken as background. ``offset_norms`` is not computed (zeros).
+    """
+    t, deltas = sample_along_rays(rays.near, rays.far, n_samples, stratified=False)
+    n_rays = len(rays)
+    colour = t.new_zeros(n_rays, 3)
+    depth = t.new_zeros(n_rays)
+    transmittance = t.new_ones(n_rays)
+    alive = torch.arange(n_rays, device=t.device)
+    for start in range(0, n_samples, segment):
+        part = slice(start, start + segment)
+        ts, ds, sub = t[alive, part], deltas[alive, part], rays[alive]
+        points = sub.origins[:, None, :] + ts[..., None] * sub.dirs[:, None, :]
+        rgb_s, density, _ = _query_samples(field, points, sub.dirs, expression, skip_empty)
+        seg_rgb, seg_alpha, seg_weights = composite(rgb_s, density, ds, background=0.0)
+        before = transmittance[alive]
+        colour[alive] += before[:, None] * seg_rgb
+        depth[alive] += before * (seg_weights * ts).sum(dim=-1)
+        transmittance[alive] = before * (1.0 - seg_alpha)
+        alive = alive[transmittance[alive] > min_transmittance]
+        if alive.numel() == 0:
+            break
+    alpha = 1.0 - transmittance
+    depth = depth * rays.scale / alpha.clamp_min(1e-6)
+    return RenderOutput(rgb=colour + transmittance[:, None], alpha=alpha,
+                        depth=torch.where(alpha > 1e-6, depth, 0.0), offset_norms=torch.zeros_like(alpha))
 
 
 @torch.no_grad()
@@ -126,9 +188,12 @@ def render_image(
     expression: torch.Tensor,
     n_samples: int = 64,
     chunk: int = 8192,
+    fast: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Render a full ``intr.height x intr.width`` image in chunks of rays (bounded memory).
 
+    ``fast``: empty-space skipping and early ray termination (:func:`render_rays_early_stop`); without it,
+    every sample is evaluated (:func:`render_rays`, the reference).
     Returns ``rgb`` ``(H, W, 3)``, ``alpha`` ``(H, W)`` and ``depth`` ``(H, W)`` on the field's device; pixels
     whose ray misses the canonical box are white with zero alpha and depth.
     """
@@ -141,6 +206,9 @@ def render_image(
     depth = torch.zeros(h * w, device=device)
     for start in range(0, hit_idx.numel(), chunk):
         idx = hit_idx[start : start + chunk]
-        out = render_rays(field, rays[idx], expression, n_samples)
+        if fast:
+            out = render_rays_early_stop(field, rays[idx], expression, n_samples)
+        else:
+            out = render_rays(field, rays[idx], expression, n_samples, skip_empty=False)
         rgb[idx], alpha[idx], depth[idx] = out.rgb, out.alpha, out.depth
     return {"rgb": rgb.view(h, w, 3), "alpha": alpha.view(h, w), "depth": depth.view(h, w)}

@@ -25,6 +25,7 @@ from .errors import RunError
 from .fileio import atomic_path, write_json
 from .geometry import pixel_grid
 from .model import AvatarField, ModelConfig
+from .model.occupancy import OccupancyConfig, refresh_occupancy
 from .render import frame_rays, render_image, render_rays
 
 CONFIG_FILE = "config.json"
@@ -54,6 +55,8 @@ class TrainConfig:
     checkpoint_every: int = 500
     checkpoint_minutes: float = 2.0  # also checkpoint at least this often
     seed: int = 0
+    # empty-space skipping (model/occupancy.py); None: every sample is evaluated (the plain version)
+    occupancy: OccupancyConfig | None = field(default_factory=OccupancyConfig)
 
     def resolution_at(self, step: int, native_width: int) -> int:
         """Training image width at ``step``, never above the dataset's own (upsampled targets add nothing)."""
@@ -88,11 +91,21 @@ class RunConfig:
         return asdict(self)
 
     @staticmethod
+    def from_preset(dataset: Path, preset: str, motion: str | None = None, **overrides) -> "RunConfig":
+        """A preset's recipe with the given :class:`TrainConfig` fields replaced (None values are ignored) and
+        the preset's motion variant unless ``motion`` names one."""
+        train_cfg = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
+        return RunConfig(dataset=str(Path(dataset).resolve()), preset=preset,
+                         model=ModelConfig(motion=motion or PRESET_MOTION[preset]), train=train_cfg)
+
+    @staticmethod
     def from_json(data: dict) -> "RunConfig":
         try:
             train = dict(data["train"])
             train["lr_milestones"] = tuple(train["lr_milestones"])
             train["resolution_schedule"] = tuple(tuple(p) for p in train["resolution_schedule"])
+            if train.get("occupancy", {}) is not None:  # absent in runs made before it existed: the default
+                train["occupancy"] = OccupancyConfig(**train.get("occupancy", {}))
             return RunConfig(
                 dataset=data["dataset"], preset=data["preset"], model=ModelConfig(**data["model"]),
                 train=TrainConfig(**train),
@@ -182,7 +195,7 @@ class Trainer:
 
     def load_checkpoint(self) -> None:
         state = load_checkpoint(self.run_dir, self.device)
-        self.model.load_state_dict(state["model"])
+        load_model_state(self.model, state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.generator.set_state(state["generator"])
@@ -243,7 +256,7 @@ class Trainer:
             part = slice(start, start + chunk)
             out = render_rays(
                 self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
-                generator=self._device_generator(),
+                generator=self._device_generator(), skip_empty=cfg.occupancy is not None,
             )
             # eq. 8: L1 over colour channels + lambda * sum over samples of ||delta x||, averaged over rays
             residual = out.rgb - target[part]
@@ -254,7 +267,17 @@ class Trainer:
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
+        occ = cfg.occupancy
+        if occ is not None and self.step >= occ.warmup and self.step % occ.update_every == 0:
+            self.update_occupancy()
         return {"loss": loss_sum, "psnr": psnr(squared_error / (3 * n_rays)), "resolution": width}
+
+    def update_occupancy(self) -> None:
+        """Refresh the occupancy grid from the field and a few random training expressions."""
+        occ, train = self.config.train.occupancy, self.dataset.train_indices
+        picks = torch.randint(len(train), (occ.expressions,), generator=self.generator).tolist()
+        thetas = self.dataset.expressions[[train[i] for i in picks]].to(self.device)
+        refresh_occupancy(self.model, thetas, occ, self.generator)
 
     def ray_chunk(self) -> int:
         chunk = self.config.train.ray_chunk
@@ -368,11 +391,19 @@ def load_checkpoint(run_dir: Path, device: torch.device) -> dict:
         raise RunError(f"cannot read {path}: {exc}") from None
 
 
+def load_model_state(model: AvatarField, state: dict) -> None:
+    """Load a checkpoint's model state; one written before the occupancy grid existed leaves it inactive."""
+    result = model.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith("occupancy.")]
+    if missing or result.unexpected_keys:
+        raise RunError(f"the checkpoint does not fit the model: missing {missing}, unexpected {result.unexpected_keys}")
+
+
 def load_avatar(run_dir: Path, device: torch.device) -> tuple[RunConfig, AvatarField, int]:
     """The trained field of a run (in eval mode) with its config and checkpoint step, for rendering and evaluation."""
     config = load_run_config(run_dir)
     state = load_checkpoint(run_dir, device)
     model = AvatarField(config.model, state["model"]["bbox_min"], state["model"]["bbox_max"]).to(device)
-    model.load_state_dict(state["model"])
+    load_model_state(model, state["model"])
     return config, model.eval(), int(state["step"])
 

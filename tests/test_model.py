@@ -152,12 +152,32 @@ def test_block_split_does_not_change_the_result(monkeypatch):
     for p in field.parameters():
         torch.nn.init.normal_(p, std=0.3)
     points, dirs, theta = torch.rand(8, 5, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(8, 3)), torch.randn(5)
-    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device: 1)
+    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device, pad=False: 1)
     one = field(points, dirs, theta)
-    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device: 4)
+    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device, pad=False: 4)
     four = field(points, dirs, theta)
     for a, b in ((one.rgb, four.rgb), (one.density, four.density), (one.offsets, four.offsets)):
         assert torch.allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize("blocks", [1, 4])
+def test_samples_named_by_ray_index_match_the_same_samples_in_ray_order(monkeypatch, blocks):
+    """The empty-space-skipping path (any samples, each with its ray's index; padded to the blocks) gives what
+    the dense path gives for the same samples."""
+    torch.manual_seed(6)
+    field = AvatarField(ModelConfig(motion="sum", **SMALL), torch.tensor([-1.0] * 3), torch.tensor([1.0] * 3))
+    for p in field.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    points, dirs, theta = torch.rand(8, 5, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(8, 3)), torch.randn(5)
+    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device, pad=False: blocks)
+    dense = field(points, dirs, theta)
+    keep = torch.tensor([0, 3, 4, 9, 17, 18, 22, 31, 38])  # 9 of 40 samples: not a multiple of 4 blocks
+    sparse = field(points.reshape(-1, 3)[keep], dirs, theta, ray_index=keep // 5)
+    for a, b in ((dense.rgb[keep], sparse.rgb), (dense.density[keep], sparse.density),
+                 (dense.offsets[keep], sparse.offsets)):
+        assert a.shape == b.shape and torch.allclose(a, b, atol=1e-5)
+    none = field(points.reshape(-1, 3)[:0], dirs, theta, ray_index=keep[:0])
+    assert none.rgb.shape == (0, 3) and none.density.shape == (0,)
 
 
 def test_unknown_variant_is_refused():

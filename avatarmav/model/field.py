@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from .encoding import encoded_dim, positional_encoding
 from .grids import grid_vertices, multi_distance_sample, normalise_points, sample_blocks, sample_grid
+from .occupancy import OccupancyGrid
 
 MotionKind = Literal["concat", "sum", "mlp", "direct", "none"]
 MOTION_KINDS: tuple[str, ...] = ("concat", "sum", "mlp", "direct", "none")
@@ -50,6 +51,7 @@ class ModelConfig:
     deform_mlp_depth: int = 3
     sum_offset_scale: float = 0.1  # the "sum" variant scales f_d's output, as the authors' code does
     density_shift: float = -1.0  # sigma = softplus(raw + shift): a thin fog at start, no dead ReLU
+    occupancy_resolution: int = 64  # cells per axis of the empty-space-skipping grid (occupancy.py)
 
     def __post_init__(self) -> None:
         if self.motion not in MOTION_KINDS:
@@ -81,8 +83,11 @@ class MLP(nn.Module):
             nn.init.zeros_(self.layers[-1].bias)
 
     def forward(
-        self, x: torch.Tensor, ray_input: torch.Tensor | None = None, cond: torch.Tensor | None = None
+        self, x: torch.Tensor, ray_input: torch.Tensor | None = None, cond: torch.Tensor | None = None,
+        ray_index: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """``x`` ``(B, D_in, N)``. ``ray_input``: ``(B, D_ray, R)`` with the ``N / R`` samples of each ray
+        consecutive, or, with ``ray_index`` ``(B, N)`` (the ray of each sample), ``(1, D_ray, R)`` for all rays."""
         first = self.layers[0]
         d, r = self.in_dim, self.ray_dim
         bias = first.bias
@@ -93,8 +98,11 @@ class MLP(nn.Module):
         else:
             per_ray = torch.baddbmm(bias[:, None], _batched(first.weight[:, d : d + r], ray_input), ray_input)
             h = _batched(first.weight[:, :d], x) @ x
-            blocks, width, n = h.shape
-            h = (h.view(blocks, width, per_ray.shape[2], -1) + per_ray[..., None]).view(blocks, width, n)
+            if ray_index is not None:  # gather each sample's ray bias: (width, B, N) -> (B, width, N)
+                h = h + per_ray[0][:, ray_index].transpose(0, 1)
+            else:
+                blocks, width, n = h.shape
+                h = (h.view(blocks, width, per_ray.shape[2], -1) + per_ray[..., None]).view(blocks, width, n)
         for layer in self.layers[1:]:
             h = torch.baddbmm(layer.bias[:, None], _batched(layer.weight, h), torch.relu_(h))
         return h
@@ -200,6 +208,7 @@ class AvatarField(nn.Module):
             encoded_dim(feat_dim, cfg.n_freqs), cfg.mlp_width, cfg.mlp_depth, 4,
             ray_dim=encoded_dim(3, cfg.n_freqs), cond_dim=cfg.expression_dim,
         )
+        self.occupancy = OccupancyGrid(cfg.occupancy_resolution, self.bbox_min, self.bbox_max)
 
     def grid_parameters(self) -> list[nn.Parameter]:
         """Voxel grids (learning rate 1e-2 in the paper); :meth:`mlp_parameters` are the rest (1e-3)."""
@@ -214,36 +223,85 @@ class AvatarField(nn.Module):
         weights = torch.cat([expression.new_ones(1), expression]).repeat_interleave(self.cfg.appearance_channels)
         return self.appearance * weights[:, None, None, None]
 
-    def forward(self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor) -> FieldOutput:
+    def forward(
+        self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+        ray_index: torch.Tensor | None = None,
+    ) -> FieldOutput:
         """Query the field at the samples of a bundle of rays.
 
         Args:
-            points_can: ``(R, S, 3)`` canonical sample points, ``S`` per ray;
+            points_can: ``(R, S, 3)`` canonical sample points, ``S`` per ray, or ``(P, 3)`` samples of any
+                rays with ``ray_index`` ``(P,)`` naming the ray of each (after empty-space skipping);
             dirs_can: ``(R, 3)`` unit view directions of the rays; expression: ``(E,)`` the frame's theta.
         Returns:
-            per-sample outputs, flattened to ``P = R * S`` samples in ray-major order.
+            per-sample outputs, ``P = R * S`` samples in ray-major order, or the ``P`` samples given.
         """
-        n_rays, n_samples = points_can.shape[:2]
-        blocks = sample_blocks(n_rays, points_can.device)
-        points_norm = normalise_points(points_can, self.bbox_min, self.bbox_max).reshape(blocks, -1, 3)
-        if self.motion is not None:
-            offsets = self.motion(points_norm, expression).transpose(1, 2)  # (B, N, 3)
-            # Offsets live in canonical units; the grids are sampled in normalised box coordinates.
-            warped_norm = points_norm + offsets * (2.0 / (self.bbox_max - self.bbox_min))
+        n_points = points_can.shape[0] if ray_index is not None else points_can.shape[0] * points_can.shape[1]
+        if n_points == 0:
+            empty = points_can.new_zeros(0, 3)
+            return FieldOutput(rgb=empty, density=points_can.new_zeros(0), offsets=empty)
+        if ray_index is None:  # the S samples of a ray stay together in one block, with their ray's direction
+            blocks = sample_blocks(points_can.shape[0], points_can.device)
+            dirs_blocks, index_blocks = dirs_can.reshape(blocks, -1, 3), None
         else:
-            offsets, warped_norm = torch.zeros_like(points_norm), points_norm
-        feats = multi_distance_sample(self.appearance_grid(expression), warped_norm, self.cfg.interp_levels)
-        n_freqs = self.cfg.n_freqs
-        dirs_enc = positional_encoding(dirs_can.reshape(blocks, -1, 3).transpose(1, 2), n_freqs)
-        # eq. 7: F_a(gamma(v_a), gamma(d), theta); d is per ray and theta per frame, so they enter as biases.
-        raw = self.f_a(positional_encoding(feats, n_freqs), ray_input=dirs_enc, cond=expression)  # (B, 4, N)
+            blocks = sample_blocks(n_points, points_can.device, pad=True)
+            dirs_blocks, index_blocks = dirs_can[None], _pad_to(ray_index, blocks).view(blocks, -1)
+        points_norm = _pad_to(normalise_points(points_can, self.bbox_min, self.bbox_max).reshape(-1, 3), blocks)
+        points_norm = points_norm.view(blocks, -1, 3)
+        offsets, warped_norm = self._warp(points_norm, expression)
+        raw = self._appearance(warped_norm, dirs_blocks, index_blocks, expression)
         inside = (warped_norm.abs() <= 1.0).all(dim=-1)  # (B, N): nothing exists outside the canonical box
         density = F.softplus(raw[:, 3] + self.cfg.density_shift) * inside
         return FieldOutput(
-            rgb=torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3),
-            density=density.reshape(-1),
-            offsets=offsets.reshape(-1, 3),
+            rgb=torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n_points],
+            density=density.reshape(-1)[:n_points],
+            offsets=offsets.reshape(-1, 3)[:n_points],
         )
+
+    def _warp(self, points_norm: torch.Tensor, expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, N, 3)`` normalised points -> canonical offsets ``(B, N, 3)`` and warped normalised points."""
+        if self.motion is None:
+            return torch.zeros_like(points_norm), points_norm
+        offsets = self.motion(points_norm, expression).transpose(1, 2)
+        # Offsets live in canonical units; the grids are sampled in normalised box coordinates.
+        return offsets, points_norm + offsets * (2.0 / (self.bbox_max - self.bbox_min))
+
+    def _appearance(self, warped_norm: torch.Tensor, dirs_blocks: torch.Tensor, index_blocks: torch.Tensor | None,
+                    expression: torch.Tensor) -> torch.Tensor:
+        """Raw ``(B, 4, N)`` output of F_a at warped normalised points (eq. 7: F_a(gamma(v_a), gamma(d), theta);
+        d is per ray and theta per frame, so they enter as biases)."""
+        n_freqs = self.cfg.n_freqs
+        feats = multi_distance_sample(self.appearance_grid(expression), warped_norm, self.cfg.interp_levels)
+        dirs_enc = positional_encoding(dirs_blocks.transpose(1, 2), n_freqs)
+        return self.f_a(positional_encoding(feats, n_freqs), ray_input=dirs_enc, cond=expression,
+                        ray_index=index_blocks)
+
+    @torch.no_grad()
+    def motion_offsets(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        """``(P, 3)`` canonical points -> ``(P, 3)`` motion offsets for one expression (zeros without motion)."""
+        n = points_can.shape[0]
+        blocks = sample_blocks(n, points_can.device, pad=True)
+        points_norm = _pad_to(normalise_points(points_can, self.bbox_min, self.bbox_max), blocks).view(blocks, -1, 3)
+        return self._warp(points_norm, expression)[0].reshape(-1, 3)[:n]
+
+    @torch.no_grad()
+    def appearance_density(self, points_can: torch.Tensor, dirs_can: torch.Tensor,
+                           expression: torch.Tensor) -> torch.Tensor:
+        """``(P,)`` density of the canonical appearance at ``(P, 3)`` points (no motion applied), seen along
+        ``(P, 3)`` directions with one expression: what the occupancy grid keeps."""
+        n = points_can.shape[0]
+        blocks = sample_blocks(n, points_can.device, pad=True)
+        points_norm = _pad_to(normalise_points(points_can, self.bbox_min, self.bbox_max), blocks).view(blocks, -1, 3)
+        index = _pad_to(torch.arange(n, device=points_can.device), blocks).view(blocks, -1)
+        raw = self._appearance(points_norm, dirs_can[None], index, expression)
+        inside = (points_norm.abs() <= 1.0).all(dim=-1)
+        return (F.softplus(raw[:, 3] + self.cfg.density_shift) * inside).reshape(-1)[:n]
+
+
+def _pad_to(values: torch.Tensor, blocks: int) -> torch.Tensor:
+    """Repeat the last row of ``values`` until its length divides into ``blocks`` equal blocks."""
+    pad = (-values.shape[0]) % blocks
+    return values if pad == 0 else torch.cat([values, values[-1:].expand(pad, *values.shape[1:])])
 
 
 def _is_grid(name: str) -> bool:

@@ -60,9 +60,10 @@ def grid_vertices(cells: int, levels: int) -> int:
     return cells + 1
 
 
-def sample_blocks(n_rays: int, device: torch.device) -> int:
-    """How many blocks to split ``n_rays`` rays into (see the module docstring)."""
+def sample_blocks(n_items: int, device: torch.device, pad: bool = False) -> int:
+    """How many blocks to split ``n_items`` rays or samples into (see the module docstring). Without ``pad``
+    the items must divide evenly (else one block); with it the caller pads them to a multiple."""
     if device.type != "cpu":
         return 1
     threads = torch.get_num_threads()
-    return threads if n_rays % threads == 0 else 1
+    return threads if pad or n_items % threads == 0 else 1

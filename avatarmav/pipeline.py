@@ -1,0 +1,336 @@
+"""``avatarmav run VIDEO OUT`` and ``avatarmav demo OUT``: every stage in one command (docs/pipeline.md).
+
+The stages are the same functions as the single commands (preprocess, train, eval, render, report) and talk
+through the same files. OUT holds::
+
+    input.mp4      demo only: the built-in talking-astronaut clip (talking.py)
+    driver.mp4     demo only, when no video of ../shared/data/videos is found: a second synthetic motion
+    data/          the tracked dataset of the video
+    driver/        the tracked dataset of the driving video (when there is one)
+    run/           the training run, with eval/ and renders/ (self.mp4, orbit.mp4, driven.mp4, index.json)
+    pipeline.json  the settings, and per finished stage its seconds and result
+    report.html    the report (report.py), with the stage timings from pipeline.json
+
+A stage is recorded in ``pipeline.json`` only once it has finished, so the same command run again after a crash
+or Ctrl-C skips the finished stages and continues training from the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from .argtypes import positive_float, positive_int
+from .errors import AvatarMavError
+from .fileio import write_json
+from .prepare import PrepareConfig, prepare_dataset
+from .preprocess import PreprocessConfig
+from .train import CONFIG_FILE, RunConfig, Trainer, resolve_device
+
+STATE_FILE = "pipeline.json"
+REPORT_FILE = "report.html"
+RUN_DIR, DATA_DIR, DRIVER_DIR = "run", "data", "driver"
+RENDERS_DIR = "renders"
+RENDER_INDEX = "index.json"  # in RUN/renders: caption and timing of each video, read by the report
+CPU_RENDER_WIDTH = 128  # default width of the rendered videos on a CPU: a frame costs seconds there
+SHARED_VIDEOS = Path("shared") / "data" / "videos"
+PREFERRED_DRIVER = "styletalk_Obama_clip1.mp4"  # a talking head, when the shared videos are there
+
+
+class PipelineInterrupted(AvatarMavError):
+    """Ctrl-C during training: the checkpoint is saved and the same command continues."""
+
+    exit_code = 130  # what a shell reports for Ctrl-C
+
+
+@dataclass
+class PipelineConfig:
+    """Settings of ``avatarmav run``; None means the stage's own default."""
+
+    size: int = 512  # side of the head crop, px (preprocess --size)
+    max_frames: int | None = None  # use at most this many frames of the video
+    preset: str | None = None  # None: 'cpu' on a CPU, 'paper' on a GPU
+    motion: str | None = None
+    iterations: int | None = None
+    rays: int | None = None
+    max_minutes: float | None = None  # training budget, minutes
+    render_resolution: int | None = None  # None: 128 px on a CPU, the training width on a GPU
+    samples: int | None = None
+    self_frames: int | None = None  # re-render at most this many held-out frames
+    orbit_views: int = 48
+    orbit_yaw: float = 20.0  # the clips turn less than 10 degrees: farther views blur
+    drive_video: str | None = None  # another video to drive the avatar with
+    drive_frames: int = 75  # frames of the driving video used
+    device: str = "auto"
+
+
+@dataclass
+class DemoConfig:
+    """Settings of ``avatarmav demo``: the built-in clip and the pipeline run on it."""
+
+    seed: int = 0
+    seconds: float = 8.0
+    pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(size=256, max_minutes=8.0))
+
+
+# ---------------------------------------------------------------------------------------------- stages
+
+
+class Pipeline:
+    """The stage records of one OUT folder (``pipeline.json``): what is done, how long it took."""
+
+    def __init__(self, out: Path, settings: dict, overwrite: bool = False):
+        self.out = Path(out)
+        self.settings = json.loads(json.dumps(settings))  # as it reads back from the file
+        self.state = self._open(overwrite)
+
+    def _open(self, overwrite: bool) -> dict:
+        path = self.out / STATE_FILE
+        if path.exists():
+            state = json.loads(path.read_text())
+            if overwrite:
+                shutil.rmtree(self.out)
+            elif state.get("settings") != self.settings:
+                raise AvatarMavError(
+                    f"{self.out} was made with other settings ({_difference(state.get('settings'), self.settings)}); "
+                    "pass --overwrite to start again, or repeat the first command to continue it"
+                )
+            else:
+                print(f"continuing in {self.out}: finished stages are skipped")
+                return state
+        elif self.out.exists() and any(self.out.iterdir()):
+            raise AvatarMavError(f"{self.out} exists and was not made by avatarmav run or demo: choose a new folder")
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = {"settings": self.settings, "stages": {}}
+        write_json(path, state)
+        return state
+
+    def stage(self, name: str, work: Callable[[], dict]) -> dict:
+        """Run ``work`` unless the stage finished before; record its seconds and result."""
+        done = self.state["stages"].get(name)
+        if done is not None:
+            print(f"== {name}: finished before ({done['seconds']:.0f} s), skipped")
+            return done["result"]
+        print(f"== {name}")
+        start = time.perf_counter()
+        result = work()
+        self.state["stages"][name] = {"seconds": round(time.perf_counter() - start, 2), "result": result}
+        write_json(self.out / STATE_FILE, self.state)
+        return result
+
+    @property
+    def run_dir(self) -> Path:
+        return self.out / RUN_DIR
+
+
+def _difference(old: dict | None, new: dict) -> str:
+    old = old or {}
+    changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    return "changed: " + ", ".join(changed)
+
+
+def stage_timings(run_dir: Path) -> dict[str, float] | None:
+    """Seconds per stage of the pipeline that made ``run_dir``, or None when no pipeline did."""
+    path = Path(run_dir).resolve().parent / STATE_FILE
+    if Path(run_dir).name != RUN_DIR or not path.exists():
+        return None
+    return {name: record["seconds"] for name, record in json.loads(path.read_text())["stages"].items()}
+
+
+def _preprocess(video: Path, out: Path, size: int, max_frames: int | None, eval_fraction: float | None = None) -> dict:
+    cfg = PrepareConfig(image=PreprocessConfig(size=size, max_frames=max_frames))
+    if eval_fraction is not None:
+        cfg.eval_fraction = eval_fraction
+    report = prepare_dataset(video, out, cfg, overwrite=True)  # a folder left without its record is redone
+    return {"frames_in": report["frames_in"], "frames_kept": report["frames_kept"],
+            "reprojection_px_median": report["reprojection_px"]["median"]}
+
+
+def _train(pipe: Pipeline, cfg: PipelineConfig) -> dict:
+    device = resolve_device(cfg.device)
+    run_dir, data_dir = pipe.run_dir, pipe.out / DATA_DIR
+    if (run_dir / CONFIG_FILE).exists():  # an interrupted training: continue it
+        trainer = Trainer.resume(run_dir, device)
+        print(f"continuing the training at step {trainer.step}")
+    else:
+        preset = cfg.preset or ("cpu" if device.type == "cpu" else "paper")
+        config = RunConfig.from_preset(data_dir, preset, cfg.motion, iterations=cfg.iterations,
+                                       rays_per_batch=cfg.rays)
+        trainer = Trainer.create(data_dir, run_dir, config, device)
+    budget = None if cfg.max_minutes is None else max(0.0, cfg.max_minutes - trainer.train_seconds / 60)
+    reason = trainer.train(max_minutes=budget)
+    if reason == "interrupted":
+        raise PipelineInterrupted(f"interrupted at step {trainer.step}; run the same command again to continue")
+    return {"steps": trainer.step, "stopped": reason, "train_seconds": round(trainer.train_seconds, 2),
+            "preset": trainer.config.preset, "motion": trainer.config.model.motion, "device": str(device)}
+
+
+def _render_width(cfg: PipelineConfig) -> int | None:
+    if cfg.render_resolution is not None:
+        return cfg.render_resolution
+    return CPU_RENDER_WIDTH if resolve_device(cfg.device).type == "cpu" else None
+
+
+def _record_render(run_dir: Path, name: str, caption: str, report: dict) -> dict:
+    """Add a rendered video to ``RUN/renders/index.json`` (read by the report)."""
+    path = run_dir / RENDERS_DIR / RENDER_INDEX
+    index = json.loads(path.read_text()) if path.exists() else {}
+    index[name] = {"caption": caption, "frames": report["frames"], "ms_per_frame": report["ms_per_frame"]}
+    write_json(path, index)
+    return {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"]}
+
+
+def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: Path | None,
+               driver_name: str | None = None) -> dict:
+    """Preprocess, train, evaluate, render and report into ``pipe.out``; returns the eval summary.
+
+    ``driver_name`` names the driving video in the report (default: its file name).
+    """
+    from .evaluate import EvalConfig, evaluate_run
+    from .reenact import DriveConfig, RenderConfig, render_driven, render_orbit
+    from .report import write_report
+
+    run_dir, renders = pipe.run_dir, pipe.run_dir / RENDERS_DIR
+    pipe.stage("preprocess", lambda: _preprocess(video, pipe.out / DATA_DIR, cfg.size, cfg.max_frames))
+    if driver_video is not None:
+        pipe.stage("preprocess driver", lambda: _preprocess(driver_video, pipe.out / DRIVER_DIR, cfg.size,
+                                                            cfg.drive_frames, eval_fraction=0.0))
+    pipe.stage("train", lambda: _train(pipe, cfg))
+    summary = pipe.stage("eval", lambda: evaluate_run(run_dir, EvalConfig(samples=cfg.samples, device=cfg.device)))
+    common = {"resolution": _render_width(cfg), "samples": cfg.samples, "device": cfg.device}
+    data_dir = pipe.out / DATA_DIR
+    pipe.stage("render self", lambda: _record_render(
+        run_dir, "self.mp4", "Self reenactment of the held-out frames: ground truth | avatar",
+        render_driven(run_dir, data_dir, renders / "self.mp4",
+                      DriveConfig(**common, side_by_side=True, max_frames=cfg.self_frames))))
+    pipe.stage("render orbit", lambda: _record_render(
+        run_dir, "orbit.mp4", f"Yaw sweep of +-{cfg.orbit_yaw:g} degrees, neutral expression",
+        render_orbit(run_dir, renders / "orbit.mp4", RenderConfig(**common), yaw_degrees=cfg.orbit_yaw,
+                     pitch_degrees=0.0, frames=cfg.orbit_views)))
+    if driver_video is not None:
+        pipe.stage("render driven", lambda: _record_render(
+            run_dir, "driven.mp4", f"Driven by {driver_name or driver_video.name}: driver | avatar",
+            render_driven(run_dir, pipe.out / DRIVER_DIR, renders / "driven.mp4",
+                          DriveConfig(**common, side_by_side=True))))
+    write_report(run_dir, pipe.out / REPORT_FILE)
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------- commands
+
+
+def _check_video(video: Path | None, what: str) -> None:
+    if video is not None and not Path(video).is_file():
+        raise AvatarMavError(f"{what} {video} does not exist or is not a file")
+
+
+def run_pipeline(video: Path, out: Path, cfg: PipelineConfig = PipelineConfig(), overwrite: bool = False) -> dict:
+    """``avatarmav run``: the whole pipeline on a user's video."""
+    video = Path(video)
+    _check_video(video, "the video")
+    _check_video(cfg.drive_video, "the driving video")
+    pipe = Pipeline(out, {"video": str(video.resolve()), "pipeline": asdict(cfg)}, overwrite)
+    driver = Path(cfg.drive_video) if cfg.drive_video else None
+    return run_stages(pipe, video, cfg, driver)
+
+
+def find_shared_video(roots: tuple[Path, ...] | None = None) -> Path | None:
+    """A video of ``../shared/data/videos`` (beside the working folder or this checkout), if there is one."""
+    roots = roots or (Path.cwd().parent, Path(__file__).resolve().parents[2])
+    for root in roots:
+        folder = root / SHARED_VIDEOS
+        videos = sorted(folder.glob("*.mp4")) if folder.is_dir() else []
+        if videos:
+            preferred = [v for v in videos if v.name == PREFERRED_DRIVER]
+            return (preferred or videos)[0].resolve()
+    return None
+
+
+def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), overwrite: bool = False,
+             driver: Path | None | str = "auto") -> dict:
+    """``avatarmav demo``: make the talking-astronaut clip, then :func:`run_stages` on it.
+
+    ``driver``: ``"auto"`` (a shared video when found, else the second synthetic motion), a video path, or None
+    (the second synthetic motion).
+    """
+    from .talking import TalkingConfig, write_talking_video
+
+    out = Path(out)
+    driver = find_shared_video() if driver == "auto" else driver
+    _check_video(driver, "the driving video")
+    pipe = Pipeline(out, {"demo": asdict(cfg), "driver": str(driver) if driver else "synthetic"}, overwrite)
+    video = pipe.out / "input.mp4"
+    pipe.stage("make the clip", lambda: {"frames": write_talking_video(
+        video, TalkingConfig(seed=cfg.seed, seconds=cfg.seconds))})
+    name = None
+    if driver is None:
+        driver, name = pipe.out / "driver.mp4", "a second synthetic motion"
+        pipe.stage("make the driver clip", lambda: {"frames": write_talking_video(
+            driver, TalkingConfig(seed=cfg.seed + 1, seconds=cfg.pipeline.drive_frames / TalkingConfig.fps))})
+    return run_stages(pipe, video, cfg.pipeline, Path(driver), name)
+
+
+# ---------------------------------------------------------------------------------------------- command line
+
+
+def add_pipeline_arguments(parser: argparse.ArgumentParser, defaults: PipelineConfig) -> None:
+    """The options ``avatarmav run`` and ``avatarmav demo`` share; defaults shown from ``defaults``."""
+    from .model import MOTION_KINDS
+    from .train import PRESETS
+
+    budget = f"{defaults.max_minutes:g}" if defaults.max_minutes else "none"
+    parser.add_argument("--size", type=positive_int, default=defaults.size,
+                        help=f"side of the head crop, px (default: {defaults.size})")
+    parser.add_argument("--max-frames", type=positive_int, help="use at most this many frames of the video")
+    parser.add_argument("--preset", choices=sorted(PRESETS), help="training recipe (default: cpu on a CPU, paper "
+                        "on a GPU)")
+    parser.add_argument("--motion", choices=MOTION_KINDS, help="motion model (default: the preset's)")
+    parser.add_argument("--iterations", type=positive_int, help="training iterations (default: the preset's)")
+    parser.add_argument("--rays", type=positive_int, help="rays per iteration (default: the preset's)")
+    parser.add_argument("--max-minutes", type=positive_float, default=defaults.max_minutes,
+                        help=f"training budget in minutes (default: {budget})")
+    parser.add_argument("--render-resolution", type=positive_int, help=f"width of the rendered videos, px "
+                        f"(default: {CPU_RENDER_WIDTH} on a CPU, the training width on a GPU)")
+    parser.add_argument("--samples", type=positive_int, help="samples per ray when rendering (default: the run's)")
+    parser.add_argument("--self-frames", type=positive_int, help="re-render at most this many held-out frames "
+                        "(default: all)")
+    parser.add_argument("--orbit-views", type=positive_int, default=defaults.orbit_views,
+                        help=f"frames of the yaw sweep (default: {defaults.orbit_views})")
+    parser.add_argument("--drive-frames", type=positive_int, default=defaults.drive_frames,
+                        help=f"frames of the driving video to use (default: {defaults.drive_frames})")
+    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+    parser.add_argument("--overwrite", action="store_true", help="start again in OUT, deleting what a previous "
+                        "run or demo left there (without it, the same command continues an unfinished OUT)")
+
+
+def pipeline_config(args: argparse.Namespace, drive_video: str | None = None) -> PipelineConfig:
+    return PipelineConfig(
+        size=args.size, max_frames=args.max_frames, preset=args.preset, motion=args.motion,
+        iterations=args.iterations, rays=args.rays, max_minutes=args.max_minutes,
+        render_resolution=args.render_resolution, samples=args.samples, self_frames=args.self_frames,
+        orbit_views=args.orbit_views, drive_frames=args.drive_frames, device=args.device, drive_video=drive_video,
+    )
+
+
+def _finished(out: Path, summary: dict, started: float) -> int:
+    print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames. "
+          f"Open {out / REPORT_FILE} ({time.perf_counter() - started:.0f} s in this call)")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    cfg = pipeline_config(args, args.drive)
+    return _finished(Path(args.out), run_pipeline(Path(args.video), Path(args.out), cfg, args.overwrite), started)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    driver = {"auto": "auto", "synthetic": None}.get(args.drive, args.drive)
+    cfg = DemoConfig(seed=args.seed, seconds=args.seconds, pipeline=pipeline_config(args))
+    return _finished(Path(args.out), run_demo(Path(args.out), cfg, args.overwrite, driver), started)

@@ -1,0 +1,304 @@
+"""``avatarmav report RUN``: one self-contained HTML page about a run (docs/pipeline.md).
+
+It reads only the files the stages write (docs/): the run's ``config.json`` and ``metrics.jsonl``,
+``eval/summary.json``, ``eval/frames.csv`` and ``eval/comparison.png``, ``renders/*.mp4`` (captions from
+``renders/index.json``), the dataset and, when it came from ``avatarmav preprocess``, its ``report.json``,
+``contact_sheet.png``, ``overlay.mp4`` and source video, and the stage timings of ``pipeline.json`` when a
+pipeline made the run. Missing parts are reported as missing, with the command that makes them.
+
+Images and videos are embedded as data URIs, so the page can be mailed or moved alone. The numbers shown are
+also embedded as JSON (``<script id="report-data">``) for tools and tests.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from .dataset import TrackedDataset, load_dataset
+from .errors import DatasetError, RunError, VideoError
+from .fileio import atomic_path
+from .train import METRICS_FILE, load_run_config
+
+STILLS = 6
+STILL_HEIGHT = 192
+MISSING = '<p class="missing">{}</p>'
+STYLE = """
+body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; padding: 0 1em; color: #222; }
+h1 { margin-bottom: 0.2em; } h2 { margin-top: 1.8em; border-bottom: 1px solid #ddd; }
+table { border-collapse: collapse; margin: 0.5em 0; } td, th { padding: 0.25em 0.8em; border-bottom: 1px solid #eee; }
+th { text-align: left; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+img, video { max-width: 100%; } .strip img { height: 160px; margin: 2px; }
+figure { display: inline-block; margin: 0.5em 1em 0.5em 0; vertical-align: top; }
+figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { color: #555; }
+"""
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    """The records of ``metrics.jsonl`` (a torn last line after a crash is skipped)."""
+    path = Path(run_dir) / METRICS_FILE
+    records = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def _frame_psnr(path: Path) -> list[float]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [float(row["psnr"]) for row in csv.DictReader(f)]
+
+
+def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray]:
+    """The original video frames behind dataset frames ``picks``, or [] when the video is not readable."""
+    from .video import read_frames
+
+    source = dataset.extra.get("source", {})
+    if source.get("kind") != "video" or not Path(source.get("video", "")).exists():
+        return []
+    wanted = {source["frames"][i] for i in picks}
+    try:
+        return [rgb for index, rgb in read_frames(Path(source["video"]), 0, max(wanted) + 1) if index in wanted]
+    except VideoError:
+        return []
+
+
+def gather(run_dir: Path) -> dict:
+    """Everything the report shows, as plain data (paths as strings). Raises RunError for a non-run folder."""
+    from .pipeline import RENDER_INDEX, RENDERS_DIR, stage_timings
+
+    run_dir = Path(run_dir)
+    config = load_run_config(run_dir)
+    data_dir = Path(config.dataset)
+    metrics = read_metrics(run_dir)
+    eval_dir = run_dir / "eval"
+    renders = run_dir / RENDERS_DIR
+    index = _read_json(renders / RENDER_INDEX) or {}
+    videos = [{"file": str(p), "caption": index.get(p.name, {}).get("caption", p.stem),
+               "ms_per_frame": index.get(p.name, {}).get("ms_per_frame")} for p in sorted(renders.glob("*.mp4"))]
+    return {
+        "run": str(run_dir.resolve()),
+        "dataset": str(data_dir),
+        "config": config.to_json(),
+        "training": {
+            "steps": metrics[-1]["step"] if metrics else 0,
+            "seconds": metrics[-1]["time_s"] if metrics else 0.0,
+            "curve": [{"time_s": m["time_s"], "step": m["step"], "psnr": m["psnr"]} for m in metrics],
+            "held_out": [{"time_s": m["time_s"], "step": m["step"], "psnr": m["eval_psnr"]}
+                         for m in metrics if "eval_psnr" in m],
+        },
+        "eval": _read_json(eval_dir / "summary.json"),
+        "eval_frame_psnr": _frame_psnr(eval_dir / "frames.csv"),
+        "comparison": str(eval_dir / "comparison.png") if (eval_dir / "comparison.png").exists() else None,
+        "preprocess": _read_json(data_dir / "report.json"),
+        "contact_sheet": str(data_dir / "contact_sheet.png") if (data_dir / "contact_sheet.png").exists() else None,
+        "overlay": str(data_dir / "overlay.mp4") if (data_dir / "overlay.mp4").exists() else None,
+        "videos": videos,
+        "stages": stage_timings(run_dir),
+    }
+
+
+# ---------------------------------------------------------------------------------------------- HTML parts
+
+
+def _data_uri(data: bytes, mime: str) -> str:
+    return f"data:{mime};base64,{base64.b64encode(data).decode('ascii')}"
+
+
+def _image_uri(rgb: np.ndarray, height: int | None = None, fmt: str = "JPEG") -> str:
+    image = Image.fromarray(rgb)
+    if height is not None and image.height > height:
+        image = image.resize((round(image.width * height / image.height), height), Image.LANCZOS)
+    buffer = io.BytesIO()
+    image.save(buffer, format=fmt, quality=90)
+    return _data_uri(buffer.getvalue(), f"image/{fmt.lower()}")
+
+
+def _file_img(path: str, alt: str) -> str:
+    return f'<img alt="{html.escape(alt)}" src="{_data_uri(Path(path).read_bytes(), "image/png")}">'
+
+
+def _video(path: str, caption: str) -> str:
+    uri = _data_uri(Path(path).read_bytes(), "video/mp4")
+    return (f'<figure><video controls loop muted autoplay playsinline src="{uri}"></video>'
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def _table(rows: list[tuple[str, str]], header: tuple[str, str] | None = None) -> str:
+    head = f"<tr><th>{header[0]}</th><th>{header[1]}</th></tr>" if header else ""
+    body = "".join(f'<tr><th>{html.escape(k)}</th><td class="num">{html.escape(v)}</td></tr>' for k, v in rows)
+    return f"<table>{head}{body}</table>"
+
+
+def training_curve_svg(training: dict) -> str:
+    """PSNR against training seconds as an inline SVG (matplotlib): every logged batch and the held-out frames."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
+    curve = training["curve"]
+    ax.plot([c["time_s"] for c in curve], [c["psnr"] for c in curve], lw=1, color="#9ab", label="training batch")
+    held = training["held_out"]
+    if held:
+        ax.plot([h["time_s"] for h in held], [h["psnr"] for h in held], "o-", color="#c40", label="held-out frames")
+    ax.set_xlabel("training time (s)")
+    ax.set_ylabel("PSNR (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    buffer = io.StringIO()
+    fig.savefig(buffer, format="svg")
+    plt.close(fig)
+    svg = buffer.getvalue()
+    return svg[svg.index("<svg"):]  # drop the XML prologue: the SVG sits inside the HTML
+
+
+def _stills_section(data: dict) -> str:
+    try:
+        dataset = load_dataset(Path(data["dataset"]), progress=False)
+    except DatasetError as exc:
+        return MISSING.format(html.escape(f"the dataset cannot be read: {exc}"))
+    picks = np.linspace(0, dataset.num_frames - 1, min(STILLS, dataset.num_frames)).round().astype(int).tolist()
+    parts = []
+    originals = _source_stills(dataset, picks)
+    if originals:
+        imgs = "".join(f'<img alt="input frame" src="{_image_uri(rgb, STILL_HEIGHT)}">' for rgb in originals)
+        parts.append(f'<p>Input video frames</p><div class="strip">{imgs}</div>')
+    imgs = "".join(f'<img alt="matted frame" src="{_image_uri(dataset.images[i, ..., :3].numpy(), STILL_HEIGHT)}">'
+                   for i in picks)
+    parts.append(f'<p>The same frames in the tracked dataset (head crop, matte, white background)</p>'
+                 f'<div class="strip">{imgs}</div>')
+    return "".join(parts)
+
+
+def _preprocess_section(data: dict) -> str:
+    parts = []
+    pre = data["preprocess"]
+    if pre is not None:
+        rows = [("frames kept / read", f"{pre['frames_kept']} / {pre['frames_in']}"),
+                ("reprojection error, median", f"{pre['reprojection_px']['median']:.2f} px"),
+                ("reprojection error, 95th percentile", f"{pre['reprojection_px']['p95']:.2f} px")]
+        rows += [(f"seconds: {k}", f"{v:.1f}") for k, v in pre["seconds"].items()]
+        parts.append(_table(rows))
+    else:
+        parts.append('<p class="lead">The dataset was not made by avatarmav preprocess: no tracking report.</p>')
+    if data["contact_sheet"]:
+        parts.append("<p>Matte edge (magenta), detected landmarks (cyan), fitted face model (orange), head pose axes "
+                     "(x red, y green, z blue)</p>"
+                     + _file_img(data["contact_sheet"], "contact sheet"))
+    if data["overlay"]:
+        parts.append(_video(data["overlay"], "Tracking overlay of every frame"))
+    return "".join(parts)
+
+
+def _eval_section(data: dict) -> str:
+    summary = data["eval"]
+    if summary is None:
+        return MISSING.format(f"not evaluated yet: run <code>avatarmav eval {html.escape(data['run'])}</code>")
+    lpips = (f"{summary['lpips']:.4f}" if summary.get("lpips") is not None
+             else f"unavailable ({summary.get('lpips_unavailable', '')})")
+    rows = [("PSNR", f"{summary['psnr']:.2f} dB"), ("SSIM", f"{summary['ssim']:.4f}"),
+            ("MSE", f"{summary['mse']:.5f}"), ("LPIPS", lpips),
+            ("held-out frames", str(summary["frames"])), ("resolution", f"{summary['resolution']} px"),
+            ("checkpoint step", str(summary["step"])),
+            ("render time", f"{summary['render_ms_per_frame']:.0f} ms per frame")]
+    per_frame = data["eval_frame_psnr"]
+    if per_frame:
+        rows.append(("PSNR per frame: min / median / max",
+                     f"{min(per_frame):.2f} / {float(np.median(per_frame)):.2f} / {max(per_frame):.2f} dB"))
+    grid = ""
+    if data["comparison"]:
+        grid = ("<p>Held-out frames: ground truth | render | error map</p>"
+                + _file_img(data["comparison"], "comparison grid"))
+    return _table(rows) + grid
+
+
+def _training_section(data: dict) -> str:
+    training, config = data["training"], data["config"]
+    if not training["curve"]:
+        return MISSING.format("no training steps logged yet")
+    rows = [("preset", config["preset"]), ("motion model", config["model"]["motion"]),
+            ("steps", f"{training['steps']} of {config['train']['iterations']}"),
+            ("rays x samples per step", f"{config['train']['rays_per_batch']} x {config['train']['samples_per_ray']}"),
+            ("training time", f"{training['seconds']:.0f} s")]
+    if training["held_out"]:
+        last = training["held_out"][-1]
+        rows.append(("last held-out PSNR during training", f"{last['psnr']:.2f} dB at step {last['step']}"))
+    return _table(rows) + training_curve_svg(training)
+
+
+def _stages_section(data: dict) -> str:
+    stages = data["stages"]
+    if not stages:
+        return '<p class="lead">This run was not made by avatarmav run or demo: no stage timings.</p>'
+    rows = [(name, f"{seconds:.1f} s") for name, seconds in stages.items()]
+    rows.append(("total", f"{sum(stages.values()):.1f} s"))
+    return _table(rows, ("stage", "time"))
+
+
+def _videos_section(data: dict) -> str:
+    if not data["videos"]:
+        return MISSING.format("no rendered videos in renders/ yet: see <code>avatarmav render --help</code>")
+    return "".join(_video(v["file"], v["caption"]) for v in data["videos"])
+
+
+def render_html(data: dict) -> str:
+    """The report page for :func:`gather`'s data."""
+    summary = data["eval"]
+    lead = (f"Held-out PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} frames "
+            f"after {data['training']['steps']} steps ({data['training']['seconds']:.0f} s of training)."
+            if summary else f"{data['training']['steps']} training steps so far; not evaluated yet.")
+    sections = [
+        ("Stage timings", _stages_section(data)),
+        ("Input", _stills_section(data)),
+        ("Matte and tracking", _preprocess_section(data)),
+        ("Training", _training_section(data)),
+        ("Evaluation", _eval_section(data)),
+        ("Rendered videos", _videos_section(data)),
+        ("Run configuration", f"<pre>{html.escape(json.dumps(data['config'], indent=2))}</pre>"),
+    ]
+    body = "".join(f"<h2>{title}</h2>{content}" for title, content in sections)
+    embedded = json.dumps(data).replace("</", "<\\/")
+    return (
+        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>avatarmav report</title>'
+        f"<style>{STYLE}</style></head><body><h1>avatarmav report</h1>"
+        f'<p class="lead">Run <code>{html.escape(data["run"])}</code>. {lead}</p>{body}'
+        f'<script type="application/json" id="report-data">{embedded}</script></body></html>\n'
+    )
+
+
+def write_report(run_dir: Path, out_path: Path | None = None) -> Path:
+    """Write the report of ``run_dir`` (default ``RUN/report.html``) atomically; returns its path."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir} is not a folder")
+    out_path = Path(out_path) if out_path is not None else run_dir / "report.html"
+    if out_path.suffix.lower() not in (".html", ".htm"):
+        raise RunError(f"the report {out_path} must be an .html file")
+    page = render_html(gather(run_dir))
+    with atomic_path(out_path) as tmp:
+        tmp.write_text(page, encoding="utf-8")
+    return out_path

@@ -1,0 +1,173 @@
+"""Empty-space skipping and early ray termination: the grid, its correctness under motion, exact renders."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, pixel_grid
+from avatarmav.model import AvatarField, ModelConfig
+from avatarmav.model.occupancy import OccupancyConfig, OccupancyGrid, cell_points, refresh_occupancy
+from avatarmav.render import frame_rays, render_image, render_rays, render_rays_early_stop
+from avatarmav.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.train import RunConfig, Trainer, TrainConfig
+
+BOX_MIN, BOX_MAX = torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0])
+
+
+def test_query_finds_the_cell_of_a_point():
+    grid = OccupancyGrid(4, BOX_MIN, BOX_MAX)
+    grid.occupied.zero_()
+    grid.occupied[2, 1, 3] = True  # (z, y, x): the cell x in [0.5, 1], y in [-0.5, 0], z in [0, 0.5]
+    points = torch.tensor([[0.7, -0.2, 0.3], [0.7, -0.2, -0.3], [0.2, -0.2, 0.3], [1.2, -0.2, 0.3],
+                           [0.999, -0.001, 0.001]])
+    assert grid.query(points).tolist() == [True, False, False, False, True]
+    assert grid.query(points.view(5, 1, 3)).shape == (5, 1)
+
+
+def test_cell_points_are_the_centres_in_grid_order():
+    points = cell_points(4, BOX_MIN, BOX_MAX)
+    grid = OccupancyGrid(4, BOX_MIN, BOX_MAX)
+    grid.occupied.zero_()
+    grid.occupied.view(-1)[37] = True
+    assert grid.query(points).nonzero().squeeze(-1).tolist() == [37]
+    jittered = cell_points(4, BOX_MIN, BOX_MAX, jitter=torch.Generator().manual_seed(0))
+    assert ((jittered - points).abs() <= 0.25).all() and not torch.allclose(jittered, points)
+
+
+@pytest.mark.parametrize("max_offset,reach", [(0.0, 1), (0.1, 2), (0.25, 3)])
+def test_update_dilates_by_the_largest_offset(max_offset, reach):
+    grid = OccupancyGrid(16, BOX_MIN, BOX_MAX)  # cells of 0.125
+    density = torch.zeros(16, 16, 16)
+    density[8, 8, 8] = 100.0
+    assert not grid.active
+    grid.update(density.view(-1), max_offset, OccupancyConfig())
+    assert grid.active
+    occupied = grid.occupied.nonzero()
+    assert (occupied - 8).abs().max() == reach  # ceil(offset / cell) + 1 cells around the dense cell
+    assert occupied.shape[0] == (2 * reach + 1) ** 3
+
+
+def test_update_keeps_a_decaying_maximum():
+    grid, cfg = OccupancyGrid(4, BOX_MIN, BOX_MAX), OccupancyConfig(decay=0.5)
+    first = torch.zeros(64)
+    first[5] = 8.0
+    grid.update(first, 0.0, cfg)
+    grid.update(torch.zeros(64), 0.0, cfg)
+    assert grid.density.view(-1)[5] == 4.0 and grid.occupied.view(-1)[5]
+
+
+def _shifting_field(shift: float) -> AvatarField:
+    """A field whose appearance is a dense ball (radius 0.3 at the origin) and whose motion (the ``direct``
+    variant) moves every point by ``-shift * theta_0`` along x: the ball appears at ``x = shift * theta_0``."""
+    cfg = ModelConfig(motion="direct", expression_dim=2, appearance_resolution=16, motion_resolution=4,
+                      occupancy_resolution=32)
+    field = AvatarField(cfg, BOX_MIN, BOX_MAX)
+    with torch.no_grad():
+        n = field.appearance.shape[-1]
+        axis = torch.linspace(-1, 1, n)
+        z, y, x = torch.meshgrid(axis, axis, axis, indexing="ij")
+        inside = (x**2 + y**2 + z**2) < 0.3**2
+        field.appearance.zero_()
+        field.f_a.layers[-1].weight.zero_()
+        field.f_a.layers[-1].bias.fill_(-20.0)  # empty everywhere, except where the grid is dense:
+        field.appearance[0][inside] = 1.0
+        first = field.f_a.layers[0]
+        first.weight.zero_()
+        first.weight[0, 0] = 1.0  # hidden unit 0 = the first grid channel (raw, the PE's identity part)
+        field.f_a.layers[-1].weight[3, 0] = 60.0
+        field.motion.basis.zero_()
+        field.motion.basis[0, 0] = -shift  # x offset per unit of theta_0
+    return field
+
+
+def test_the_grid_holds_every_dense_point_of_every_training_expression():
+    field = _shifting_field(shift=0.15)  # a mouth-sized motion: the ball's radius is 0.3, a cell 0.0625
+    thetas = torch.tensor([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.3]])
+    refresh_occupancy(field, thetas, OccupancyConfig(), torch.Generator().manual_seed(0))
+    grid = field.occupancy
+    assert grid.max_offset == pytest.approx(0.15, rel=0.05)
+    assert 0.05 < grid.occupied_fraction() < 0.6  # something is skipped, nothing dense is
+    points = torch.rand(20000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.ones(20000, 3), dim=-1)
+    for theta in thetas:
+        density = field(points, dirs, theta, ray_index=torch.arange(20000)).density
+        dense = density > 0.05
+        assert dense.sum() > 100
+        assert grid.query(points[dense]).all()
+
+
+def _frontal_rays():
+    """The rays of a 32 px frontal view of the box (4 units away) that cross it."""
+    intr = Intrinsics(60.0, 60.0, 16.0, 16.0, 32, 32)
+    pose = HeadPose(torch.tensor(FRONTAL_ROTATION), torch.tensor([0.0, 0.0, 4.0]), 1.0)
+    rays, hit = frame_rays(intr, pose, pixel_grid(32, 32), BOX_MIN, BOX_MAX)
+    return rays[hit.nonzero().squeeze(-1)]
+
+
+def test_skipped_samples_composite_like_empty_ones():
+    field = _shifting_field(shift=0.15)
+    refresh_occupancy(field, torch.tensor([[1.0, 0.0]]), OccupancyConfig(), torch.Generator().manual_seed(0))
+    rays = _frontal_rays()
+    theta = torch.tensor([1.0, 0.0])
+    plain = render_rays(field, rays, theta, 48, skip_empty=False)
+    skipped = render_rays(field, rays, theta, 48, skip_empty=True)
+    assert plain.alpha.max() > 0.9
+    torch.testing.assert_close(skipped.rgb, plain.rgb, atol=2e-3, rtol=0)
+    torch.testing.assert_close(skipped.alpha, plain.alpha, atol=2e-3, rtol=0)
+
+
+def test_early_termination_differs_by_at_most_the_transmittance_threshold():
+    field = _shifting_field(shift=0.5)
+    rays = _frontal_rays()
+    theta = torch.tensor([1.0, 0.0])
+    reference = render_rays(field, rays, theta, 64, skip_empty=False)
+    for threshold in (1e-3, 1e-2):
+        early = render_rays_early_stop(field, rays, theta, 64, min_transmittance=threshold, segment=8,
+                                       skip_empty=False)
+        assert (early.rgb - reference.rgb).abs().max() <= threshold + 1e-5
+        assert (early.alpha - reference.alpha).abs().max() <= threshold + 1e-5
+        hit_rays = reference.alpha > 0.99
+        assert (early.depth[hit_rays] - reference.depth[hit_rays]).abs().max() < 0.05
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A synthetic head trained 300 iterations with the grid refreshed from step 100, and its plain twin."""
+    root = tmp_path_factory.mktemp("occupancy")
+    write_synthetic_dataset(SynthConfig(frames=30, size=32, samples=48), root / "data", progress=False)
+    train = TrainConfig(iterations=300, rays_per_batch=256, samples_per_ray=32, resolution_schedule=((0, 32),),
+                        log_every=50, eval_every=300, eval_frames=3, preview_every=1000, checkpoint_every=1000,
+                        occupancy=OccupancyConfig(warmup=100, update_every=10))
+    model = ModelConfig(motion="sum", appearance_resolution=32, occupancy_resolution=32)
+    runs = {}
+    for name, cfg in (("fast", train), ("plain", replace(train, occupancy=None))):
+        config = RunConfig(dataset=str(root / "data"), preset="test", model=model, train=cfg)
+        trainer = Trainer.create(root / "data", root / name, config, torch.device("cpu"))
+        trainer.train(progress=False)
+        runs[name] = trainer
+    return runs
+
+
+def test_training_with_skipping_learns_as_well_as_without(trained):
+    fast, plain = trained["fast"], trained["plain"]
+    assert fast.model.occupancy.active and not plain.model.occupancy.active
+    assert fast.model.occupancy.occupied_fraction() < 0.95  # the synthetic head fills most of its box
+    width = 32
+    assert fast.evaluate(width) > 20.0
+    assert fast.evaluate(width) > plain.evaluate(width) - 1.0
+
+
+def test_a_fast_render_matches_the_reference_render(trained):
+    model = trained["fast"].model.eval()
+    ds = trained["fast"].dataset
+    frame = ds.eval_indices[0]
+    intr = ds.intrinsics_at(32)
+    args = (model, intr, ds.pose(frame), ds.expressions[frame], 32)
+    fast, reference = render_image(*args, fast=True), render_image(*args, fast=False)
+    diff = (fast["rgb"] - reference["rgb"]).abs()
+    assert diff.mean() < 2e-3 and diff.max() < 0.05
+    assert math.isclose(float(fast["alpha"].mean()), float(reference["alpha"].mean()), abs_tol=5e-3)

@@ -1,0 +1,178 @@
+"""The one-command paths: ``avatarmav demo`` (shortened), ``avatarmav run``, ``avatarmav report``."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+
+from avatarmav import pipeline
+from avatarmav.cli import main
+from avatarmav.pipeline import STATE_FILE, find_shared_video
+from avatarmav.report import read_metrics, write_report
+from avatarmav.train import Trainer
+from avatarmav.video import probe_video
+
+# The shortened demo: a 2 s clip, 64 px crops, 30 iterations of 128 rays, 32 px videos.
+TINY = ["--seconds", "2", "--size", "64", "--iterations", "30", "--rays", "128", "--render-resolution", "32",
+        "--orbit-views", "4", "--self-frames", "4", "--drive-frames", "20", "--drive", "synthetic"]
+INTERRUPT_AT = 12
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> dict:
+    """The shortened demo, interrupted (Ctrl-C) during training at step 12 and then continued by the same
+    command; returns the folder and what each call printed and returned."""
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    step = Trainer.train_step
+
+    def interrupting(self):
+        if self.step == INTERRUPT_AT:
+            raise KeyboardInterrupt
+        return step(self)
+
+    Trainer.train_step = interrupting
+    try:
+        first = main(["demo", str(out), *TINY])
+    finally:
+        Trainer.train_step = step
+    state_after_first = json.loads((out / STATE_FILE).read_text())
+    second = main(["demo", str(out), *TINY])
+    state_after_second = json.loads((out / STATE_FILE).read_text())
+    third = main(["demo", str(out), *TINY])  # everything finished: all stages skipped
+    return {"out": out, "codes": (first, second, third), "first": state_after_first,
+            "second": state_after_second, "third": json.loads((out / STATE_FILE).read_text())}
+
+
+def report_data(path: Path) -> dict:
+    match = re.search(r'<script type="application/json" id="report-data">(.*?)</script>', path.read_text(), re.S)
+    return json.loads(match.group(1).replace("<\\/", "</"))
+
+
+def test_an_interrupted_demo_continues_where_it_stopped(demo):
+    assert demo["codes"] == (130, 0, 0)  # the interruption is a clean stop with the shell's Ctrl-C status
+    assert list(demo["first"]["stages"]) == ["make the clip", "make the driver clip", "preprocess",
+                                             "preprocess driver"]
+    metrics = read_metrics(demo["out"] / "run")
+    steps = [m["step"] for m in metrics]
+    assert steps == sorted(set(steps)) and steps[-1] == 30  # continued, no step logged twice
+    stages = demo["second"]["stages"]
+    assert stages["train"]["result"]["steps"] == 30
+    for name in demo["first"]["stages"]:  # finished stages were not redone
+        assert stages[name] == demo["first"]["stages"][name]
+    assert demo["third"] == demo["second"]
+
+
+def test_the_demo_writes_every_file(demo):
+    out = demo["out"]
+    assert probe_video(out / "input.mp4").frame_count == 50
+    assert probe_video(out / "driver.mp4").frame_count == 20
+    for name in ("dataset.json", "report.json", "contact_sheet.png", "overlay.mp4", "face_model.npz"):
+        assert (out / "data" / name).is_file()
+    run = out / "run"
+    for name in ("checkpoint.pt", "config.json", "eval/summary.json", "eval/frames.csv", "eval/comparison.png"):
+        assert (run / name).is_file()
+    frames = {name: probe_video(run / "renders" / name).frame_count for name in ("self.mp4", "orbit.mp4",
+                                                                                 "driven.mp4")}
+    assert frames == {"self.mp4": 4, "orbit.mp4": 4, "driven.mp4": 20}
+    assert (out / "report.html").is_file()
+
+
+def test_the_demo_clip_has_a_face_in_every_frame(demo):
+    report = json.loads((demo["out"] / "data" / "report.json").read_text())
+    assert report["frames_in"] == report["frames_kept"] == 50 and report["dropped"] == []
+    assert report["reprojection_px"]["median"] < 1.0
+
+
+def test_the_report_shows_the_real_numbers(demo):
+    out = demo["out"]
+    data = report_data(out / "report.html")
+    summary = json.loads((out / "run" / "eval" / "summary.json").read_text())
+    assert data["eval"] == summary
+    page = (out / "report.html").read_text()
+    assert f"{summary['psnr']:.2f} dB" in page and f"{summary['ssim']:.4f}" in page
+    metrics = read_metrics(out / "run")
+    assert [c["psnr"] for c in data["training"]["curve"]] == [m["psnr"] for m in metrics]
+    assert [c["time_s"] for c in data["training"]["curve"]] == [m["time_s"] for m in metrics]
+    assert data["training"]["held_out"][-1]["psnr"] == metrics[-1]["eval_psnr"]
+    stages = demo["second"]["stages"]
+    assert data["stages"] == {name: record["seconds"] for name, record in stages.items()}
+    assert all(seconds > 0 for seconds in data["stages"].values())
+    assert f"{sum(data['stages'].values()):.1f} s" in page
+    assert 8 < summary["psnr"] < 60 and 0 < summary["ssim"] <= 1  # a real score of a real (short) training
+
+
+def test_the_report_embeds_its_images_and_videos(demo):
+    page = (demo["out"] / "report.html").read_text()
+    assert page.count('src="data:video/mp4;base64,') == 4  # overlay, self, orbit, driven
+    assert page.count('src="data:image/png;base64,') == 2  # contact sheet, comparison grid
+    assert page.count('src="data:image/jpeg;base64,') == 12  # input and matted stills
+    assert "<svg" in page  # the training curve
+    assert not re.search(r'src="(?!data:)', page)  # nothing refers to a file beside the page
+
+    class Checker(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.stack = []
+
+        def handle_starttag(self, tag, attrs):
+            if tag not in ("meta", "img", "br", "path", "use", "stop", "rect", "circle", "line", "polyline"):
+                self.stack.append(tag)
+
+        def handle_endtag(self, tag):
+            if self.stack and self.stack[-1] == tag:
+                self.stack.pop()
+
+    checker = Checker()
+    checker.feed(page)
+    assert checker.stack == []
+
+
+def test_report_command_writes_the_same_report_for_the_run(demo, tmp_path, capsys):
+    out = tmp_path / "again.html"
+    assert main(["report", str(demo["out"] / "run"), "--out", str(out)]) == 0
+    assert report_data(out) == report_data(demo["out"] / "report.html")
+
+
+def test_report_of_an_unevaluated_run_says_how_to_evaluate(demo, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(demo["out"] / "run", run, ignore=shutil.ignore_patterns("eval", "renders"))
+    path = write_report(run)
+    assert path == run / "report.html"
+    page = path.read_text()
+    assert "not evaluated yet" in page and "no rendered videos" in page
+    assert report_data(path)["stages"] is None  # this copy was not made by a pipeline
+
+
+def test_the_same_out_with_other_settings_is_refused(demo, capsys):
+    assert main(["demo", str(demo["out"]), *TINY[:-2], "--drive", "synthetic", "--seed", "1"]) == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+def test_report_and_run_reject_bad_input_with_one_line(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "not a run folder" in capsys.readouterr().err
+    assert main(["run", str(tmp_path / "missing.mp4"), str(tmp_path / "out")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    video = tmp_path / "v.mp4"
+    video.write_bytes(b"")
+    assert main(["run", str(video), str(tmp_path / "mine")]) == 2
+    assert "not made by avatarmav" in capsys.readouterr().err
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+
+
+def test_find_shared_video_prefers_a_talking_head(tmp_path):
+    assert find_shared_video((tmp_path,)) is None
+    videos = tmp_path / pipeline.SHARED_VIDEOS
+    videos.mkdir(parents=True)
+    (videos / "a.mp4").write_bytes(b"x")
+    assert find_shared_video((tmp_path,)) == (videos / "a.mp4").resolve()
+    (videos / pipeline.PREFERRED_DRIVER).write_bytes(b"x")
+    assert find_shared_video((tmp_path,)) == (videos / pipeline.PREFERRED_DRIVER).resolve()
