@@ -26,11 +26,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .argtypes import positive_float, positive_int
+from .dataset import DEFAULT_EVAL_FRACTION
 from .errors import AvatarMavError
 from .fileio import write_json
 from .prepare import PrepareConfig, prepare_dataset
 from .preprocess import PreprocessConfig
 from .train import CONFIG_FILE, RunConfig, Trainer, resolve_device
+from .video import check_video_file
 
 STATE_FILE = "pipeline.json"
 REPORT_FILE = "report.html"
@@ -142,10 +144,9 @@ def stage_timings(run_dir: Path) -> dict[str, float] | None:
     return {name: record["seconds"] for name, record in json.loads(path.read_text())["stages"].items()}
 
 
-def _preprocess(video: Path, out: Path, size: int, max_frames: int | None, eval_fraction: float | None = None) -> dict:
-    cfg = PrepareConfig(image=PreprocessConfig(size=size, max_frames=max_frames))
-    if eval_fraction is not None:
-        cfg.eval_fraction = eval_fraction
+def _preprocess(video: Path, out: Path, size: int, max_frames: int | None,
+                eval_fraction: float = DEFAULT_EVAL_FRACTION) -> dict:
+    cfg = PrepareConfig(image=PreprocessConfig(size=size, max_frames=max_frames), eval_fraction=eval_fraction)
     report = prepare_dataset(video, out, cfg, overwrite=True)  # a folder left without its record is redone
     return {"frames_in": report["frames_in"], "frames_kept": report["frames_kept"],
             "reprojection_px_median": report["reprojection_px"]["median"]}
@@ -180,9 +181,10 @@ def _record_render(run_dir: Path, name: str, caption: str, report: dict) -> dict
     """Add a rendered video to ``RUN/renders/index.json`` (read by the report)."""
     path = run_dir / RENDERS_DIR / RENDER_INDEX
     index = json.loads(path.read_text()) if path.exists() else {}
-    index[name] = {"caption": caption, "frames": report["frames"], "ms_per_frame": report["ms_per_frame"]}
+    entry = {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"]}
+    index[name] = {"caption": caption, **entry}
     write_json(path, index)
-    return {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"]}
+    return entry
 
 
 def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: Path | None,
@@ -224,16 +226,12 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
 # ---------------------------------------------------------------------------------------------- commands
 
 
-def _check_video(video: Path | None, what: str) -> None:
-    if video is not None and not Path(video).is_file():
-        raise AvatarMavError(f"{what} {video} does not exist or is not a file")
-
-
 def run_pipeline(video: Path, out: Path, cfg: PipelineConfig = PipelineConfig(), overwrite: bool = False) -> dict:
     """``avatarmav run``: the whole pipeline on a user's video."""
     video = Path(video)
-    _check_video(video, "the video")
-    _check_video(cfg.drive_video, "the driving video")
+    for path in (video, cfg.drive_video):  # before OUT is made
+        if path is not None:
+            check_video_file(Path(path))
     pipe = Pipeline(out, {"video": str(video.resolve()), "pipeline": asdict(cfg)}, overwrite)
     driver = Path(cfg.drive_video) if cfg.drive_video else None
     return run_stages(pipe, video, cfg, driver)
@@ -262,7 +260,8 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), overwrite: bool = False,
 
     out = Path(out)
     driver = find_shared_video() if driver == "auto" else driver
-    _check_video(driver, "the driving video")
+    if driver is not None:
+        check_video_file(Path(driver))
     pipe = Pipeline(out, {"demo": asdict(cfg), "driver": str(driver) if driver else "synthetic"}, overwrite)
     video = pipe.out / "input.mp4"
     pipe.stage("make the clip", lambda: {"frames": write_talking_video(

@@ -25,7 +25,7 @@ from PIL import Image
 from .dataset import TrackedDataset, load_dataset
 from .errors import DatasetError, RunError, VideoError
 from .fileio import atomic_path
-from .train import METRICS_FILE, load_run_config
+from .train import load_run_config, read_metrics
 
 STILLS = 6
 STILL_HEIGHT = 192
@@ -51,16 +51,8 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def read_metrics(run_dir: Path) -> list[dict]:
-    """The records of ``metrics.jsonl`` (a torn last line after a crash is skipped)."""
-    path = Path(run_dir) / METRICS_FILE
-    records = []
-    for line in path.read_text().splitlines() if path.exists() else []:
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return records
+def _existing(path: Path) -> str | None:
+    return str(path) if path.exists() else None
 
 
 def _frame_psnr(path: Path) -> list[float]:
@@ -110,10 +102,10 @@ def gather(run_dir: Path) -> dict:
         },
         "eval": _read_json(eval_dir / "summary.json"),
         "eval_frame_psnr": _frame_psnr(eval_dir / "frames.csv"),
-        "comparison": str(eval_dir / "comparison.png") if (eval_dir / "comparison.png").exists() else None,
+        "comparison": _existing(eval_dir / "comparison.png"),
         "preprocess": _read_json(data_dir / "report.json"),
-        "contact_sheet": str(data_dir / "contact_sheet.png") if (data_dir / "contact_sheet.png").exists() else None,
-        "overlay": str(data_dir / "overlay.mp4") if (data_dir / "overlay.mp4").exists() else None,
+        "contact_sheet": _existing(data_dir / "contact_sheet.png"),
+        "overlay": _existing(data_dir / "overlay.mp4"),
         "videos": videos,
         "stages": stage_timings(run_dir),
     }

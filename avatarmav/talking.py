@@ -18,7 +18,7 @@ Everything is deterministic for a given seed (numpy's seeded generator; the stil
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -310,8 +310,7 @@ def talking_frames(cfg: TalkingConfig, progress: bool = False):
     """Yield the clip's ``(H, W, 3)`` uint8 frames in order."""
     image, points = astronaut(), still_landmarks()
     motion = talking_motion(cfg)
-    shut = TalkingMotion(np.zeros(len(motion)), motion.blink, motion.brow, motion.smile, motion.yaw, motion.pitch,
-                         motion.roll)
+    shut = replace(motion, mouth=np.zeros(len(motion)))  # the same frames with the jaw closed
     for k in tqdm(range(len(motion)), desc="animating the astronaut", unit="frame", disable=not progress):
         source, target = animate_landmarks(points, cfg, motion, k, image.shape[0])
         frame = warp_frame(image, source, target, cfg.grid_step)

@@ -204,16 +204,9 @@ class Trainer:
 
     def _truncate_metrics(self) -> None:
         """Drop metric lines written after the checkpoint (and a line cut short by a crash)."""
-        path = self.run_dir / METRICS_FILE
-        lines = []
-        for line in path.read_text().splitlines() if path.exists() else []:
-            try:
-                if json.loads(line)["step"] <= self.step:
-                    lines.append(line)
-            except (json.JSONDecodeError, KeyError, TypeError):
-                continue
-        with atomic_path(path) as tmp:
-            tmp.write_text("".join(line + "\n" for line in lines))
+        kept = [r for r in read_metrics(self.run_dir) if isinstance(r.get("step"), int) and r["step"] <= self.step]
+        with atomic_path(self.run_dir / METRICS_FILE) as tmp:
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
 
     def _log(self, record: dict) -> None:
         with open(self.run_dir / METRICS_FILE, "a") as f:
@@ -303,10 +296,10 @@ class Trainer:
         self.model.train()
         return out["rgb"].cpu()
 
-    def evaluate(self, width: int) -> float:
-        """Mean PSNR of a few held-out frames at ``width``."""
+    def evaluate(self, width: int, frames: list[int] | None = None) -> float:
+        """Mean PSNR at ``width`` of ``frames`` (default: a few held-out frames, :meth:`eval_indices`)."""
         values = []
-        for frame in self.eval_indices():
+        for frame in frames if frames is not None else self.eval_indices():
             target = self.dataset.images_at(width)[frame, ..., :3].float() / 255.0
             values.append(psnr(float((self.render_frame(frame, width) - target).square().mean())))
         return float(np.mean(values))
@@ -369,6 +362,20 @@ class Trainer:
         if self.step % cfg.preview_every == 0 or last_step:
             self.write_preview(stats["resolution"])
         self._log(record)
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    """The records of ``metrics.jsonl``, in order; a line cut short by a crash is skipped."""
+    path = Path(run_dir) / METRICS_FILE
+    records = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(record, dict):
+            records.append(record)
+    return records
 
 
 def load_run_config(run_dir: Path) -> RunConfig:

@@ -80,7 +80,7 @@ def apply_rotation(rgb: np.ndarray, rotation: int) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------- reading
 
 
-def _check_file(path: Path) -> None:
+def check_video_file(path: Path) -> None:
     """Reject what cannot be a video before handing it to FFmpeg, whose messages are cryptic."""
     if not path.exists():
         raise VideoError(f"video {path} does not exist")
@@ -98,7 +98,7 @@ def _is_still_image(container: av.container.InputContainer) -> bool:
 
 def _open(path: Path) -> av.container.InputContainer:
     """Open ``path`` for reading; the caller must close the container (use it as a context manager)."""
-    _check_file(path)
+    check_video_file(path)
     try:
         container = av.open(str(path), mode="r")
     except _AV_ERRORS as exc:
@@ -204,7 +204,7 @@ def read_frames(
     """
     _check_range(start, stop, stride, max_frames)
     path = Path(path)
-    _check_file(path)
+    check_video_file(path)
     return _decode(path, start, stride, _last_index(start, stop, stride, max_frames))
 
 

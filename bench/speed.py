@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from avatarmav.render import render_image
-from avatarmav.train import PRESETS, RunConfig, Trainer, psnr
+from avatarmav.train import PRESETS, RunConfig, Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 VIDEO = ROOT.parent / "shared" / "data" / "videos" / "mt_wojtek.mp4"
@@ -44,19 +44,6 @@ def prepare(dataset: Path | None, tmp: Path) -> Path:
     subprocess.run([sys.executable, "-m", "avatarmav.cli", "preprocess", str(VIDEO), str(out),
                     "--no-overlay-video"], check=True)
     return out
-
-
-def held_out_psnr(trainer: Trainer, frames: list[int], width: int = 256) -> float:
-    model = trainer.model.eval()
-    ds = trainer.dataset
-    targets = ds.images_at(width)
-    values = []
-    for f in frames:
-        rgb = render_image(model, ds.intrinsics_at(width), ds.pose(f, trainer.device),
-                           ds.expressions[f].to(trainer.device), trainer.config.train.samples_per_ray)["rgb"].cpu()
-        values.append(psnr(float((rgb - targets[f, ..., :3].float() / 255).square().mean())))
-    model.train()
-    return float(np.mean(values))
 
 
 def budget_curve(dataset: Path, run: Path, fast: bool, budgets: list[float], eval_frames: int,
@@ -75,7 +62,7 @@ def budget_curve(dataset: Path, run: Path, fast: bool, budgets: list[float], eva
             start = time.perf_counter()
             trainer.train_step()
             clock += time.perf_counter() - start
-        value = held_out_psnr(trainer, frames)
+        value = trainer.evaluate(256, frames)
         points.append({"minutes": budget, "step": trainer.step, "psnr": value,
                        "occupied": trainer.model.occupancy.occupied_fraction()})
         print(f"{'fast' if fast else 'plain'}: {budget:g} min, step {trainer.step}, held-out PSNR {value:.2f} dB",

@@ -13,8 +13,8 @@ import pytest
 from avatarmav import pipeline
 from avatarmav.cli import main
 from avatarmav.pipeline import STATE_FILE, find_shared_video
-from avatarmav.report import read_metrics, write_report
-from avatarmav.train import Trainer
+from avatarmav.report import write_report
+from avatarmav.train import Trainer, read_metrics
 from avatarmav.video import probe_video
 
 # The shortened demo: a 2 s clip, 64 px crops, 30 iterations of 128 rays, 32 px videos.
@@ -162,7 +162,7 @@ def test_report_and_run_reject_bad_input_with_one_line(tmp_path, capsys):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     video = tmp_path / "v.mp4"
-    video.write_bytes(b"")
+    video.write_bytes(b"not a video")
     assert main(["run", str(video), str(tmp_path / "mine")]) == 2
     assert "not made by avatarmav" in capsys.readouterr().err
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"

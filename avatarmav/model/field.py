@@ -246,17 +246,23 @@ class AvatarField(nn.Module):
         else:
             blocks = sample_blocks(n_points, points_can.device, pad=True)
             dirs_blocks, index_blocks = dirs_can[None], _pad_to(ray_index, blocks).view(blocks, -1)
-        points_norm = _pad_to(normalise_points(points_can, self.bbox_min, self.bbox_max).reshape(-1, 3), blocks)
-        points_norm = points_norm.view(blocks, -1, 3)
-        offsets, warped_norm = self._warp(points_norm, expression)
+        offsets, warped_norm = self._warp(self._blocked(points_can, blocks), expression)
         raw = self._appearance(warped_norm, dirs_blocks, index_blocks, expression)
-        inside = (warped_norm.abs() <= 1.0).all(dim=-1)  # (B, N): nothing exists outside the canonical box
-        density = F.softplus(raw[:, 3] + self.cfg.density_shift) * inside
         return FieldOutput(
             rgb=torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n_points],
-            density=density.reshape(-1)[:n_points],
+            density=self._density(raw, warped_norm).reshape(-1)[:n_points],
             offsets=offsets.reshape(-1, 3)[:n_points],
         )
+
+    def _blocked(self, points_can: torch.Tensor, blocks: int) -> torch.Tensor:
+        """``(..., 3)`` canonical points -> ``(B, N, 3)`` normalised box coordinates, padded to ``blocks``."""
+        flat = normalise_points(points_can, self.bbox_min, self.bbox_max).reshape(-1, 3)
+        return _pad_to(flat, blocks).view(blocks, -1, 3)
+
+    def _density(self, raw: torch.Tensor, warped_norm: torch.Tensor) -> torch.Tensor:
+        """``(B, N)`` density from F_a's raw ``(B, 4, N)`` output; nothing exists outside the canonical box."""
+        inside = (warped_norm.abs() <= 1.0).all(dim=-1)
+        return F.softplus(raw[:, 3] + self.cfg.density_shift) * inside
 
     def _warp(self, points_norm: torch.Tensor, expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, N, 3)`` normalised points -> canonical offsets ``(B, N, 3)`` and warped normalised points."""
@@ -281,8 +287,7 @@ class AvatarField(nn.Module):
         """``(P, 3)`` canonical points -> ``(P, 3)`` motion offsets for one expression (zeros without motion)."""
         n = points_can.shape[0]
         blocks = sample_blocks(n, points_can.device, pad=True)
-        points_norm = _pad_to(normalise_points(points_can, self.bbox_min, self.bbox_max), blocks).view(blocks, -1, 3)
-        return self._warp(points_norm, expression)[0].reshape(-1, 3)[:n]
+        return self._warp(self._blocked(points_can, blocks), expression)[0].reshape(-1, 3)[:n]
 
     @torch.no_grad()
     def appearance_density(self, points_can: torch.Tensor, dirs_can: torch.Tensor,
@@ -291,11 +296,10 @@ class AvatarField(nn.Module):
         ``(P, 3)`` directions with one expression: what the occupancy grid keeps."""
         n = points_can.shape[0]
         blocks = sample_blocks(n, points_can.device, pad=True)
-        points_norm = _pad_to(normalise_points(points_can, self.bbox_min, self.bbox_max), blocks).view(blocks, -1, 3)
+        points_norm = self._blocked(points_can, blocks)
         index = _pad_to(torch.arange(n, device=points_can.device), blocks).view(blocks, -1)
         raw = self._appearance(points_norm, dirs_can[None], index, expression)
-        inside = (points_norm.abs() <= 1.0).all(dim=-1)
-        return (F.softplus(raw[:, 3] + self.cfg.density_shift) * inside).reshape(-1)[:n]
+        return self._density(raw, points_norm).reshape(-1)[:n]
 
 
 def _pad_to(values: torch.Tensor, blocks: int) -> torch.Tensor:

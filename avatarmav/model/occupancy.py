@@ -76,10 +76,9 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("max_offset", torch.zeros(()))
         self.register_buffer("occupied", torch.ones(resolution, resolution, resolution, dtype=torch.bool))
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
-
-    @property
-    def active(self) -> bool:
-        return bool(self.updates > 0)
+        # `updates > 0`, mirrored on the host: render paths ask per chunk, and a GPU read would sync each time.
+        self.active = False
+        self.register_load_state_dict_post_hook(lambda module, _: setattr(module, "active", bool(module.updates > 0)))
 
     @property
     def cell_size(self) -> torch.Tensor:
@@ -113,9 +112,10 @@ class OccupancyGrid(nn.Module):
         over one cell length."""
         return 1.0 - torch.exp(-self.density * float(self.cell_size.min())) >= cfg.min_opacity
 
-    def lands_in_appearance(self, warped_can: torch.Tensor, cfg: OccupancyConfig) -> torch.Tensor:
-        """``(..., 3)`` warped canonical points -> ``(...)`` bool: in an occupied appearance cell."""
-        return self._lookup(self.appearance_occupied(cfg), warped_can)
+    def lands_in(self, appearance_occupied: torch.Tensor, warped_can: torch.Tensor) -> torch.Tensor:
+        """``(..., 3)`` warped canonical points -> ``(...)`` bool: in a cell of ``appearance_occupied``
+        (:meth:`appearance_occupied`)."""
+        return self._lookup(appearance_occupied, warped_can)
 
     @torch.no_grad()
     def fold_offset(self, max_offset: float, cfg: OccupancyConfig) -> None:
@@ -128,6 +128,7 @@ class OccupancyGrid(nn.Module):
                                kernel_size=[2 * k + 1 for k in reach], stride=1, padding=reach)
         self.occupied.copy_(dilated[0, 0] > 0)
         self.updates += 1
+        self.active = True
 
     def update(self, density: torch.Tensor, max_offset: float, cfg: OccupancyConfig) -> None:
         """:meth:`fold_density` then :meth:`fold_offset`."""
@@ -156,11 +157,11 @@ def refresh_occupancy(field: "AvatarField", expressions: torch.Tensor, cfg: Occu
     grid.fold_density(density, cfg)
     # Only offsets that carry a point into occupied appearance matter: elsewhere the motion field is free.
     probes = cell_points(cfg.offset_resolution, field.bbox_min, field.bbox_max, jitter=generator)
-    max_offset = 0.0
+    appearance = grid.appearance_occupied(cfg)
+    largest = []
     for theta in expressions:
         for points in probes.split(CHUNK):
             offsets = field.motion_offsets(points, theta)
-            lands = grid.lands_in_appearance(points + offsets, cfg)
-            if lands.any():
-                max_offset = max(max_offset, float(offsets[lands].norm(dim=-1).max()))
-    grid.fold_offset(max_offset, cfg)
+            lands = grid.lands_in(appearance, points + offsets)
+            largest.append(offsets.norm(dim=-1).masked_fill(~lands, 0.0).max())
+    grid.fold_offset(float(torch.stack(largest).max()), cfg)
