@@ -113,7 +113,7 @@ def _query_samples(
         return (out.rgb.view(n_rays, n_samples, 3), out.density.view(n_rays, n_samples),
                 out.offsets.norm(dim=-1).view(n_rays, n_samples))
     keep = occupancy.query(points).view(-1).nonzero().squeeze(-1)
-    out = field(points.reshape(-1, 3)[keep], dirs, expression, ray_index=keep // n_samples)
+    out = field(points.reshape(-1, 3)[keep], dirs, expression, ray_index=keep // n_samples, skip_empty=True)
 
     def dense(values: torch.Tensor) -> torch.Tensor:
         full = values.new_zeros(n_rays * n_samples, *values.shape[1:]).index_copy(0, keep, values)

@@ -39,6 +39,25 @@ def test_positional_encoding_layout_and_size():
     assert positional_encoding(x, 0) is x
 
 
+def reference_positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """gamma written out: a sine and a cosine of every scaled input, autograd for the gradient."""
+    scaled = [2.0**k * x for k in range(n_freqs)]
+    return torch.cat([x, *map(torch.sin, scaled), *map(torch.cos, scaled)], dim=-2)
+
+
+def test_positional_encoding_values_and_gradient_match_the_direct_formula():
+    torch.manual_seed(0)
+    x = (torch.randn(2, 5, 300) * 3).requires_grad_()  # (B, D, N), values well past 2 pi
+    upstream = torch.randn(2, encoded_dim(5, 4), 300)
+    fast, slow = positional_encoding(x, 4), reference_positional_encoding(x, 4)
+    assert torch.allclose(fast, slow, atol=1e-5)
+    (grad_fast,) = torch.autograd.grad(fast, x, upstream)
+    (grad_slow,) = torch.autograd.grad(slow, x, upstream)
+    assert torch.allclose(grad_fast, grad_slow, rtol=1e-4, atol=1e-4)
+    x64 = torch.randn(3, 2, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: positional_encoding(v, 3), (x64,))
+
+
 @pytest.mark.parametrize("blocks", [1, 2])
 def test_sample_grid_matches_slow_trilinear(blocks):
     torch.manual_seed(0)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import pytest
@@ -38,25 +37,37 @@ def test_cell_points_are_the_centres_in_grid_order():
     assert ((jittered - points).abs() <= 0.25).all() and not torch.allclose(jittered, points)
 
 
-@pytest.mark.parametrize("max_offset,reach", [(0.0, 1), (0.1, 2), (0.25, 3)])
-def test_update_dilates_by_the_largest_offset(max_offset, reach):
+@pytest.mark.parametrize("offset,reach", [(0.0, 1), (0.1, 2), (0.25, 3)])
+def test_update_reaches_as_far_as_the_offsets(offset, reach):
     grid = OccupancyGrid(16, BOX_MIN, BOX_MAX)  # cells of 0.125
     density = torch.zeros(16, 16, 16)
     density[8, 8, 8] = 100.0
     assert not grid.active
-    grid.update(density.view(-1), max_offset, OccupancyConfig())
+    grid.update(density.view(-1), torch.full((16, 16, 16), offset), OccupancyConfig())
     assert grid.active
     occupied = grid.occupied.nonzero()
     assert (occupied - 8).abs().max() == reach  # ceil(offset / cell) + 1 cells around the dense cell
     assert occupied.shape[0] == (2 * reach + 1) ** 3
 
 
+def test_the_reach_is_per_cell():
+    grid = OccupancyGrid(16, BOX_MIN, BOX_MAX)
+    density = torch.zeros(16, 16, 16)
+    density[8, 8, 8] = 100.0
+    offset = torch.zeros(16, 16, 16)
+    offset[8, 8, 12] = 0.45  # a point 4 cells along +x moves into the dense cell: 4 cells of reach there
+    grid.update(density.view(-1), offset, OccupancyConfig())
+    assert grid.occupied[8, 8, 12] and not grid.occupied[8, 8, 4]  # the mirror cell does not move
+    assert grid.occupied.sum() == 27 + 1  # the grown dense cell, and the moving one
+
+
 def test_update_keeps_a_decaying_maximum():
     grid, cfg = OccupancyGrid(4, BOX_MIN, BOX_MAX), OccupancyConfig(decay=0.5)
     first = torch.zeros(64)
     first[5] = 8.0
-    grid.update(first, 0.0, cfg)
-    grid.update(torch.zeros(64), 0.0, cfg)
+    still = torch.zeros(4, 4, 4)
+    grid.update(first, still, cfg)
+    grid.update(torch.zeros(64), still, cfg)
     assert grid.density.view(-1)[5] == 4.0 and grid.occupied.view(-1)[5]
 
 
@@ -89,7 +100,7 @@ def test_the_grid_holds_every_dense_point_of_every_training_expression():
     thetas = torch.tensor([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.3]])
     refresh_occupancy(field, thetas, OccupancyConfig(), torch.Generator().manual_seed(0))
     grid = field.occupancy
-    assert grid.max_offset == pytest.approx(0.15, rel=0.05)
+    assert grid.offset.max() == pytest.approx(0.15, rel=0.05)
     assert 0.05 < grid.occupied_fraction() < 0.6  # something is skipped, nothing dense is
     points = torch.rand(20000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
     dirs = torch.nn.functional.normalize(torch.ones(20000, 3), dim=-1)
@@ -98,6 +109,22 @@ def test_the_grid_holds_every_dense_point_of_every_training_expression():
         dense = density > 0.05
         assert dense.sum() > 100
         assert grid.query(points[dense]).all()
+
+
+def test_samples_warped_into_empty_appearance_are_not_shaded_and_the_rest_are_exact():
+    field = _shifting_field(shift=0.15)
+    theta = torch.tensor([1.0, 0.0])
+    refresh_occupancy(field, theta[None], OccupancyConfig(), torch.Generator().manual_seed(0))
+    points = torch.rand(5000, 3, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    dirs, index = torch.nn.functional.normalize(torch.ones(5000, 3), dim=-1), torch.arange(5000)
+    full = field(points, dirs, theta, ray_index=index)
+    skipped = field(points, dirs, theta, ray_index=index, skip_empty=True)
+    shaded = field.occupancy.query_appearance(points + full.offsets)
+    assert 0.01 < shaded.float().mean() < 0.2  # the ball and a cell around it
+    torch.testing.assert_close(skipped.density[shaded], full.density[shaded])
+    torch.testing.assert_close(skipped.rgb[shaded], full.rgb[shaded])
+    torch.testing.assert_close(skipped.offsets, full.offsets)
+    assert (skipped.density[~shaded] == 0).all() and full.density[~shaded].max() < 0.05
 
 
 def _frontal_rays():
@@ -170,4 +197,8 @@ def test_a_fast_render_matches_the_reference_render(trained):
     fast, reference = render_image(*args, fast=True), render_image(*args, fast=False)
     diff = (fast["rgb"] - reference["rgb"]).abs()
     assert diff.mean() < 2e-3 and diff.max() < 0.05
-    assert math.isclose(float(fast["alpha"].mean()), float(reference["alpha"].mean()), abs_tol=5e-3)
+    # On the head the opacity agrees; off it, the reference also gathers a thin fog of cells below the
+    # threshold (white over white: invisible in the colour), which training never rendered.
+    head = reference["alpha"] > 0.5
+    assert head.float().mean() > 0.2
+    assert (fast["alpha"] - reference["alpha"])[head].abs().max() < 0.01

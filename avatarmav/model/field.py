@@ -96,12 +96,15 @@ class MLP(nn.Module):
         if ray_input is None:
             h = torch.baddbmm(bias[:, None], _batched(first.weight[:, :d], x), x)
         else:
-            per_ray = torch.baddbmm(bias[:, None], _batched(first.weight[:, d : d + r], ray_input), ray_input)
             h = _batched(first.weight[:, :d], x) @ x
-            if ray_index is not None:  # gather each sample's ray bias: (width, B, N) -> (B, width, N)
-                h = h + per_ray[0][:, ray_index].transpose(0, 1)
+            blocks, width, n = h.shape
+            if ray_index is not None:
+                # Rows of a (R, width) table: index_select's backward is a row-wise index_add, several times
+                # faster on a CPU than the scatter of gathering columns.
+                per_ray = torch.addmm(bias, ray_input[0].T, first.weight[:, d : d + r].T)
+                h = h + per_ray.index_select(0, ray_index.reshape(-1)).view(blocks, n, width).transpose(1, 2)
             else:
-                blocks, width, n = h.shape
+                per_ray = torch.baddbmm(bias[:, None], _batched(first.weight[:, d : d + r], ray_input), ray_input)
                 h = (h.view(blocks, width, per_ray.shape[2], -1) + per_ray[..., None]).view(blocks, width, n)
         for layer in self.layers[1:]:
             h = torch.baddbmm(layer.bias[:, None], _batched(layer.weight, h), torch.relu_(h))
@@ -225,7 +228,7 @@ class AvatarField(nn.Module):
 
     def forward(
         self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
-        ray_index: torch.Tensor | None = None,
+        ray_index: torch.Tensor | None = None, skip_empty: bool = False,
     ) -> FieldOutput:
         """Query the field at the samples of a bundle of rays.
 
@@ -233,26 +236,54 @@ class AvatarField(nn.Module):
             points_can: ``(R, S, 3)`` canonical sample points, ``S`` per ray, or ``(P, 3)`` samples of any
                 rays with ``ray_index`` ``(P,)`` naming the ray of each (after empty-space skipping);
             dirs_can: ``(R, 3)`` unit view directions of the rays; expression: ``(E,)`` the frame's theta.
+            skip_empty: with ``ray_index`` and an active occupancy grid, samples whose warped point lands in an
+                empty cell of the appearance space get zero colour and density without evaluating ``F_a``.
         Returns:
             per-sample outputs, ``P = R * S`` samples in ray-major order, or the ``P`` samples given.
         """
-        n_points = points_can.shape[0] if ray_index is not None else points_can.shape[0] * points_can.shape[1]
-        if n_points == 0:
+        if points_can.numel() == 0:
             empty = points_can.new_zeros(0, 3)
             return FieldOutput(rgb=empty, density=points_can.new_zeros(0), offsets=empty)
-        if ray_index is None:  # the S samples of a ray stay together in one block, with their ray's direction
-            blocks = sample_blocks(points_can.shape[0], points_can.device)
-            dirs_blocks, index_blocks = dirs_can.reshape(blocks, -1, 3), None
-        else:
-            blocks = sample_blocks(n_points, points_can.device, pad=True)
-            dirs_blocks, index_blocks = dirs_can[None], _pad_to(ray_index, blocks).view(blocks, -1)
+        if ray_index is not None:
+            return self._forward_samples(points_can, dirs_can, expression, ray_index, skip_empty)
+        n_rays, n_samples = points_can.shape[:2]
+        # The S samples of a ray stay together in one block, with their ray's direction.
+        blocks = sample_blocks(n_rays, points_can.device)
         offsets, warped_norm = self._warp(self._blocked(points_can, blocks), expression)
-        raw = self._appearance(warped_norm, dirs_blocks, index_blocks, expression)
+        raw = self._appearance(warped_norm, dirs_can.reshape(blocks, -1, 3), None, expression)
         return FieldOutput(
-            rgb=torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n_points],
-            density=self._density(raw, warped_norm).reshape(-1)[:n_points],
-            offsets=offsets.reshape(-1, 3)[:n_points],
+            rgb=torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3),
+            density=self._density(raw, warped_norm).reshape(-1),
+            offsets=offsets.reshape(-1, 3),
         )
+
+    def _forward_samples(self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+                         ray_index: torch.Tensor, skip_empty: bool) -> FieldOutput:
+        """:meth:`forward` for ``(P, 3)`` samples of the rays ``ray_index`` ``(P,)``."""
+        n = points_can.shape[0]
+        blocks = sample_blocks(n, points_can.device, pad=True)
+        offsets, warped_norm = self._warp(self._blocked(points_can, blocks), expression)
+        offsets, warped_norm = offsets.reshape(-1, 3)[:n], warped_norm.reshape(-1, 3)[:n]
+        if not (skip_empty and self.occupancy.active):
+            rgb, density = self._shade(warped_norm, dirs_can, ray_index, expression)
+            return FieldOutput(rgb=rgb, density=density, offsets=offsets)
+        keep = self.occupancy.query_appearance(points_can + offsets.detach()).nonzero().squeeze(-1)
+        rgb_kept, density_kept = self._shade(warped_norm[keep], dirs_can, ray_index[keep], expression)
+        return FieldOutput(rgb=rgb_kept.new_zeros(n, 3).index_copy(0, keep, rgb_kept),
+                           density=density_kept.new_zeros(n).index_copy(0, keep, density_kept), offsets=offsets)
+
+    def _shade(self, warped_norm: torch.Tensor, dirs_can: torch.Tensor, ray_index: torch.Tensor,
+               expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(P, 3)`` warped normalised points of the rays ``ray_index`` ``(P,)`` with ``(R, 3)`` directions ->
+        ``rgb`` ``(P, 3)`` and ``density`` ``(P,)``."""
+        n = warped_norm.shape[0]
+        if n == 0:
+            return warped_norm.new_zeros(0, 3), warped_norm.new_zeros(0)
+        blocks = sample_blocks(n, warped_norm.device, pad=True)
+        points_blocks = _pad_to(warped_norm, blocks).view(blocks, -1, 3)
+        raw = self._appearance(points_blocks, dirs_can[None], _pad_to(ray_index, blocks).view(blocks, -1), expression)
+        rgb = torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n]
+        return rgb, self._density(raw, points_blocks).reshape(-1)[:n]
 
     def _blocked(self, points_can: torch.Tensor, blocks: int) -> torch.Tensor:
         """``(..., 3)`` canonical points -> ``(B, N, 3)`` normalised box coordinates, padded to ``blocks``."""
@@ -294,12 +325,9 @@ class AvatarField(nn.Module):
                            expression: torch.Tensor) -> torch.Tensor:
         """``(P,)`` density of the canonical appearance at ``(P, 3)`` points (no motion applied), seen along
         ``(P, 3)`` directions with one expression: what the occupancy grid keeps."""
-        n = points_can.shape[0]
-        blocks = sample_blocks(n, points_can.device, pad=True)
-        points_norm = self._blocked(points_can, blocks)
-        index = _pad_to(torch.arange(n, device=points_can.device), blocks).view(blocks, -1)
-        raw = self._appearance(points_norm, dirs_can[None], index, expression)
-        return self._density(raw, points_norm).reshape(-1)[:n]
+        points_norm = normalise_points(points_can, self.bbox_min, self.bbox_max)
+        return self._shade(points_norm, dirs_can, torch.arange(points_can.shape[0], device=points_can.device),
+                           expression)[1]
 
 
 def _pad_to(values: torch.Tensor, blocks: int) -> torch.Tensor:

@@ -5,19 +5,22 @@ grid is kept in two steps (docs/model.md, "Empty-space skipping"):
 
 1. ``density``: a decaying running maximum of the appearance density at the cell centres of the *appearance*
    space (jittered inside the cells, with random view directions and random training expressions for the
-   appearance MLP's inputs), as Instant-NGP keeps its grid;
-2. ``max_offset``: a decaying running maximum of ``|dx(x, theta)|`` for training expressions, over the points
-   ``x`` that the motion carries into occupied appearance cells (elsewhere the motion field does not matter).
+   appearance MLP's inputs), as Instant-NGP keeps its grid. ``appearance``: the cells with density, grown by
+   one cell (a cell is measured at one point; the density around it is continuous);
+2. ``offset``: per cell of the *sampling* space, a decaying running maximum of ``|dx(x, theta)|`` for training
+   expressions, over the points ``x`` of the cell and its neighbours that the motion carries into
+   ``appearance`` (elsewhere the motion field does not matter).
 
-A cell of the *sampling* space is occupied when an occupied appearance cell lies within ``max_offset`` of it
-(the appearance occupancy dilated by that many cells, plus one for the discretisation): if ``x + dx`` is in
-an occupied cell, then ``x`` is within ``|dx| <= max_offset`` of it. Samples in other cells have (up to the
-threshold) no density for any expression seen in training, and are skipped.
+A cell of the sampling space is occupied when an ``appearance`` cell lies within the cell's own ``offset``
+(in cells, rounded up): if ``x + dx`` is in an appearance cell, ``x`` is within ``|dx|`` of it. So the grid
+reaches as far as the face moves where it moves, and stays tight around still parts. Samples in other cells
+have (up to the threshold) no density for any expression seen in training, and are skipped before anything
+is evaluated. The samples kept are then warped, and those whose warped point lands outside ``appearance`` are
+skipped too, before the appearance grid and MLP (``AvatarField.forward``).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -70,11 +73,13 @@ class OccupancyGrid(nn.Module):
     def __init__(self, resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tensor):
         super().__init__()
         self.resolution = resolution
+        cells = (resolution, resolution, resolution)
         self.register_buffer("bbox_min", torch.as_tensor(bbox_min, dtype=torch.float32).clone())
         self.register_buffer("bbox_max", torch.as_tensor(bbox_max, dtype=torch.float32).clone())
-        self.register_buffer("density", torch.zeros(resolution, resolution, resolution))
-        self.register_buffer("max_offset", torch.zeros(()))
-        self.register_buffer("occupied", torch.ones(resolution, resolution, resolution, dtype=torch.bool))
+        self.register_buffer("density", torch.zeros(cells))
+        self.register_buffer("offset", torch.zeros(cells))
+        self.register_buffer("appearance", torch.ones(cells, dtype=torch.bool))
+        self.register_buffer("occupied", torch.ones(cells, dtype=torch.bool))
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         # `updates > 0`, mirrored on the host: render paths ask per chunk, and a GPU read would sync each time.
         self.active = False
@@ -90,8 +95,13 @@ class OccupancyGrid(nn.Module):
         return cell_points(self.resolution, self.bbox_min, self.bbox_max, jitter)
 
     def query(self, points_can: torch.Tensor) -> torch.Tensor:
-        """``(..., 3)`` canonical points -> ``(...)`` bool: inside the box and in an occupied cell."""
+        """``(..., 3)`` canonical sample points -> ``(...)`` bool: inside the box and in an occupied cell."""
         return self._lookup(self.occupied, points_can)
+
+    def query_appearance(self, warped_can: torch.Tensor) -> torch.Tensor:
+        """``(..., 3)`` warped canonical points -> ``(...)`` bool: inside the box and in an ``appearance`` cell
+        (the motion has been applied: no reach needed)."""
+        return self._lookup(self.appearance, warped_can)
 
     def _lookup(self, cells: torch.Tensor, points_can: torch.Tensor) -> torch.Tensor:
         cell = ((points_can - self.bbox_min) / self.cell_size).floor().long()
@@ -103,40 +113,49 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def fold_density(self, density: torch.Tensor, cfg: OccupancyConfig) -> None:
-        """Fold ``(R^3,)`` appearance densities at :meth:`cell_centres` into the running maximum."""
+        """Fold ``(R^3,)`` appearance densities at :meth:`cell_centres` into the running maximum and rebuild
+        ``appearance``: the cells whose density gives ``cfg.min_opacity`` or more over one cell length, grown
+        by one cell."""
         decay = cfg.decay if self.active else 0.0
         self.density.copy_(torch.maximum(self.density * decay, density.view_as(self.density)))
-
-    def appearance_occupied(self, cfg: OccupancyConfig) -> torch.Tensor:
-        """``(R, R, R)`` bool: cells of the appearance space whose density gives ``cfg.min_opacity`` or more
-        over one cell length."""
-        return 1.0 - torch.exp(-self.density * float(self.cell_size.min())) >= cfg.min_opacity
-
-    def lands_in(self, appearance_occupied: torch.Tensor, warped_can: torch.Tensor) -> torch.Tensor:
-        """``(..., 3)`` warped canonical points -> ``(...)`` bool: in a cell of ``appearance_occupied``
-        (:meth:`appearance_occupied`)."""
-        return self._lookup(appearance_occupied, warped_can)
+        dense = 1.0 - torch.exp(-self.density * float(self.cell_size.min())) >= cfg.min_opacity
+        self.appearance.copy_(_grow(dense))
 
     @torch.no_grad()
-    def fold_offset(self, max_offset: float, cfg: OccupancyConfig) -> None:
-        """Fold in the largest offset measured and rebuild ``occupied``: the appearance occupancy dilated by
-        the running maximum offset (in cells, rounded up) plus one cell."""
+    def fold_offset(self, offset: torch.Tensor, cfg: OccupancyConfig) -> None:
+        """Fold ``(R, R, R)`` offset lengths per cell into the running maximum and rebuild ``occupied``: each
+        cell is occupied when ``appearance`` holds a cell within its offset (in cells of the shortest edge,
+        rounded up)."""
         decay = cfg.decay if self.active else 0.0
-        self.max_offset.copy_(torch.maximum(self.max_offset * decay, torch.as_tensor(max_offset)))
-        reach = [math.ceil(float(self.max_offset) / float(c)) + 1 for c in self.cell_size.flip(0)]  # (z, y, x)
-        dilated = F.max_pool3d(self.appearance_occupied(cfg).float()[None, None],
-                               kernel_size=[2 * k + 1 for k in reach], stride=1, padding=reach)
-        self.occupied.copy_(dilated[0, 0] > 0)
+        self.offset.copy_(torch.maximum(self.offset * decay, offset.view_as(self.offset)))
+        reach = torch.ceil(self.offset / float(self.cell_size.min())).long()
+        occupied, grown = self.appearance.clone(), self.appearance
+        for cells in range(1, int(reach.max()) + 1):  # the appearance grown by `cells`, where the reach is that far
+            grown = _grow(grown)
+            occupied |= grown & (reach >= cells)
+        self.occupied.copy_(occupied)
         self.updates += 1
         self.active = True
 
-    def update(self, density: torch.Tensor, max_offset: float, cfg: OccupancyConfig) -> None:
+    def update(self, density: torch.Tensor, offset: torch.Tensor, cfg: OccupancyConfig) -> None:
         """:meth:`fold_density` then :meth:`fold_offset`."""
         self.fold_density(density, cfg)
-        self.fold_offset(max_offset, cfg)
+        self.fold_offset(offset, cfg)
 
     def occupied_fraction(self) -> float:
         return float(self.occupied.float().mean())
+
+
+def _grow(cells: torch.Tensor) -> torch.Tensor:
+    """``(R, R, R)`` bool cells and their 26 neighbours."""
+    return F.max_pool3d(cells.float()[None, None], kernel_size=3, stride=1, padding=1)[0, 0] > 0
+
+
+def _local_maximum(values: torch.Tensor, size: int) -> torch.Tensor:
+    """``(r, r, r)`` values -> ``(size, size, size)``: the maximum over each cell's neighbours, resampled to
+    ``size`` cells per axis (nearest)."""
+    local = F.max_pool3d(values[None, None], kernel_size=3, stride=1, padding=1)
+    return F.interpolate(local, size=(size, size, size), mode="nearest")[0, 0]
 
 
 @torch.no_grad()
@@ -145,7 +164,8 @@ def refresh_occupancy(field: "AvatarField", expressions: torch.Tensor, cfg: Occu
     """Update ``field.occupancy`` for ``(F, E)`` training expressions (see the module docstring).
 
     The appearance density is measured at jittered cell centres with random view directions, the chunks of
-    cells taking the expressions in turn; offsets on a ``cfg.offset_resolution`` grid for every expression.
+    cells taking the expressions in turn; offsets at a jittered point per cell of a ``cfg.offset_resolution``
+    grid, for every expression.
     """
     grid = field.occupancy
     centres = grid.cell_centres(jitter=generator)
@@ -155,13 +175,12 @@ def refresh_occupancy(field: "AvatarField", expressions: torch.Tensor, cfg: Occu
         for k, (points, view) in enumerate(zip(centres.split(CHUNK), dirs.split(CHUNK)))
     ])
     grid.fold_density(density, cfg)
-    # Only offsets that carry a point into occupied appearance matter: elsewhere the motion field is free.
     probes = cell_points(cfg.offset_resolution, field.bbox_min, field.bbox_max, jitter=generator)
-    appearance = grid.appearance_occupied(cfg)
-    largest = []
+    largest = probes.new_zeros(probes.shape[0])
     for theta in expressions:
-        for points in probes.split(CHUNK):
+        for points, best in zip(probes.split(CHUNK), largest.split(CHUNK)):
             offsets = field.motion_offsets(points, theta)
-            lands = grid.lands_in(appearance, points + offsets)
-            largest.append(offsets.norm(dim=-1).masked_fill(~lands, 0.0).max())
-    grid.fold_offset(float(torch.stack(largest).max()), cfg)
+            lands = grid.query_appearance(points + offsets)
+            torch.maximum(best, offsets.norm(dim=-1).masked_fill(~lands, 0.0), out=best)
+    r = cfg.offset_resolution
+    grid.fold_offset(_local_maximum(largest.view(r, r, r), grid.resolution), cfg)
