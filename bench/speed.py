@@ -13,8 +13,8 @@ with ``avatarmav preprocess`` when ``--dataset`` is not given; the video comes f
    evaluating).
 2. ``iterations``: seconds per iteration at the ``cpu`` preset (``sum`` motion, 1024 rays) and at the paper
    setting (``concat`` motion, 4096 rays), 64 samples per ray, each on a trained model: the model of 1. for
-   its preset, the other one trained ``--warmup`` iterations (so that *fast* has an occupancy grid). Rounds
-   of ``--iters`` iterations, the median.
+   its preset, the other one trained ``--warmup`` iterations (so that *fast* has an occupancy grid). The
+   median of 3 rounds of ``--iters`` iterations (16: each round holds one occupancy refresh, as in training).
 3. ``render``: milliseconds per full frame at 256 and 512 px on the model of 1.
 
 *fast* also reports its numbers with empty-space skipping off (``skip_empty: false``: its own per-sample code
@@ -92,25 +92,23 @@ def sync(device: torch.device) -> None:
 
 
 def seconds_per_iteration(trainer, rays: int, train_cfg, iters: int, rounds: int = 3) -> float:
+    """Median over ``rounds`` rounds (after one to warm up) of ``iters`` training iterations at ``rays``; a
+    round of 16 holds one occupancy refresh, as training does."""
     saved = trainer.config.train
     trainer.config.train = replace(train_cfg, rays_per_batch=rays, iterations=NEVER)
-    step = trainer.step
     try:
         times = []
-        for round_ in range(rounds + 1):  # the first round warms up at this size
-            # The same step number each time: no occupancy refresh inside the timed iterations.
-            trainer.step = step
+        for round_ in range(rounds + 1):
             sync(trainer.device)
             start = time.perf_counter()
             for _ in range(iters):
-                trainer.step = step
                 trainer.train_step()
             sync(trainer.device)
             if round_:
                 times.append((time.perf_counter() - start) / iters)
         return statistics.median(times)
     finally:
-        trainer.config.train, trainer.step = saved, step
+        trainer.config.train = saved
 
 
 def render_ms(trainer, width: int, fast: bool | None, frames: int = 2) -> float:
@@ -222,7 +220,7 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, help="preprocessed mt_wojtek (default: preprocess it here)")
     parser.add_argument("--budgets", type=float, nargs="+", default=[1, 2, 5, 10], help="minutes of training")
     parser.add_argument("--eval-frames", type=int, default=6)
-    parser.add_argument("--iters", type=int, default=4, help="iterations per timing round")
+    parser.add_argument("--iters", type=int, default=16, help="iterations per timing round (16: one grid refresh)")
     parser.add_argument("--warmup", type=int, default=320,
                         help="iterations (1024 rays) of the other preset's model before timing it")
     parser.add_argument("--preset", choices=sorted(MOTION), default="cpu", help="recipe of the budget runs (cpu)")

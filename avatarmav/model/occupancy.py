@@ -130,7 +130,8 @@ class OccupancyGrid(nn.Module):
         self.offset.copy_(torch.maximum(self.offset * decay, offset.view_as(self.offset)))
         reach = torch.ceil(self.offset / float(self.cell_size.min())).long()
         occupied, grown = self.appearance.clone(), self.appearance
-        for cells in range(1, int(reach.max()) + 1):  # the appearance grown by `cells`, where the reach is that far
+        # The appearance grown by `cells`, kept where the reach is that far (no further than across the grid).
+        for cells in range(1, min(int(reach.max()), self.resolution) + 1):
             grown = _grow(grown)
             occupied |= grown & (reach >= cells)
         self.occupied.copy_(occupied)
