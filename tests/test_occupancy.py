@@ -202,3 +202,24 @@ def test_a_fast_render_matches_the_reference_render(trained):
     head = reference["alpha"] > 0.5
     assert head.float().mean() > 0.2
     assert (fast["alpha"] - reference["alpha"])[head].abs().max() < 0.01
+
+
+def test_checkpoints_of_older_grid_layouts_load_conservatively():
+    from avatarmav.errors import RunError
+    from avatarmav.train import load_model_state
+
+    field = _shifting_field(shift=0.15)
+    refresh_occupancy(field, torch.tensor([[1.0, 0.0]]), OccupancyConfig(), torch.Generator().manual_seed(0))
+    state = field.state_dict()
+    older = {k: v for k, v in state.items() if k not in ("occupancy.offset", "occupancy.appearance")}
+    older["occupancy.max_offset"] = torch.tensor(0.15)  # the layout with one global offset
+    loaded = _shifting_field(shift=0.15)
+    load_model_state(loaded, older)
+    assert loaded.occupancy.active and torch.equal(loaded.occupancy.occupied, field.occupancy.occupied)
+    assert loaded.occupancy.appearance.all()  # nothing skipped after the warp until the next refresh
+    no_grid = {k: v for k, v in state.items() if not k.startswith("occupancy.")}
+    fresh = _shifting_field(shift=0.15)
+    load_model_state(fresh, no_grid)
+    assert not fresh.occupancy.active
+    with pytest.raises(RunError, match="does not fit"):
+        load_model_state(fresh, {k: v for k, v in state.items() if k != "appearance"})
