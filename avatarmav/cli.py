@@ -234,7 +234,7 @@ def _add_pipeline_commands(sub) -> None:
         "demo", help="the whole tool on a built-in talking clip, no input needed (start here)",
         description="Make a talking clip of scikit-image's astronaut photograph, preprocess it, train an avatar "
         "(cpu preset: at most 8 minutes of training on a CPU), evaluate it, render a self reenactment, a yaw "
-        "sweep and the avatar driven by a second motion, and write OUT/report.html. About 7 minutes on 2 CPU "
+        "sweep and the avatar driven by a second motion, and write OUT/report.html. About 5 minutes on 2 CPU "
         "cores. Run the same command again to continue after a stop (docs/pipeline.md).",
     )
     p.add_argument("out", metavar="OUT", help="folder to create")
