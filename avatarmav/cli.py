@@ -165,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", metavar="DATASET", nargs="?", help="tracked dataset folder (omit with --resume)")
     p.add_argument("run", metavar="RUN", help="run folder to create (or to continue with --resume)")
     p.add_argument("--preset", choices=sorted(PRESETS), help="'paper' (default): the paper's recipe, 10k "
-                   "iterations of 4096 rays; 'cpu': 2000 iterations of 1024 rays at 256 px for a laptop CPU")
+                   "iterations of 4096 rays; 'cpu': 1500 iterations of 1024 rays at 256 px for a laptop CPU")
     p.add_argument("--motion", choices=MOTION_KINDS, help="motion model: concat (the paper; default of the paper "
                    "preset), sum (the authors' code; default of the cpu preset), or an ablation: mlp, direct, none "
                    "(no decoupling)")

@@ -401,7 +401,8 @@ def load_checkpoint(run_dir: Path, device: torch.device) -> dict:
 def load_model_state(model: AvatarField, state: dict) -> None:
     """Load a checkpoint's model state. The occupancy grid's buffers may be missing or of an older layout: a
     grid never written stays inactive, and missing parts keep their conservative defaults (nothing skipped)."""
-    state = {k: v for k, v in state.items() if not k.startswith("occupancy.") or k in model.state_dict()}
+    known = model.state_dict().keys()
+    state = {k: v for k, v in state.items() if not k.startswith("occupancy.") or k in known}
     result = model.load_state_dict(state, strict=False)
     missing = [k for k in result.missing_keys if not k.startswith("occupancy.")]
     if missing or result.unexpected_keys:

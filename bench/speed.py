@@ -183,7 +183,9 @@ def worker(args: argparse.Namespace) -> dict:
             say(f"{preset} setting ({rays} rays x 64 samples), skipping {'on' if on else 'off'}: {s:.3f} s/iter")
     out["sample_shares"] = {preset: sample_shares(t) for preset, t, _ in settings}
 
-    fast_kw = "fast" in inspect.signature(__import__("avatarmav.render", fromlist=["x"]).render_image).parameters
+    from avatarmav.render import render_image
+
+    fast_kw = "fast" in inspect.signature(render_image).parameters  # the plain version has no fast renderer
     out["render"] = []
     for width in (256, 512):
         for fast in ((True, False) if fast_kw else (None,)):
