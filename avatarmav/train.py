@@ -123,8 +123,11 @@ def resolve_device(name: str) -> torch.device:
 
 
 def build_optimizer(model: AvatarField, cfg: TrainConfig):
+    # The fused kernel: one pass per parameter tensor (docs/model.md, "Performance notes"); CPUs and GPUs only.
+    fused = model.bbox_min.device.type in ("cpu", "cuda") or None
     optimizer = torch.optim.Adam(
-        [{"params": model.grid_parameters(), "lr": cfg.lr_grid}, {"params": model.mlp_parameters(), "lr": cfg.lr_mlp}]
+        [{"params": model.grid_parameters(), "lr": cfg.lr_grid}, {"params": model.mlp_parameters(), "lr": cfg.lr_mlp}],
+        fused=fused,
     )
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=cfg.lr_factor)
     return optimizer, scheduler

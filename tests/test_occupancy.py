@@ -111,6 +111,42 @@ def test_the_grid_holds_every_dense_point_of_every_training_expression():
         assert grid.query(points[dense]).all()
 
 
+def test_later_updates_measure_the_dense_cells_and_explore_the_rest_in_turn():
+    grid, cfg = OccupancyGrid(8, BOX_MIN, BOX_MAX), OccupancyConfig(full_updates=2, explore_every=4)
+    density = torch.zeros(8, 8, 8)
+    density[4, 4, 4] = 100.0
+    for _ in range(2):
+        assert grid.cells_to_measure(cfg).all()
+        grid.update(density.view(-1), torch.zeros(8, 8, 8), cfg)
+    seen = torch.zeros(8**3, dtype=torch.bool)
+    for _ in range(cfg.explore_every):
+        measured = grid.cells_to_measure(cfg)
+        assert measured[grid.appearance.view(-1)].all()  # the dense cell and its neighbours, every time
+        assert measured.float().mean() < 0.4
+        seen |= measured
+        grid.update(density.view(-1), torch.zeros(8, 8, 8), cfg)
+    assert seen.all()
+
+
+def test_a_partial_refresh_finds_density_that_appears_outside_the_grid():
+    field = _shifting_field(shift=0.0)
+    cfg = OccupancyConfig(full_updates=1, explore_every=3)
+    theta, generator = torch.tensor([[0.0, 0.0]]), torch.Generator().manual_seed(0)
+    refresh_occupancy(field, theta, cfg, generator)
+    measured = []
+    field.appearance_density = lambda points, *args, measure=field.appearance_density: (
+        measured.append(len(points)) or measure(points, *args))
+    with torch.no_grad():
+        field.appearance[0] = field.appearance[0].roll(5, dims=-1)  # the ball moves 0.6 along x
+    points = torch.rand(20000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    dense = field(points, torch.ones(20000, 3) / 3**0.5, theta[0], ray_index=torch.arange(20000)).density > 0.05
+    assert not field.occupancy.query(points[dense]).all()
+    for _ in range(cfg.explore_every):
+        refresh_occupancy(field, theta, cfg, generator)
+    assert field.occupancy.query(points[dense]).all()
+    assert sum(measured) < 0.6 * cfg.explore_every * field.occupancy.resolution**3
+
+
 def test_samples_warped_into_empty_appearance_are_not_shaded_and_the_rest_are_exact():
     field = _shifting_field(shift=0.15)
     theta = torch.tensor([1.0, 0.0])

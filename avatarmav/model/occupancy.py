@@ -45,9 +45,14 @@ class OccupancyConfig:
     min_opacity: float = 0.01
     decay: float = 0.95  # of the running maxima, per update
     update_every: int = 16  # training steps between updates
-    warmup: int = 256  # steps before the first update (the field is still fog)
+    warmup: int = 128  # steps before the first update (the field starts as fog; the head has formed by then)
     expressions: int = 4  # training expressions per update (for the offsets and the appearance MLP's input)
     offset_resolution: int = 32  # cells per axis where offsets are measured
+    # After `full_updates` updates the density is measured in the `appearance` cells and in every
+    # `explore_every`-th of the others in turn: the others hold no density worth keeping, so they only need
+    # looking at now and then for density that appears there (found within `explore_every` updates).
+    full_updates: int = 8
+    explore_every: int = 4
 
 
 def cell_points(resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tensor,
@@ -93,6 +98,16 @@ class OccupancyGrid(nn.Module):
     def cell_centres(self, jitter: torch.Generator | None = None) -> torch.Tensor:
         """See :func:`cell_points` (this grid's cells)."""
         return cell_points(self.resolution, self.bbox_min, self.bbox_max, jitter)
+
+    def cells_to_measure(self, cfg: OccupancyConfig) -> torch.Tensor:
+        """``(R^3,)`` bool in :meth:`cell_centres` order: the cells whose density the next update measures
+        (see :class:`OccupancyConfig`). A cell left out keeps its decayed density, below the threshold."""
+        flat = self.appearance.reshape(-1)
+        updates = int(self.updates)
+        if updates < cfg.full_updates:
+            return torch.ones_like(flat)
+        cells = torch.arange(flat.numel(), device=flat.device)
+        return flat | (cells % cfg.explore_every == updates % cfg.explore_every)
 
     def query(self, points_can: torch.Tensor) -> torch.Tensor:
         """``(..., 3)`` canonical sample points -> ``(...)`` bool: inside the box and in an occupied cell."""
@@ -164,17 +179,19 @@ def refresh_occupancy(field: "AvatarField", expressions: torch.Tensor, cfg: Occu
                       generator: torch.Generator) -> None:
     """Update ``field.occupancy`` for ``(F, E)`` training expressions (see the module docstring).
 
-    The appearance density is measured at jittered cell centres with random view directions, the chunks of
-    cells taking the expressions in turn; offsets at a jittered point per cell of a ``cfg.offset_resolution``
-    grid, for every expression.
+    The appearance density is measured at jittered centres of :meth:`OccupancyGrid.cells_to_measure` with
+    random view directions, the chunks of cells taking the expressions in turn; offsets at a jittered point
+    per cell of a ``cfg.offset_resolution`` grid, for every expression.
     """
     grid = field.occupancy
-    centres = grid.cell_centres(jitter=generator)
+    measured = grid.cells_to_measure(cfg).nonzero().squeeze(-1)
+    centres = grid.cell_centres(jitter=generator)[measured]
     dirs = F.normalize(torch.randn(centres.shape, generator=generator), dim=-1).to(centres.device)
-    density = torch.cat([
+    chunk = min(CHUNK, -(-len(centres) // len(expressions)))  # at least one chunk per expression
+    density = centres.new_zeros(grid.resolution**3).index_copy(0, measured, torch.cat([
         field.appearance_density(points, view, expressions[k % len(expressions)])
-        for k, (points, view) in enumerate(zip(centres.split(CHUNK), dirs.split(CHUNK)))
-    ])
+        for k, (points, view) in enumerate(zip(centres.split(chunk), dirs.split(chunk)))
+    ]))
     grid.fold_density(density, cfg)
     probes = cell_points(cfg.offset_resolution, field.bbox_min, field.bbox_max, jitter=generator)
     largest = probes.new_zeros(probes.shape[0])
