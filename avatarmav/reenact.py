@@ -45,8 +45,8 @@ from .train import RunConfig, load_avatar, resolve_device
 from .video import write_video
 
 FACE_MODEL_FILE = "face_model.npz"
-# Transferred coefficients are clipped to this range: tracker coefficients have unit variance over their video,
-# so |theta| > 4 is far outside anything the avatar was trained on.
+# Transferred coefficients are clipped to this many standard deviations of the avatar's own coefficients over
+# its video: further out is far from anything the avatar was trained on.
 THETA_LIMIT = 4.0
 TRANSFER_RIDGE = 1e-3  # relative to the mean squared norm of the avatar's basis vectors
 
@@ -142,15 +142,17 @@ def _face_size(neutral: np.ndarray) -> float:
     return float(np.sqrt(np.square(neutral - neutral.mean(0)).sum(-1).mean()))
 
 
-def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.ndarray) -> np.ndarray:
-    """Map ``(N, E_d)`` coefficients of the driver's face model to ``(N, E_a)`` of the avatar's.
+def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.ndarray,
+                         spread: np.ndarray) -> np.ndarray:
+    """Map ``(N, E_d)`` coefficients of the driver's face model to ``(N, E_a)`` of the avatar's, whose own
+    coefficients have standard deviations ``spread`` ``(E_a,)`` over its video.
 
     Each frame's landmark deformation from the driver's neutral, ``d = driver.shape(theta) - driver.neutral``,
     is scaled by the ratio of the face sizes (about 1: both models are in head units normalised by the face
     width) and projected onto the avatar's basis ``B`` ``(E_a, 478 * 3)`` by ridge regression,
     ``theta_a = argmin ||B^T theta_a - d||^2 + lambda ||theta_a||^2`` with ``lambda = TRANSFER_RIDGE`` times the
     mean squared norm of the basis vectors (zero basis vectors, from short videos, get zero coefficients),
-    then clipped to ``|theta_a| <= THETA_LIMIT``.
+    then clipped to ``|theta_a| <= THETA_LIMIT * spread``.
     """
     scale = _face_size(avatar.neutral) / _face_size(driver.neutral)
     deform = scale * np.einsum("ne,evc->nvc", expressions.astype(np.float64), driver.basis)
@@ -159,7 +161,7 @@ def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.n
     gram = basis @ basis.T
     ridge = TRANSFER_RIDGE * max(np.trace(gram) / len(gram), 1e-12)
     theta = np.linalg.solve(gram + ridge * np.eye(len(gram)), basis @ deform.T).T
-    return np.clip(theta, -THETA_LIMIT, THETA_LIMIT)
+    return np.clip(theta, -THETA_LIMIT * spread, THETA_LIMIT * spread)
 
 
 def _face_model(dataset_dir: Path) -> FaceModel | None:
@@ -294,7 +296,8 @@ def driving_expressions(
                 f"{avatar.dataset_dir / FACE_MODEL_FILE} has {av_model.basis.shape[0]} coefficients, the avatar "
                 f"{avatar.dataset.expression_dim}"
             )
-        theta = transfer_expressions(drv_model, av_model, driver.expressions.numpy())
+        spread = avatar.dataset.expressions.std(dim=0).numpy()
+        theta = transfer_expressions(drv_model, av_model, driver.expressions.numpy(), spread)
         return torch.from_numpy(theta).float(), "face models"
     if driver.expression_dim != avatar.dataset.expression_dim:
         missing = driver_dir if drv_model is None else avatar.dataset_dir

@@ -14,7 +14,9 @@ transferred onto this avatar.
 3. Expression basis: PCA of the aligned deformations from the neutral (mean) shape.
 4. Joint refinement by perspective reprojection: poses, coefficients, basis and neutral fitted to the 2D
    landmarks with a fixed pinhole camera, a robust loss and temporal smoothness.
-5. Coefficients re-ordered by importance (PCA of the fitted deformations) and scaled to unit variance.
+5. Coefficients re-ordered by importance (PCA of the fitted deformations) and scaled by it: the first has unit
+   variance, each other one a standard deviation as large as the motion it explains relative to the first's
+   (so the components of landmark jitter in the tail stay small inputs to the avatar).
 """
 
 from __future__ import annotations
@@ -57,8 +59,9 @@ class TrackingConfig:
 class FaceModel:
     """A linear face model in canonical head space: ``shape(theta) = neutral + sum_k theta_k basis_k``.
 
-    ``neutral`` ``(478, 3)``, ``basis`` ``(E, 478, 3)``; coefficients have unit variance over the video the
-    model was built from and are ordered by importance.
+    ``neutral`` ``(478, 3)``, ``basis`` ``(E, 478, 3)``; coefficients are ordered by importance, the first of
+    unit variance over the video the model was built from, the others scaled like the motion they explain
+    (:func:`pca_basis` with ``relative=True``).
     """
 
     neutral: np.ndarray
@@ -144,11 +147,13 @@ def canonical_frame(mean_shape: np.ndarray) -> tuple[np.ndarray, np.ndarray, flo
     return np.stack([x, y, z], axis=1), origin, float(unit)
 
 
-def pca_basis(deformations: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """PCA of ``(N, 478, 3)`` deformations: unit-variance coefficients ``(N, dim)`` and basis ``(dim, 478, 3)``.
+def pca_basis(deformations: np.ndarray, dim: int, relative: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """PCA of ``(N, 478, 3)`` deformations: coefficients ``(N, dim)`` and basis ``(dim, 478, 3)``.
 
     Components are ordered by explained variance; when the data has fewer than ``dim`` components the rest
-    are zero (zero coefficients, zero basis).
+    are zero (zero coefficients, zero basis). Coefficients have unit variance, or with ``relative`` the
+    standard deviation ``std_k / std_0`` of their component's deformation relative to the first's (every basis
+    vector then has the first's norm).
     """
     n = deformations.shape[0]
     flat = deformations.reshape(n, -1)
@@ -159,8 +164,10 @@ def pca_basis(deformations: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarra
     keep = std > 1e-9 * max(std.max(initial=0.0), 1e-30)
     coeffs = np.zeros((n, dim))
     basis = np.zeros((dim, flat.shape[1]))
-    coeffs[:, :k][:, keep] = (u[:, :k] * math.sqrt(max(n - 1, 1)))[:, keep]
-    basis[:k][keep] = (vt[:k] * std[:, None])[keep]
+    norm = np.full_like(std, std[:1].max(initial=0.0)) if relative else std  # each basis vector's length
+    scores = u[:, :k] * sing[:k]  # the deformations' projections onto the components
+    coeffs[:, :k][:, keep] = (scores / np.where(keep, norm, 1.0))[:, keep]
+    basis[:k][keep] = (vt[:k] * norm[:, None])[keep]
     return coeffs, basis.reshape(dim, N_LANDMARKS, 3)
 
 
@@ -232,7 +239,9 @@ def track(landmarks_px: np.ndarray, size: int, cfg: TrackingConfig = TrackingCon
         trans = params["translation"].numpy().copy()
         fitted = np.einsum("ne,evc->nvc", params["coeffs"].numpy(), params["basis"].numpy())
         neutral_fit = params["neutral"].numpy().copy()
-    final_coeffs, final_basis = pca_basis(fitted, cfg.expression_dim)
+    # Unit variance for every coefficient would make the tail's landmark jitter as loud an input as the jaw:
+    # scaled by importance, the avatar learnt 2 dB better held-out frames (docs/preprocessing.md).
+    final_coeffs, final_basis = pca_basis(fitted, cfg.expression_dim, relative=True)
     # PCA centres the deformations: fold their mean into the neutral shape so shapes are unchanged.
     neutral_fit = neutral_fit + fitted.mean(0)
     errors = np.linalg.norm(projected - landmarks_px[..., :2], axis=-1).mean(-1)

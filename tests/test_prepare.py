@@ -58,9 +58,9 @@ def test_wojtek_gives_a_valid_dataset_and_report(wojtek):
     for name in ("face_model.npz", "landmarks.npz", "contact_sheet.png"):
         assert (out / name).stat().st_size > 0
     assert probe_video(out / "overlay.mp4").frame_count == 80
-    # Expressions: unit variance, ordered by importance.
+    # Expressions ordered and scaled by importance: the first of unit variance, then smaller.
     std = ds.expressions.std(0)
-    assert torch.allclose(std[:8], torch.ones(8), atol=0.02)
+    assert std[0] == pytest.approx(1.0, abs=0.02) and (std[1:8] < 1.0).all() and (std[1:8].diff() <= 1e-3).all()
 
 
 @needs_videos

@@ -208,9 +208,12 @@ def test_expression_transfer_recovers_a_rotated_basis():
     # The driver's face is twice as large and its coefficient k moves the face like row k of the mix.
     driver = FaceModel(2.0 * avatar.neutral + 1.0, 2.0 * np.einsum("de,evc->dvc", mix, avatar.basis))
     theta = torch.randn(5, 6, generator=gen, dtype=torch.float64).numpy()
-    assert np.allclose(transfer_expressions(driver, avatar, theta), theta @ mix, atol=1e-2)
-    # Far outside the training range: clipped.
-    assert np.abs(transfer_expressions(driver, avatar, 100.0 * theta)).max() == THETA_LIMIT
+    wide = np.full(6, 10.0)
+    assert np.allclose(transfer_expressions(driver, avatar, theta, wide), theta @ mix, atol=1e-2)
+    # Far outside the training range: clipped to THETA_LIMIT standard deviations of each coefficient.
+    spread = np.linspace(0.1, 1.0, 6)
+    clipped = transfer_expressions(driver, avatar, 100.0 * theta, spread)
+    assert np.allclose(np.abs(clipped).max(0), THETA_LIMIT * spread)
 
 
 def test_expression_transfer_handles_other_dims_and_empty_components():
@@ -219,7 +222,7 @@ def test_expression_transfer_handles_other_dims_and_empty_components():
     avatar.basis[3] = 0.0  # a short video leaves components empty
     driver = FaceModel(avatar.neutral, np.concatenate([avatar.basis[:3], avatar.basis[:3] * 0.5]))
     theta = np.array([[1.0, -1.0, 0.5, 0.0, 0.0, 2.0]])
-    assert np.allclose(transfer_expressions(driver, avatar, theta), [[1.0, -1.0, 1.5, 0.0]], atol=1e-2)
+    assert np.allclose(transfer_expressions(driver, avatar, theta, np.ones(4)), [[1.0, -1.0, 1.5, 0.0]], atol=1e-2)
 
 
 def test_face_models_drive_a_driver_with_other_expression_dims(trained, tmp_path):

@@ -94,7 +94,8 @@ def test_expression_coefficients_span_the_true_motion(noisy_fit):
     _, coeffs, _, result = noisy_fit
     fitted = result.expressions
     assert fitted.shape == (60, 32)
-    assert np.allclose(fitted[:, :3].std(0, ddof=1), 1.0, atol=1e-3)  # unit variance
+    spread = fitted[:, :6].std(0, ddof=1)
+    assert spread[0] == pytest.approx(1.0, abs=1e-3) and np.all(np.diff(spread) <= 1e-9)  # scaled by importance
     # Each true coefficient is (almost) a linear function of the leading fitted ones; the weakest mode moves
     # landmarks by about 1 px against 0.3 px of noise, so it is recovered less exactly.
     design = np.concatenate([fitted[:, :6], np.ones((60, 1))], 1)
@@ -103,7 +104,7 @@ def test_expression_coefficients_span_the_true_motion(noisy_fit):
         r2 = 1 - np.var(coeffs[:, k] - design @ solution) / np.var(coeffs[:, k])
         assert r2 > min_r2, (k, r2)
     norms = np.linalg.norm(result.face_model.basis.reshape(32, -1), axis=1)
-    assert np.all(np.diff(norms[:6]) <= 1e-9)  # ordered by importance
+    assert np.allclose(norms[:6], norms[0])  # the importance is in the coefficients
 
 
 def test_face_model_round_trip(tmp_path, noisy_fit):
@@ -123,14 +124,22 @@ def test_umeyama_recovers_a_similarity():
     assert s == pytest.approx(2.5) and np.allclose(r, rot) and np.allclose(t, [1.0, -2.0, 0.5])
 
 
-def test_pca_basis_pads_missing_components_with_zeros():
+@pytest.mark.parametrize("relative", [False, True])
+def test_pca_basis_rebuilds_the_deformations_and_pads_missing_components_with_zeros(relative):
     rng = np.random.default_rng(4)
-    deformations = np.einsum("nk,kvc->nvc", rng.normal(size=(10, 2)), rng.normal(size=(2, N_LANDMARKS, 3)))
-    coeffs, basis = pca_basis(deformations, 5)
-    assert coeffs.shape == (10, 5) and basis.shape == (5, N_LANDMARKS, 3)
+    modes = rng.normal(size=(2, N_LANDMARKS, 3)) * np.array([1.0, 0.2])[:, None, None]
+    deformations = np.einsum("nk,kvc->nvc", rng.normal(size=(40, 2)), modes)
+    coeffs, basis = pca_basis(deformations, 5, relative=relative)
+    assert coeffs.shape == (40, 5) and basis.shape == (5, N_LANDMARKS, 3)
     assert np.allclose(coeffs[:, 2:], 0) and np.allclose(basis[2:], 0)
     reconstructed = np.einsum("nk,kvc->nvc", coeffs, basis)
     assert np.allclose(reconstructed, deformations - deformations.mean(0), atol=1e-8)
+    spread = coeffs[:, :2].std(0, ddof=1)
+    norms = np.linalg.norm(basis[:2].reshape(2, -1), axis=1)
+    if relative:  # the second mode moves the landmarks about a fifth as much as the first
+        assert spread[0] == pytest.approx(1.0) and 0.1 < spread[1] < 0.35 and norms[1] == pytest.approx(norms[0])
+    else:
+        assert np.allclose(spread, 1.0) and 0.1 < norms[1] / norms[0] < 0.35
 
 
 def test_head_box_holds_the_matted_head():
