@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
         "  avatarmav run my_video.mp4 my_avatar          # the same on your own video\n"
         "or stage by stage:\n"
         "  avatarmav preprocess my_video.mp4 my_data     # video -> tracked dataset (check my_data/contact_sheet.png)\n"
-        "  avatarmav train my_data my_run --preset cpu   # about 6 minutes on 2 CPU cores\n"
+        "  avatarmav train my_data my_run --preset cpu   # about 2 minutes on 2 CPU cores\n"
         "  avatarmav eval my_run                         # PSNR / SSIM on the held-out frames\n"
         "  avatarmav render my_run --orbit --out orbit.mp4\n"
         "'avatarmav COMMAND --help' explains each command.",

@@ -66,7 +66,7 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
-    # Two CPU cores: a quarter of the rays, all at 256 px; about 2.5 minutes of training here (docs/training.md).
+    # Two CPU cores: a quarter of the rays, all at 256 px; under 2 minutes of training here (docs/pipeline.md).
     "cpu": TrainConfig(
         iterations=1500, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
         log_every=10, eval_every=500, eval_frames=1, preview_every=500, checkpoint_every=250,
