@@ -240,7 +240,7 @@ def track(landmarks_px: np.ndarray, size: int, cfg: TrackingConfig = TrackingCon
         fitted = np.einsum("ne,evc->nvc", params["coeffs"].numpy(), params["basis"].numpy())
         neutral_fit = params["neutral"].numpy().copy()
     # Unit variance for every coefficient would make the tail's landmark jitter as loud an input as the jaw:
-    # scaled by importance, the avatar learnt 2 dB better held-out frames (docs/preprocessing.md).
+    # scaled by importance, the cpu preset learnt 2 dB better held-out frames (docs/preprocessing.md).
     final_coeffs, final_basis = pca_basis(fitted, cfg.expression_dim, relative=True)
     # PCA centres the deformations: fold their mean into the neutral shape so shapes are unchanged.
     neutral_fit = neutral_fit + fitted.mean(0)
