@@ -251,11 +251,8 @@ class AvatarField(nn.Module):
         blocks = sample_blocks(n_rays, points_can.device)
         offsets, warped_norm = self._warp(self._blocked(points_can, blocks), expression)
         raw = self._appearance(warped_norm, dirs_can.reshape(blocks, -1, 3), None, expression)
-        return FieldOutput(
-            rgb=torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3),
-            density=self._density(raw, warped_norm).reshape(-1),
-            offsets=offsets.reshape(-1, 3),
-        )
+        rgb, density = self._outputs(raw, warped_norm, n_rays * n_samples)
+        return FieldOutput(rgb=rgb, density=density, offsets=offsets.reshape(-1, 3))
 
     def _forward_samples(self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
                          ray_index: torch.Tensor, skip_empty: bool) -> FieldOutput:
@@ -282,13 +279,18 @@ class AvatarField(nn.Module):
         blocks = sample_blocks(n, warped_norm.device, pad=True)
         points_blocks = _pad_to(warped_norm, blocks).view(blocks, -1, 3)
         raw = self._appearance(points_blocks, dirs_can[None], _pad_to(ray_index, blocks).view(blocks, -1), expression)
-        rgb = torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n]
-        return rgb, self._density(raw, points_blocks).reshape(-1)[:n]
+        return self._outputs(raw, points_blocks, n)
 
     def _blocked(self, points_can: torch.Tensor, blocks: int) -> torch.Tensor:
         """``(..., 3)`` canonical points -> ``(B, N, 3)`` normalised box coordinates, padded to ``blocks``."""
         flat = normalise_points(points_can, self.bbox_min, self.bbox_max).reshape(-1, 3)
         return _pad_to(flat, blocks).view(blocks, -1, 3)
+
+    def _outputs(self, raw: torch.Tensor, warped_norm: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """F_a's raw ``(B, 4, N)`` output at ``(B, N, 3)`` warped normalised points -> ``rgb`` ``(n, 3)`` and
+        ``density`` ``(n,)`` of the first ``n`` samples (the rest is padding)."""
+        rgb = torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n]
+        return rgb, self._density(raw, warped_norm).reshape(-1)[:n]
 
     def _density(self, raw: torch.Tensor, warped_norm: torch.Tensor) -> torch.Tensor:
         """``(B, N)`` density from F_a's raw ``(B, 4, N)`` output; nothing exists outside the canonical box."""
@@ -325,9 +327,12 @@ class AvatarField(nn.Module):
                            expression: torch.Tensor) -> torch.Tensor:
         """``(P,)`` density of the canonical appearance at ``(P, 3)`` points (no motion applied), seen along
         ``(P, 3)`` directions with one expression: what the occupancy grid keeps."""
-        points_norm = normalise_points(points_can, self.bbox_min, self.bbox_max)
-        return self._shade(points_norm, dirs_can, torch.arange(points_can.shape[0], device=points_can.device),
-                           expression)[1]
+        n = points_can.shape[0]
+        blocks = sample_blocks(n, points_can.device, pad=True)
+        points_norm = self._blocked(points_can, blocks)
+        # Each point is a ray of one sample: its direction enters F_a per block, without gathering by ray.
+        raw = self._appearance(points_norm, _pad_to(dirs_can, blocks).view(blocks, -1, 3), None, expression)
+        return self._density(raw, points_norm).reshape(-1)[:n]
 
 
 def _pad_to(values: torch.Tensor, blocks: int) -> torch.Tensor:
