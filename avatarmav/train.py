@@ -21,7 +21,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from .dataset import TrackedDataset, load_dataset
-from .errors import RunError
+from .errors import DatasetError, RunError
 from .fileio import atomic_path, write_json
 from .geometry import pixel_grid
 from .model import AvatarField, ModelConfig
@@ -227,16 +227,34 @@ class Trainer:
         cfg, ds = self.config.train, self.dataset
         train = ds.train_indices
         frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
-        intr = ds.intrinsics_at(width)
-        pixels = self._pixel_grid(width)
-        bbox_min, bbox_max = self.model.bbox_min, self.model.bbox_max
-        rays, hit = frame_rays(intr, ds.pose(frame, self.device), pixels, bbox_min, bbox_max)
-        hit_idx = hit.nonzero().squeeze(-1)
-        choice = torch.randint(hit_idx.numel(), (cfg.rays_per_batch,), generator=self.generator).to(self.device)
-        idx = hit_idx[choice]
+        intr, pose = ds.intrinsics_at(width), ds.pose(frame, self.device)
+        idx = self._pixels_crossing_box(intr, pose, self._pixel_grid(width), cfg.rays_per_batch)
+        rays, _ = frame_rays(intr, pose, self._pixel_grid(width)[idx], self.model.bbox_min, self.model.bbox_max)
         image = ds.images_at(width)[frame].view(-1, 4)
         target = image[idx.cpu(), :3].to(self.device).float() / 255.0
-        return rays[idx], target, ds.expressions[frame].to(self.device)
+        return rays, target, ds.expressions[frame].to(self.device)
+
+    def _pixels_crossing_box(self, intr, pose, pixels: torch.Tensor, count: int) -> torch.Tensor:
+        """``(count,)`` indices into ``(P, 2)`` pixels, drawn uniformly (with replacement) among those whose
+        ray crosses the canonical box.
+
+        Pixels are drawn over the whole image and those that miss dropped, which is uniform over the hits as
+        well: a few thousand rays are cast instead of the whole frame (a portrait's box covers most of it).
+        A frame where few rays hit is tested whole.
+        """
+        bbox_min, bbox_max = self.model.bbox_min, self.model.bbox_max
+        found, total = [], 0
+        for _ in range(4):
+            draw = torch.randint(len(pixels), (2 * count,), generator=self.generator).to(self.device)
+            found.append(draw[frame_rays(intr, pose, pixels[draw], bbox_min, bbox_max)[1]])
+            total += len(found[-1])
+            if total >= count:
+                return torch.cat(found)[:count]
+        hit_idx = frame_rays(intr, pose, pixels, bbox_min, bbox_max)[1].nonzero().squeeze(-1)
+        if hit_idx.numel() == 0:
+            raise DatasetError(f"no pixel's ray of a training frame of {self.config.dataset} crosses the canonical "
+                               "box: its tracked head pose does not face the camera; preprocess the video again")
+        return hit_idx[torch.randint(hit_idx.numel(), (count,), generator=self.generator).to(self.device)]
 
     def train_step(self) -> dict:
         cfg = self.config.train

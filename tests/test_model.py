@@ -202,3 +202,45 @@ def test_samples_named_by_ray_index_match_the_same_samples_in_ray_order(monkeypa
 def test_unknown_variant_is_refused():
     with pytest.raises(ValueError, match="unknown motion variant"):
         ModelConfig(motion="warp")
+
+
+def _grid_sample_3d(grid: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """PyTorch's 3D trilinear ``grid_sample``: the reference for points inside the box."""
+    blocks, n = points.shape[:2]
+    out = torch.nn.functional.grid_sample(grid[None].expand(blocks, -1, -1, -1, -1), points.view(blocks, 1, 1, n, 3),
+                                          align_corners=True)
+    return out.view(blocks, grid.shape[0], n)
+
+
+@pytest.mark.parametrize("needs", [(True, True), (True, False), (False, True)])
+def test_multi_distance_sample_and_its_gradients_match_3d_grid_sample(needs):
+    torch.manual_seed(2)
+    grid = torch.randn(3, 17, 9, 13, requires_grad=needs[0])
+    points = (torch.rand(2, 200, 3) * 2 - 1).requires_grad_(needs[1])
+    upstream = torch.randn(2, 9, 200)
+    ours = multi_distance_sample(grid, points, levels=3)
+    reference = torch.cat([_grid_sample_3d(grid[:, ::s, ::s, ::s], points) for s in (1, 2, 4)], dim=1)
+    assert torch.allclose(ours, reference, atol=1e-4)  # float32 rounding of the stacked slices' rows
+    inputs = [t for t in (grid, points) if t.requires_grad]
+    for got, want in zip(torch.autograd.grad(ours, inputs, upstream), torch.autograd.grad(reference, inputs, upstream)):
+        assert torch.allclose(got, want, rtol=1e-3, atol=1e-3)
+
+
+def test_multi_distance_sample_gradients_pass_gradcheck_and_vanish_outside_the_box():
+    torch.manual_seed(3)
+    grid = torch.randn(2, 5, 9, 5, dtype=torch.float64, requires_grad=True)
+    points = (torch.rand(2, 12, 3, dtype=torch.float64) * 1.8 - 0.9).requires_grad_()
+    assert torch.autograd.gradcheck(lambda g, p: multi_distance_sample(g, p, 2), (grid, points))
+    outside = torch.tensor([[[1.05, 0.0, 0.0], [0.0, -1.2, 0.3], [0.2, 0.1, 3.0]]], requires_grad=True)
+    out = multi_distance_sample(grid.float(), outside, 2)
+    assert torch.equal(out, torch.zeros_like(out))
+    (grad,) = torch.autograd.grad(out.sum(), outside)
+    assert torch.equal(grad, torch.zeros_like(grad))
+
+
+def test_sampling_a_large_grid_is_accurate_to_a_thousandth_of_a_cell():
+    # Row positions of a 65^3 grid's 4225 stacked slices carry float32 rounding; a linear ramp shows it.
+    ramp = torch.linspace(0, 64, 65).view(1, 1, 65, 1).expand(1, 65, 65, 65).contiguous()  # the y index
+    points = torch.rand(2, 5000, 3, generator=torch.Generator().manual_seed(4)) * 2 - 1
+    got = multi_distance_sample(ramp, points, 1)[:, 0]
+    assert (got - (points[..., 1] + 1) * 32).abs().max() < 1e-3

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import pytest
@@ -9,7 +10,7 @@ import torch
 
 from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, pixel_grid
 from avatarmav.model import AvatarField, ModelConfig
-from avatarmav.model.occupancy import OccupancyConfig, OccupancyGrid, cell_points, refresh_occupancy
+from avatarmav.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points, refresh_occupancy
 from avatarmav.render import frame_rays, render_image, render_rays, render_rays_early_stop
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
 from avatarmav.train import RunConfig, Trainer, TrainConfig
@@ -35,6 +36,14 @@ def test_cell_points_are_the_centres_in_grid_order():
     assert grid.query(points).nonzero().squeeze(-1).tolist() == [37]
     jittered = cell_points(4, BOX_MIN, BOX_MAX, jitter=torch.Generator().manual_seed(0))
     assert ((jittered - points).abs() <= 0.25).all() and not torch.allclose(jittered, points)
+
+
+@pytest.mark.parametrize("dtype", [torch.bool, torch.float32])
+def test_growing_is_the_maximum_over_the_26_neighbours(dtype):
+    values = torch.rand(7, 6, 5, generator=torch.Generator().manual_seed(0))
+    values = values > 0.9 if dtype == torch.bool else values
+    reference = torch.nn.functional.max_pool3d(values.float()[None, None], 3, stride=1, padding=1)[0, 0]
+    assert torch.equal(_grow(values), reference.to(dtype))
 
 
 @pytest.mark.parametrize("offset,reach", [(0.0, 1), (0.1, 2), (0.25, 3)])
@@ -111,21 +120,29 @@ def test_the_grid_holds_every_dense_point_of_every_training_expression():
         assert grid.query(points[dense]).all()
 
 
-def test_later_updates_measure_the_dense_cells_and_explore_the_rest_in_turn():
-    grid, cfg = OccupancyGrid(8, BOX_MIN, BOX_MAX), OccupancyConfig(full_updates=2, explore_every=4)
+def test_later_updates_measure_the_cells_that_could_change_and_the_rest_in_turn():
+    cfg = OccupancyConfig(full_updates=2, explore_every=4)
+    grid, full = OccupancyGrid(8, BOX_MIN, BOX_MAX), OccupancyGrid(8, BOX_MIN, BOX_MAX)
+    threshold = -math.log(1.0 - cfg.min_opacity) / float(grid.cell_size.min())
     density = torch.zeros(8, 8, 8)
-    density[4, 4, 4] = 100.0
+    density[3:6, 3:6, 3:6] = 100.0 * threshold  # a dense block: its centre stays dense, with its neighbours
+    density[1, 1, 1] = 1.1 * threshold  # would fall below the threshold before its turn
+    centre, marginal = 4 * 64 + 4 * 8 + 4, 1 * 64 + 1 * 8 + 1
     for _ in range(2):
         assert grid.cells_to_measure(cfg).all()
         grid.update(density.view(-1), torch.zeros(8, 8, 8), cfg)
-    seen = torch.zeros(8**3, dtype=torch.bool)
-    for _ in range(cfg.explore_every):
+    full.load_state_dict(grid.state_dict())
+    seen, turns = torch.zeros(8**3, dtype=torch.bool), 0
+    for _ in range(3 * cfg.explore_every):
         measured = grid.cells_to_measure(cfg)
-        assert measured[grid.appearance.view(-1)].all()  # the dense cell and its neighbours, every time
-        assert measured.float().mean() < 0.4
+        assert measured[grid.appearance.view(-1)].sum() == grid.appearance.sum() - int(not measured[centre])
+        assert measured[marginal] and measured[~grid.appearance.view(-1)].float().mean() < 0.3  # in turn
         seen |= measured
-        grid.update(density.view(-1), torch.zeros(8, 8, 8), cfg)
-    assert seen.all()
+        turns += int(measured[centre])
+        grid.update(density.view(-1) * measured, torch.zeros(8, 8, 8), cfg)
+        full.update(density.view(-1), torch.zeros(8, 8, 8), cfg)
+        assert torch.equal(grid.appearance, full.appearance)
+    assert seen.all() and turns == 3  # the centre only in its turn; every other appearance cell every time
 
 
 def test_a_partial_refresh_finds_density_that_appears_outside_the_grid():

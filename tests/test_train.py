@@ -93,3 +93,33 @@ def test_resume_drops_metrics_written_after_the_checkpoint(synth_dataset, tmp_pa
     assert [m["step"] for m in read_metrics(tmp_path / "run")] == [10, 20]
     assert (tmp_path / "run" / CHECKPOINT_FILE).exists()
     assert not list((tmp_path / "run").glob(".*.tmp"))  # no temporary files left behind
+
+
+@pytest.mark.parametrize("box_scale", [0.6, 0.05])  # many pixels hit the box; a few (the whole-frame path)
+def test_training_rays_are_drawn_uniformly_among_the_pixels_that_see_the_box(synth_dataset, tmp_path, box_scale):
+    from avatarmav.render import frame_rays
+
+    trainer = make_trainer(synth_dataset, tmp_path / "run", SMALL_TRAIN)
+    model, ds = trainer.model, trainer.dataset
+    centre = (model.bbox_min + model.bbox_max) / 2
+    model.bbox_min.copy_(centre + (model.bbox_min - centre) * box_scale)
+    model.bbox_max.copy_(centre + (model.bbox_max - centre) * box_scale)
+    intr, pose, pixels = ds.intrinsics_at(32), ds.pose(ds.train_indices[0], trainer.device), trainer._pixel_grid(32)
+    hit = frame_rays(intr, pose, pixels, model.bbox_min, model.bbox_max)[1]
+    assert 0 < hit.sum() < len(hit)
+    counts = torch.zeros(len(pixels))
+    for _ in range(40):
+        counts += torch.bincount(trainer._pixels_crossing_box(intr, pose, pixels, 256), minlength=len(pixels))
+    assert counts[~hit].sum() == 0
+    expected = 40 * 256 / hit.sum()
+    assert (counts[hit] - expected).abs().max() < 6 * expected**0.5  # Poisson spread around uniform
+
+
+def test_a_frame_whose_rays_miss_the_box_is_a_clear_error(synth_dataset, tmp_path):
+    from avatarmav.errors import DatasetError
+
+    trainer = make_trainer(synth_dataset, tmp_path / "run", SMALL_TRAIN)
+    trainer.model.bbox_min += 100.0  # far behind the camera's view
+    trainer.model.bbox_max += 100.0
+    with pytest.raises(DatasetError, match="crosses the canonical box"):
+        trainer.sample_batch(32)

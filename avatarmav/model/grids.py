@@ -20,36 +20,128 @@ def normalise_points(points_can: torch.Tensor, bbox_min: torch.Tensor, bbox_max:
 
 
 def sample_grid(grid: torch.Tensor, points_norm: torch.Tensor) -> torch.Tensor:
-    """Trilinear interpolation of a grid at points; zero outside the box.
+    """Trilinear interpolation of a grid at points (the vertices on the box faces at -1 and +1); zero outside
+    the box.
 
     Args:
         grid: ``(C, Lz, Ly, Lx)``; points_norm: ``(B, N, 3)`` normalised ``(x, y, z)``.
     Returns:
         ``(B, C, N)`` features.
     """
-    blocks, n = points_norm.shape[:2]
-    out = F.grid_sample(
-        grid[None].expand(blocks, -1, -1, -1, -1),  # every block sees the same grid: a view, no copy
-        points_norm.view(blocks, 1, 1, n, 3),
-        mode="bilinear",
-        align_corners=True,
-    )
-    return out.view(blocks, grid.shape[0], n)
+    return multi_distance_sample(grid, points_norm, 1)
 
 
 def multi_distance_sample(grid: torch.Tensor, points_norm: torch.Tensor, levels: int) -> torch.Tensor:
     """K-distance interpolation: sample the grid and its 2x, 4x, ... vertex-subsampled versions, concatenated.
 
     Subsampling keeps every ``2^k``-th vertex, so a grid of ``m * 2^(K-1) + 1`` vertices per axis keeps its
-    corners on the box corners at every level.
+    corners on the box corners at every level. Each level is interpolated trilinearly, zero outside the box.
 
     Args:
-        grid: ``(C, Lz, Ly, Lx)``; points_norm: ``(B, N, 3)``.
+        grid: ``(C, Lz, Ly, Lx)`` with ``Lz >= 2``; points_norm: ``(B, N, 3)``.
     Returns:
         ``(B, C * levels, N)``, level-major (all channels of stride 1, then of stride 2, ...).
     """
-    feats = [sample_grid(grid[:, :: 2**k, :: 2**k, :: 2**k], points_norm) for k in range(levels)]
-    return torch.cat(feats, dim=1)
+    return _MultiDistanceSample.apply(grid, points_norm, levels)
+
+
+class _MultiDistanceSample(torch.autograd.Function):
+    """Trilinear interpolation as two bilinear ones and a blend along z, every level in one autograd node.
+
+    A level's ``(C, D, H, W)`` grid is read as a ``(C, D * H, W)`` image of its z-slices stacked (for the
+    full grid a view, no copy). A point's bilinear sample in slice ``z0 = floor(z)`` is the 2D sample at row
+    ``z0 * H + y``, in slice ``z0 + 1`` at ``H`` rows further on; the two are blended by ``z - z0``. The
+    coordinates are clamped into the box (so no sample reaches into the next slice) and the features are
+    zeroed outside it.
+
+    Why: PyTorch's CPU ``grid_sample`` is vectorised in 2D but not in 3D, and this is 1.5x faster forward and
+    backward (measured on 2 CPU cores, bench figures in docs/model.md, "Performance notes"). Row positions
+    of up to ``D * H`` rows carry float32 rounding of up to ~5e-4 of a cell at 65^3 vertices, a ten-thousandth
+    of the stratified jitter. As one node, the backward adds each level's gradient straight into one gradient
+    of the whole grid (autograd would zero a whole-grid gradient per strided level view and add them up).
+    """
+
+    @staticmethod
+    def forward(ctx, grid: torch.Tensor, points_norm: torch.Tensor, levels: int) -> torch.Tensor:
+        blocks, n = points_norm.shape[:2]
+        channels = grid.shape[0]
+        images = [_level(grid, k) for k in range(levels)]
+        shapes = [tuple(image.shape) for image in images]
+        coords, blend, inside = _slab_coordinates(shapes, points_norm)
+        pairs = torch.stack([  # (K, B, C, 2, N): each level's samples in slices z0 and z0 + 1
+            F.grid_sample(image.reshape(channels, -1, image.shape[-1])[None].expand(blocks, -1, -1, -1), coords[k],
+                          align_corners=True).view(blocks, channels, 2, n)
+            for k, image in enumerate(images)
+        ])
+        low, step = pairs[:, :, :, 0], pairs[:, :, :, 1] - pairs[:, :, :, 0]
+        out = grid.new_empty(blocks, levels, channels, n)
+        torch.mul(torch.addcmul(low, blend, step), inside, out=out.permute(1, 0, 2, 3))
+        ctx.save_for_backward(grid, coords, blend, inside, step)
+        ctx.shapes = shapes
+        return out.view(blocks, levels * channels, n)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
+        grid, coords, blend, inside, step = ctx.saved_tensors
+        need_grid, need_points = ctx.needs_input_grad[:2]
+        shapes, levels = ctx.shapes, len(ctx.shapes)
+        blocks, n = grad_out.shape[0], grad_out.shape[2]
+        channels = grid.shape[0]
+        grad = grad_out.reshape(blocks, levels, channels, n).transpose(0, 1) * inside  # (K, B, C, N)
+        grad_high = grad * blend
+        grad_pairs = torch.stack([grad - grad_high, grad_high], dim=3)  # (K, B, C, 2, N)
+        grad_grid = torch.zeros_like(grid) if need_grid else None
+        grad_coords = []
+        for k, (c, d, h, w) in enumerate(shapes):
+            level = _level(grid, k)
+            grad_image, grad_coord = torch.ops.aten.grid_sampler_2d_backward(
+                grad_pairs[k].view(blocks, c, 1, 2 * n), level.reshape(c, d * h, w)[None].expand(blocks, -1, -1, -1),
+                coords[k], 0, 0, True, [need_grid, need_points],  # bilinear, zeros padding, align_corners
+            )
+            if need_grid:
+                _level(grad_grid, k).add_(grad_image.sum(dim=0).view(c, d, h, w))
+            grad_coords.append(grad_coord)
+        if not need_points:
+            return grad_grid, None, None
+        grad_coords = torch.stack(grad_coords).view(levels, blocks, 2, n, 2)  # (K, B, slice, N, (u, v))
+        rows_per_y, slices_per_z = _slab_scales(shapes, grad_out)
+        grad_points = torch.stack([
+            grad_coords[..., 0].sum(dim=(0, 2)),
+            (grad_coords[..., 1].sum(dim=2) * rows_per_y).sum(dim=0),
+            ((grad * step).sum(dim=2) * slices_per_z).sum(dim=0),
+        ], dim=-1)
+        return grad_grid, grad_points, None
+
+
+def _slab_scales(shapes: list[tuple[int, ...]], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per level ``(K, 1, 1)``: d(row coordinate in [-1, 1])/dy and d(slice index)/dz."""
+    rows_per_y = [0.5 * (h - 1) * 2.0 / (d * h - 1) for _, d, h, _ in shapes]
+    slices_per_z = [0.5 * (d - 1) for _, d, _, _ in shapes]
+    return (like.new_tensor(rows_per_y).view(-1, 1, 1), like.new_tensor(slices_per_z).view(-1, 1, 1))
+
+
+def _slab_coordinates(shapes: list[tuple[int, ...]], points_norm: torch.Tensor):
+    """For ``K`` levels of ``(C, D, H, W)`` vertices read as ``(C, D * H, W)`` images and ``(B, N, 3)`` points:
+    the 2D sampling coordinates ``(K, B, 1, 2N, 2)`` in slices ``z0`` then ``z0 + 1``, the ``(K, B, 1, N)``
+    blend weight of the second and the ``(B, 1, N)`` mask of the points inside the box."""
+    inside = (points_norm.abs() <= 1.0).all(dim=-1)[:, None]
+    x, y, z = points_norm.clamp(-1.0, 1.0).unbind(dim=-1)  # (B, N)
+    depth, height = (points_norm.new_tensor([shape[i] for shape in shapes]).view(-1, 1, 1) for i in (1, 2))
+    _, slices_per_z = _slab_scales(shapes, points_norm)
+    z_index = (z + 1.0) * slices_per_z  # (K, B, N)
+    z0 = torch.minimum(z_index.floor(), depth - 2)
+    rows = z0 * height + (y + 1.0) * (0.5 * (height - 1))
+    to_norm = 2.0 / (depth * height - 1)
+    v = torch.stack([rows * to_norm - 1.0, (rows + height) * to_norm - 1.0], dim=2)  # (K, B, 2, N)
+    coords = torch.stack([x[:, None].expand_as(v), v], dim=-1)  # (K, B, 2, N, 2)
+    levels, blocks, _, n, _ = coords.shape
+    return coords.view(levels, blocks, 1, 2 * n, 2), (z_index - z0)[:, :, None], inside
+
+
+def _level(grid: torch.Tensor, k: int) -> torch.Tensor:
+    """Level ``k`` of a ``(C, Lz, Ly, Lx)`` grid: every ``2^k``-th vertex, a strided view."""
+    step = 2**k
+    return grid[:, ::step, ::step, ::step]
 
 
 def grid_vertices(cells: int, levels: int) -> int:

@@ -48,9 +48,11 @@ class OccupancyConfig:
     warmup: int = 128  # steps before the first update (the field starts as fog; the head has formed by then)
     expressions: int = 4  # training expressions per update (for the offsets and the appearance MLP's input)
     offset_resolution: int = 32  # cells per axis where offsets are measured
-    # After `full_updates` updates the density is measured in the `appearance` cells and in every
-    # `explore_every`-th of the others in turn: the others hold no density worth keeping, so they only need
-    # looking at now and then for density that appears there (found within `explore_every` updates).
+    # After `full_updates` updates each cell is measured in turn, every `explore_every`-th update, and at every
+    # update the `appearance` cells that could leave it before their turn: all but those inside the dense
+    # region (with every neighbour dense) far enough above the threshold to stay dense until their turn.
+    # Empty cells only need looking at now and then for density that appears there (found within
+    # `explore_every` updates).
     full_updates: int = 8
     explore_every: int = 4
 
@@ -101,13 +103,22 @@ class OccupancyGrid(nn.Module):
 
     def cells_to_measure(self, cfg: OccupancyConfig) -> torch.Tensor:
         """``(R^3,)`` bool in :meth:`cell_centres` order: the cells whose density the next update measures
-        (see :class:`OccupancyConfig`). A cell left out keeps its decayed density, below the threshold."""
-        flat = self.appearance.reshape(-1)
+        (see :class:`OccupancyConfig`). A cell left out keeps its decayed density: below the threshold if it
+        was, above it until its next turn if it and its neighbours were that far above."""
         updates = int(self.updates)
         if updates < cfg.full_updates:
-            return torch.ones_like(flat)
-        cells = torch.arange(flat.numel(), device=flat.device)
-        return flat | (cells % cfg.explore_every == updates % cfg.explore_every)
+            return torch.ones(self.resolution**3, dtype=torch.bool, device=self.density.device)
+        cells = torch.arange(self.resolution**3, device=self.density.device)
+        in_turn = cells % cfg.explore_every == updates % cfg.explore_every
+        # Cells dense until their turn whatever they measure, with all their neighbours so too: they and their
+        # neighbours stay in `appearance` meanwhile, however they would measure.
+        lasting = self._dense(self.density * cfg.decay**cfg.explore_every, cfg)
+        deep = ~_grow(~lasting)
+        return in_turn | (self.appearance & ~deep).reshape(-1)
+
+    def _dense(self, density: torch.Tensor, cfg: OccupancyConfig) -> torch.Tensor:
+        """Densities giving ``cfg.min_opacity`` or more over one cell length."""
+        return 1.0 - torch.exp(-density * float(self.cell_size.min())) >= cfg.min_opacity
 
     def query(self, points_can: torch.Tensor) -> torch.Tensor:
         """``(..., 3)`` canonical sample points -> ``(...)`` bool: inside the box and in an occupied cell."""
@@ -133,8 +144,7 @@ class OccupancyGrid(nn.Module):
         by one cell."""
         decay = cfg.decay if self.active else 0.0
         self.density.copy_(torch.maximum(self.density * decay, density.view_as(self.density)))
-        dense = 1.0 - torch.exp(-self.density * float(self.cell_size.min())) >= cfg.min_opacity
-        self.appearance.copy_(_grow(dense))
+        self.appearance.copy_(_grow(self._dense(self.density, cfg)))
 
     @torch.no_grad()
     def fold_offset(self, offset: torch.Tensor, cfg: OccupancyConfig) -> None:
@@ -162,15 +172,25 @@ class OccupancyGrid(nn.Module):
         return float(self.occupied.float().mean())
 
 
-def _grow(cells: torch.Tensor) -> torch.Tensor:
-    """``(R, R, R)`` bool cells and their 26 neighbours."""
-    return F.max_pool3d(cells.float()[None, None], kernel_size=3, stride=1, padding=1)[0, 0] > 0
+def _grow(values: torch.Tensor) -> torch.Tensor:
+    """``(r, r, r)`` values -> the maximum over each cell and its 26 neighbours (bool cells: grown by one).
+
+    A 3x3x3 maximum is three 1-D maxima, one per axis, taken in place on shifted views: ~30x faster on a CPU
+    than ``max_pool3d``, whose five calls were a sixth of a refresh."""
+    out = values.clone()
+    for dim in range(3):
+        n = values.shape[dim]
+        before = out.clone()
+        lower, upper = out.narrow(dim, 1, n - 1), out.narrow(dim, 0, n - 1)
+        torch.maximum(lower, before.narrow(dim, 0, n - 1), out=lower)
+        torch.maximum(upper, before.narrow(dim, 1, n - 1), out=upper)
+    return out
 
 
 def _local_maximum(values: torch.Tensor, size: int) -> torch.Tensor:
     """``(r, r, r)`` values -> ``(size, size, size)``: the maximum over each cell's neighbours, resampled to
     ``size`` cells per axis (nearest)."""
-    local = F.max_pool3d(values[None, None], kernel_size=3, stride=1, padding=1)
+    local = _grow(values)[None, None]
     return F.interpolate(local, size=(size, size, size), mode="nearest")[0, 0]
 
 
