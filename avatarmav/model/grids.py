@@ -55,9 +55,8 @@ class _MultiDistanceSample(torch.autograd.Function):
     zeroed outside it.
 
     Why: PyTorch's CPU ``grid_sample`` is vectorised in 2D but not in 3D, and this is 1.5x faster forward and
-    backward (measured on 2 CPU cores, bench figures in docs/model.md, "Performance notes"). Row positions
-    of up to ``D * H`` rows carry float32 rounding of up to ~5e-4 of a cell at 65^3 vertices, a ten-thousandth
-    of the stratified jitter. As one node, the backward adds each level's gradient straight into one gradient
+    backward (2 CPU cores; docs/model.md, "Performance notes"). Row positions among up to ``D * H`` rows carry
+    float32 rounding of up to ~5e-4 of a cell at 65^3 vertices, a two-thousandth of the stratified jitter. As one node, the backward adds each level's gradient straight into one gradient
     of the whole grid (autograd would zero a whole-grid gradient per strided level view and add them up).
     """
 
