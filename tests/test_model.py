@@ -244,3 +244,19 @@ def test_sampling_a_large_grid_is_accurate_to_a_thousandth_of_a_cell():
     points = torch.rand(2, 5000, 3, generator=torch.Generator().manual_seed(4)) * 2 - 1
     got = multi_distance_sample(ramp, points, 1)[:, 0]
     assert (got - (points[..., 1] + 1) * 32).abs().max() < 1e-3
+
+
+def test_the_sparse_lookup_of_many_channels_matches_3d_grid_sample():
+    from avatarmav.model import grids
+
+    torch.manual_seed(5)
+    grid = torch.randn(grids.SPARSE_FROM, 9, 5, 13, requires_grad=True)
+    points = torch.rand(2, 300, 3) * 2.2 - 1.1  # a few outside the box: zero features
+    upstream = torch.randn(2, 3 * grids.SPARSE_FROM, 300)
+    ours = multi_distance_sample(grid, points, levels=3)
+    assert ours.grad_fn.name().startswith("_SparseMultiDistanceSample")
+    inside = (points.abs() <= 1).all(dim=-1)[:, None]
+    reference = torch.cat([_grid_sample_3d(grid[:, ::s, ::s, ::s], points) for s in (1, 2, 4)], dim=1) * inside
+    assert torch.allclose(ours, reference, atol=1e-5)
+    (got,), (want,) = torch.autograd.grad(ours, grid, upstream), torch.autograd.grad(reference, grid, upstream)
+    assert torch.allclose(got, want, atol=1e-4)

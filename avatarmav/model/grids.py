@@ -42,7 +42,14 @@ def multi_distance_sample(grid: torch.Tensor, points_norm: torch.Tensor, levels:
     Returns:
         ``(B, C * levels, N)``, level-major (all channels of stride 1, then of stride 2, ...).
     """
+    if grid.shape[0] >= SPARSE_FROM and grid.device.type == "cpu" and not points_norm.requires_grad:
+        return _SparseMultiDistanceSample.apply(grid, points_norm, levels)
     return _MultiDistanceSample.apply(grid, points_norm, levels)
+
+
+# Channels from which a CPU lookup whose points need no gradient (the motion grids: rays' sample points) goes
+# through sparse interpolation matrices (the `concat` motion basis: 64 channels).
+SPARSE_FROM = 16
 
 
 class _MultiDistanceSample(torch.autograd.Function):
@@ -110,6 +117,65 @@ class _MultiDistanceSample(torch.autograd.Function):
             ((grad * step).sum(dim=2) * slices_per_z).sum(dim=0),
         ], dim=-1)
         return grad_grid, grad_points, None
+
+
+class _SparseMultiDistanceSample(torch.autograd.Function):
+    """:class:`_MultiDistanceSample` for grids of many channels and points that need no gradient, on a CPU: each
+    level's lookup is a product with a sparse ``(B * N, vertices)`` matrix of trilinear weights (8 per row),
+    its backward the product with the transpose. Each point's weights are computed once for all channels, and
+    the backward adds whole rows of channels where ``grid_sample`` scatters channel by channel: 2.3x faster
+    forward and backward for the 64-channel ``concat`` basis (docs/model.md, "Performance notes")."""
+
+    @staticmethod
+    def forward(ctx, grid: torch.Tensor, points_norm: torch.Tensor, levels: int) -> torch.Tensor:
+        blocks, n = points_norm.shape[:2]
+        channels = grid.shape[0]
+        flat = points_norm.reshape(-1, 3)
+        inside = (flat.abs() <= 1.0).all(dim=-1)
+        out = grid.new_empty(blocks, levels, channels, n)
+        ctx.matrices, ctx.shapes = [], []
+        for k in range(levels):
+            level = _level(grid, k)
+            matrix = _interpolation_matrix(flat.clamp(-1.0, 1.0), inside, level.shape[1:])
+            table = level.permute(1, 2, 3, 0).reshape(-1, channels)  # (vertices, C)
+            out[:, k] = torch.sparse.mm(matrix, table).view(blocks, n, channels).transpose(1, 2)
+            ctx.matrices.append(matrix)
+            ctx.shapes.append(tuple(level.shape))
+        ctx.grid_shape = grid.shape
+        return out.view(blocks, levels * channels, n)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, None, None]:
+        if not ctx.needs_input_grad[0]:
+            return None, None, None
+        blocks, _, n = grad_out.shape
+        levels = len(ctx.shapes)
+        grad = grad_out.reshape(blocks, levels, -1, n)
+        grad_grid = grad_out.new_zeros(ctx.grid_shape)
+        for k, (matrix, (c, d, h, w)) in enumerate(zip(ctx.matrices, ctx.shapes)):
+            grad_table = torch.sparse.mm(matrix.t(), grad[:, k].transpose(1, 2).reshape(-1, c))  # (vertices, C)
+            _level(grad_grid, k).add_(grad_table.view(d, h, w, c).permute(3, 0, 1, 2))
+        return grad_grid, None, None
+
+
+def _interpolation_matrix(points_norm: torch.Tensor, inside: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """The sparse ``(P, D * H * W)`` matrix of trilinear weights of ``(P, 3)`` points in the box on the vertices
+    of a ``(D, H, W)`` grid (rows of points outside the box, ``inside`` false, are zero)."""
+    depth, height, width = shape
+    last = points_norm.new_tensor([width - 1, height - 1, depth - 1])
+    position = (points_norm + 1.0) * (0.5 * last)
+    base = torch.minimum(position.floor(), last - 1)
+    fx, fy, fz = (position - base).unbind(dim=-1)
+    bx, by, bz = base.long().unbind(dim=-1)
+    weights = [wz * wy * wx for wz in (1 - fz, fz) for wy in (1 - fy, fy) for wx in (1 - fx, fx)]
+    weights = torch.stack(weights, dim=-1) * inside[:, None]  # (P, 8), corners in increasing vertex order
+    offsets = torch.tensor([(dz * height + dy) * width + dx for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)],
+                           device=points_norm.device)
+    columns = ((bz * height + by) * width + bx)[:, None] + offsets
+    rows = torch.arange(len(points_norm), device=points_norm.device).repeat_interleave(8)
+    return torch.sparse_coo_tensor(torch.stack([rows, columns.view(-1)]), weights.view(-1),
+                                   (len(points_norm), depth * height * width), is_coalesced=True,
+                                   check_invariants=False)  # valid by construction
 
 
 def _slab_scales(shapes: list[tuple[int, ...]], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
