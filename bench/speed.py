@@ -4,9 +4,10 @@
 
 *plain* is the package as it was before any of the speed work (``--baseline``, a git revision: its
 ``avatarmav/`` is extracted with ``git archive`` and imported in a worker process); *fast* is this checkout.
-Both workers run the same measurements, one after the other, on the preprocessed ``mt_wojtek.mp4`` (made here
-with ``avatarmav preprocess`` when ``--dataset`` is not given; the video comes from ../shared/data/videos), at
-256 px:
+Both workers make the same measurements on the preprocessed ``mt_wojtek.mp4`` (made here with ``avatarmav
+preprocess`` when ``--dataset`` is not given; the video comes from ../shared/data/videos), at 256 px. The
+training budgets run one version after the other; the timings of 2. and 3. alternate between the versions
+round by round (the other worker waits meanwhile), so that the machine's drift over minutes falls on both:
 
 1. ``budgets``: the ``--preset`` recipe (``cpu``) trained from scratch; the held-out PSNR (``--eval-frames``
    evenly spaced held-out frames) when the training clock passes each budget in minutes (the clock stops while
@@ -14,8 +15,9 @@ with ``avatarmav preprocess`` when ``--dataset`` is not given; the video comes f
 2. ``iterations``: seconds per iteration at the ``cpu`` preset (``sum`` motion, 1024 rays) and at the paper
    setting (``concat`` motion, 4096 rays), 64 samples per ray, each on a trained model: the model of 1. for
    its preset, the other one trained ``--warmup`` iterations (so that *fast* has an occupancy grid). The
-   median of 3 rounds of ``--iters`` iterations (16: each round holds one occupancy refresh, as in training).
-3. ``render``: milliseconds per full frame at 256 and 512 px on the model of 1.
+   median of 3 rounds of ``--iters`` iterations (16: each round holds one occupancy refresh, as in training),
+   after one to warm up.
+3. ``render``: milliseconds per full frame at 256 and 512 px on the model of 1. (median of 2 rounds of 2).
 
 *fast* also reports its numbers with empty-space skipping off (``skip_empty: false``: its own per-sample code
 on every sample) and the share of samples evaluated. Prints each figure as it comes and writes all as JSON.
@@ -91,22 +93,18 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def seconds_per_iteration(trainer, rays: int, train_cfg, iters: int, rounds: int = 3) -> float:
-    """Median over ``rounds`` rounds (after one to warm up) of ``iters`` training iterations at ``rays``; a
-    round of 16 holds one occupancy refresh, as training does."""
+def seconds_per_iteration(trainer, rays: int, train_cfg, iters: int) -> float:
+    """One timing round: seconds per iteration over ``iters`` training iterations at ``rays`` (a round of 16
+    holds one occupancy refresh, as training does)."""
     saved = trainer.config.train
     trainer.config.train = replace(train_cfg, rays_per_batch=rays, iterations=NEVER)
     try:
-        times = []
-        for round_ in range(rounds + 1):
-            sync(trainer.device)
-            start = time.perf_counter()
-            for _ in range(iters):
-                trainer.train_step()
-            sync(trainer.device)
-            if round_:
-                times.append((time.perf_counter() - start) / iters)
-        return statistics.median(times)
+        sync(trainer.device)
+        start = time.perf_counter()
+        for _ in range(iters):
+            trainer.train_step()
+        sync(trainer.device)
+        return (time.perf_counter() - start) / iters
     finally:
         trainer.config.train = saved
 
@@ -144,15 +142,17 @@ def sample_shares(trainer) -> dict | None:
     return {"motion": float(kept.float().mean()), "appearance": float(shaded.sum()) / points.shape[0]}
 
 
-def worker(args: argparse.Namespace) -> dict:
-    name, device, tmp = args.worker, torch.device(args.device), Path(args.tmp)
-    out: dict = {"variant": name, "package": str(Path(__import__("avatarmav").__file__).parent)}
-    say = lambda text: print(f"{name}: {text}", flush=True)  # noqa: E731
+SETTINGS = (("cpu", 1024), ("paper", 4096))  # (preset, rays) of the iteration timings
 
+
+def train_models(args: argparse.Namespace, name: str, device: torch.device, say) -> tuple[dict, dict]:
+    """The budget runs of ``args.preset`` (held-out PSNR at each budget) and the other preset's model trained
+    ``args.warmup`` iterations (so that *fast* has an occupancy grid): the figures and the trainers by preset."""
+    tmp = Path(args.tmp)
     trainer = make_trainer(args.dataset, tmp / f"{name}-{args.preset}", args.preset, MOTION[args.preset], device)
     ev = trainer.dataset.eval_indices
     frames = [ev[i] for i in np.linspace(0, len(ev) - 1, args.eval_frames).round().astype(int)]
-    out["budgets"], clock = [], 0.0
+    budgets, clock = [], 0.0
     for budget in args.budgets:
         while clock < budget * 60:
             sync(device)
@@ -161,51 +161,108 @@ def worker(args: argparse.Namespace) -> dict:
             sync(device)
             clock += time.perf_counter() - start
         value = heldout_psnr(trainer, frames)
-        out["budgets"].append({"minutes": budget, "step": trainer.step, "psnr": value})
+        budgets.append({"minutes": budget, "step": trainer.step, "psnr": value})
         say(f"{budget:g} min of training, step {trainer.step}, held-out PSNR {value:.2f} dB")
-
     models = {args.preset: trainer}
-    for preset in sorted(set(MOTION) - {args.preset}):  # trained briefly, so that *fast* has an occupancy grid
+    for preset in sorted(set(MOTION) - {args.preset}):
         models[preset] = make_trainer(args.dataset, tmp / f"{name}-{preset}", preset, MOTION[preset], device)
         models[preset].config.train = replace(models[preset].config.train, rays_per_batch=1024)
         for _ in range(args.warmup):
             models[preset].train_step()
-    settings = [("cpu", models["cpu"], 1024), ("paper", models["paper"], 4096)]
-    out["iterations"] = []
-    for preset, t, rays in settings:
-        for on in (True, False):
-            cfg = with_skipping(t, on)
-            if cfg is None:
-                continue
-            s = seconds_per_iteration(t, rays, cfg, args.iters)
-            out["iterations"].append({"setting": preset, "rays": rays, "samples": 64, "skip_empty": on,
-                                      "seconds_per_iter": s})
-            say(f"{preset} setting ({rays} rays x 64 samples), skipping {'on' if on else 'off'}: {s:.3f} s/iter")
-    out["sample_shares"] = {preset: sample_shares(t) for preset, t, _ in settings}
+    shares = {preset: sample_shares(models[preset]) for preset, _ in SETTINGS}
+    return {"budgets": budgets, "sample_shares": shares}, models
 
+
+def serve(args: argparse.Namespace) -> None:
+    """A worker, run on one version of the package: answers the parent's requests, one JSON line each way
+    (``train`` first, then timing rounds), so that the parent can alternate the two versions round by round
+    while the other one waits. Progress goes to stderr."""
+    name, device = args.worker, torch.device(args.device)
+    say = lambda text: print(f"{name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
     from avatarmav.render import render_image
 
     fast_kw = "fast" in inspect.signature(render_image).parameters  # the plain version has no fast renderer
-    out["render"] = []
-    for width in (256, 512):
-        for fast in ((True, False) if fast_kw else (None,)):
-            ms = render_ms(trainer, width, fast)
-            out["render"].append({"width": width, "fast": bool(fast), "ms_per_frame": ms})
-            say(f"render {width} px{'' if fast is None else ', fast' if fast else ', every sample'}: {ms:.0f} ms")
-    return out
+    models: dict = {}
+    for line in sys.stdin:
+        request = json.loads(line)
+        if request["do"] == "train":
+            figures, models = train_models(args, name, device, say)
+            answer = {"package": str(Path(__import__("avatarmav").__file__).parent), **figures}
+        elif request["do"] == "iterations":
+            trainer = models[request["preset"]]
+            cfg = with_skipping(trainer, request["skip_empty"])
+            answer = None if cfg is None else seconds_per_iteration(trainer, request["rays"], cfg, args.iters)
+        elif request["do"] == "render":
+            if fast_kw:
+                answer = render_ms(models[args.preset], request["width"], request["fast"])
+            else:  # the plain version: its one renderer evaluates every sample
+                answer = None if request["fast"] else render_ms(models[args.preset], request["width"], None)
+        else:
+            break
+        print(json.dumps(answer), flush=True)
 
 
 # ---------------------------------------------------------------- parent: one worker per version
-def run_worker(name: str, package_root: Path, args: argparse.Namespace, dataset: Path, tmp: Path) -> dict:
-    result = tmp / f"{name}.json"
-    command = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--tmp", str(tmp),
-               "--dataset", str(dataset), "--json", str(result), "--device", args.device,
-               "--eval-frames", str(args.eval_frames), "--iters", str(args.iters),
-               "--warmup", str(args.warmup), "--preset", args.preset,
-               "--budgets", *map(str, args.budgets)]
-    env = dict(os.environ, PYTHONPATH=str(package_root))
-    subprocess.run(command, check=True, env=env, cwd=tmp)
-    return json.loads(result.read_text())
+class Worker:
+    """A :func:`serve` process on the package under ``package_root``."""
+
+    def __init__(self, name: str, package_root: Path, args: argparse.Namespace, dataset: Path, tmp: Path):
+        command = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--tmp", str(tmp),
+                   "--dataset", str(dataset), "--device", args.device, "--eval-frames", str(args.eval_frames),
+                   "--iters", str(args.iters), "--warmup", str(args.warmup), "--preset", args.preset,
+                   "--budgets", *map(str, args.budgets)]
+        env = dict(os.environ, PYTHONPATH=str(package_root))
+        self.name = name
+        self.process = subprocess.Popen(command, env=env, cwd=tmp, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        text=True)
+
+    def ask(self, **request):
+        self.process.stdin.write(json.dumps(request) + "\n")
+        self.process.stdin.flush()
+        line = self.process.stdout.readline()
+        if not line:
+            raise RuntimeError(f"the {self.name} worker stopped (exit code {self.process.wait()})")
+        return json.loads(line)
+
+    def close(self) -> None:
+        self.process.stdin.close()
+        self.process.wait()
+
+
+def interleaved(workers: list[Worker], rounds: int, warmup: bool, **request) -> dict[str, float | None]:
+    """The median over ``rounds`` rounds (after one to warm up, with ``warmup``) of each worker's answer to
+    ``request``, the workers taking turns within every round: the machine's drift over minutes falls on both
+    alike."""
+    answers: dict[str, list] = {w.name: [] for w in workers}
+    for round_ in range(rounds + int(warmup)):
+        for w in workers:
+            answer = w.ask(**request)
+            if (round_ or not warmup) and answer is not None:
+                answers[w.name].append(answer)
+    return {name: statistics.median(values) if values else None for name, values in answers.items()}
+
+
+def measure(workers: list[Worker], results: dict) -> None:
+    """Budgets one version after the other, then iteration and render timings interleaved; into ``results``."""
+    for w in workers:
+        results[w.name] = {"variant": w.name, **w.ask(do="train"), "iterations": [], "render": []}
+    for preset, rays in SETTINGS:
+        for on in (True, False):
+            medians = interleaved(workers, 3, True, do="iterations", preset=preset, rays=rays, skip_empty=on)
+            for name, s in medians.items():
+                if s is None:
+                    continue
+                results[name]["iterations"].append({"setting": preset, "rays": rays, "samples": 64,
+                                                    "skip_empty": on, "seconds_per_iter": s})
+                print(f"{name}: {preset} setting ({rays} rays x 64 samples), skipping {'on' if on else 'off'}: "
+                      f"{s:.3f} s/iter", flush=True)
+    for width in (256, 512):
+        for fast in (True, False):
+            medians = interleaved(workers, 2, False, do="render", width=width, fast=fast)  # warms itself up
+            for name, ms in medians.items():
+                if ms is not None:
+                    results[name]["render"].append({"width": width, "fast": fast, "ms_per_frame": ms})
+                    print(f"{name}: render {width} px, {'fast' if fast else 'every sample'}: {ms:.0f} ms", flush=True)
 
 
 def extract_baseline(revision: str, tmp: Path) -> Path:
@@ -234,16 +291,21 @@ def main() -> None:
     parser.add_argument("--tmp", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        args.json.write_text(json.dumps(worker(args)))
+        serve(args)
         return
     results: dict = {"threads": torch.get_num_threads(), "device": args.device, "baseline": args.baseline,
                      "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         dataset = prepare(args.dataset, tmp).resolve()
-        if args.baseline != "none":
-            results["plain"] = run_worker("plain", extract_baseline(args.baseline, tmp), args, dataset, tmp)
-        results["fast"] = run_worker("fast", ROOT, args, dataset, tmp)
+        workers = [] if args.baseline == "none" else [
+            Worker("plain", extract_baseline(args.baseline, tmp), args, dataset, tmp)]
+        workers.append(Worker("fast", ROOT, args, dataset, tmp))
+        try:
+            measure(workers, results)
+        finally:
+            for w in workers:
+                w.close()
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {args.json}")
