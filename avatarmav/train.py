@@ -227,9 +227,9 @@ class Trainer:
         cfg, ds = self.config.train, self.dataset
         train = ds.train_indices
         frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
-        intr, pose = ds.intrinsics_at(width), ds.pose(frame, self.device)
-        idx = self._pixels_crossing_box(intr, pose, self._pixel_grid(width), cfg.rays_per_batch)
-        rays, _ = frame_rays(intr, pose, self._pixel_grid(width)[idx], self.model.bbox_min, self.model.bbox_max)
+        intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self._pixel_grid(width)
+        idx = self._pixels_crossing_box(intr, pose, pixels, cfg.rays_per_batch)
+        rays, _ = frame_rays(intr, pose, pixels[idx], self.model.bbox_min, self.model.bbox_max)
         image = ds.images_at(width)[frame].view(-1, 4)
         target = image[idx.cpu(), :3].to(self.device).float() / 255.0
         return rays, target, ds.expressions[frame].to(self.device)

@@ -185,7 +185,9 @@ def serve(args: argparse.Namespace) -> None:
     models: dict = {}
     for line in sys.stdin:
         request = json.loads(line)
-        if request["do"] == "train":
+        if request["do"] == "ready":
+            answer = True
+        elif request["do"] == "train":
             figures, models = train_models(args, name, device, say)
             answer = {"package": str(Path(__import__("avatarmav").__file__).parent), **figures}
         elif request["do"] == "iterations":
@@ -215,6 +217,7 @@ class Worker:
         self.name = name
         self.process = subprocess.Popen(command, env=env, cwd=tmp, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                         text=True)
+        self.ask(do="ready")  # started up (imports done) before the other worker measures anything
 
     def ask(self, **request):
         self.process.stdin.write(json.dumps(request) + "\n")

@@ -26,7 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .encoding import encoded_dim, positional_encoding
-from .grids import grid_vertices, multi_distance_sample, normalise_points, sample_blocks, sample_grid
+from .grids import grid_vertices, inside_box, multi_distance_sample, normalise_points, sample_blocks, sample_grid
 from .occupancy import OccupancyGrid
 
 MotionKind = Literal["concat", "sum", "mlp", "direct", "none"]
@@ -294,8 +294,7 @@ class AvatarField(nn.Module):
 
     def _density(self, raw: torch.Tensor, warped_norm: torch.Tensor) -> torch.Tensor:
         """``(B, N)`` density from F_a's raw ``(B, 4, N)`` output; nothing exists outside the canonical box."""
-        inside = (warped_norm.abs() <= 1.0).all(dim=-1)
-        return F.softplus(raw[:, 3] + self.cfg.density_shift) * inside
+        return F.softplus(raw[:, 3] + self.cfg.density_shift) * inside_box(warped_norm)
 
     def _warp(self, points_norm: torch.Tensor, expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, N, 3)`` normalised points -> canonical offsets ``(B, N, 3)`` and warped normalised points."""

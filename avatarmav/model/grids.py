@@ -19,6 +19,11 @@ def normalise_points(points_can: torch.Tensor, bbox_min: torch.Tensor, bbox_max:
     return 2.0 * (points_can - bbox_min) / (bbox_max - bbox_min) - 1.0
 
 
+def inside_box(points_norm: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` normalised points -> ``(...)`` bool: inside the box (faces included)."""
+    return (points_norm.abs() <= 1.0).all(dim=-1)
+
+
 def sample_grid(grid: torch.Tensor, points_norm: torch.Tensor) -> torch.Tensor:
     """Trilinear interpolation of a grid at points (the vertices on the box faces at -1 and +1); zero outside
     the box.
@@ -63,45 +68,46 @@ class _MultiDistanceSample(torch.autograd.Function):
 
     Why: PyTorch's CPU ``grid_sample`` is vectorised in 2D but not in 3D, and this is 1.5x faster forward and
     backward (2 CPU cores; docs/model.md, "Performance notes"). Row positions among up to ``D * H`` rows carry
-    float32 rounding of up to ~5e-4 of a cell at 65^3 vertices, a two-thousandth of the stratified jitter. As one node, the backward adds each level's gradient straight into one gradient
-    of the whole grid (autograd would zero a whole-grid gradient per strided level view and add them up).
+    float32 rounding of up to ~5e-4 of a cell at 65^3 vertices, a two-thousandth of the stratified jitter. As
+    one node, the backward adds each level's gradient straight into one gradient of the whole grid (autograd
+    would zero a whole-grid gradient per strided level view and add them up).
     """
 
     @staticmethod
     def forward(ctx, grid: torch.Tensor, points_norm: torch.Tensor, levels: int) -> torch.Tensor:
         blocks, n = points_norm.shape[:2]
         channels = grid.shape[0]
-        images = [_level(grid, k) for k in range(levels)]
-        shapes = [tuple(image.shape) for image in images]
+        shapes = [tuple(_level(grid, k).shape) for k in range(levels)]
+        # Each level as a (C, D * H, W) image of its stacked z-slices: a view of the full grid, small copies of
+        # the coarser levels (kept for the backward).
+        images = [_level(grid, k).reshape(c, d * h, w) for k, (c, d, h, w) in enumerate(shapes)]
         coords, blend, inside = _slab_coordinates(shapes, points_norm)
         pairs = torch.stack([  # (K, B, C, 2, N): each level's samples in slices z0 and z0 + 1
-            F.grid_sample(image.reshape(channels, -1, image.shape[-1])[None].expand(blocks, -1, -1, -1), coords[k],
-                          align_corners=True).view(blocks, channels, 2, n)
+            F.grid_sample(image[None].expand(blocks, -1, -1, -1), coords[k], align_corners=True)
+            .view(blocks, channels, 2, n)
             for k, image in enumerate(images)
         ])
         low, step = pairs[:, :, :, 0], pairs[:, :, :, 1] - pairs[:, :, :, 0]
         out = grid.new_empty(blocks, levels, channels, n)
         torch.mul(torch.addcmul(low, blend, step), inside, out=out.permute(1, 0, 2, 3))
-        ctx.save_for_backward(grid, coords, blend, inside, step)
+        ctx.save_for_backward(coords, blend, inside, step, *images)
         ctx.shapes = shapes
         return out.view(blocks, levels * channels, n)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
-        grid, coords, blend, inside, step = ctx.saved_tensors
+        coords, blend, inside, step, *images = ctx.saved_tensors
         need_grid, need_points = ctx.needs_input_grad[:2]
         shapes, levels = ctx.shapes, len(ctx.shapes)
         blocks, n = grad_out.shape[0], grad_out.shape[2]
-        channels = grid.shape[0]
-        grad = grad_out.reshape(blocks, levels, channels, n).transpose(0, 1) * inside  # (K, B, C, N)
+        grad = grad_out.reshape(blocks, levels, shapes[0][0], n).transpose(0, 1) * inside  # (K, B, C, N)
         grad_high = grad * blend
         grad_pairs = torch.stack([grad - grad_high, grad_high], dim=3)  # (K, B, C, 2, N)
-        grad_grid = torch.zeros_like(grid) if need_grid else None
+        grad_grid = grad_out.new_zeros(shapes[0]) if need_grid else None
         grad_coords = []
         for k, (c, d, h, w) in enumerate(shapes):
-            level = _level(grid, k)
             grad_image, grad_coord = torch.ops.aten.grid_sampler_2d_backward(
-                grad_pairs[k].view(blocks, c, 1, 2 * n), level.reshape(c, d * h, w)[None].expand(blocks, -1, -1, -1),
+                grad_pairs[k].view(blocks, c, 1, 2 * n), images[k][None].expand(blocks, -1, -1, -1),
                 coords[k], 0, 0, True, [need_grid, need_points],  # bilinear, zeros padding, align_corners
             )
             if need_grid:
@@ -131,7 +137,7 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
         blocks, n = points_norm.shape[:2]
         channels = grid.shape[0]
         flat = points_norm.reshape(-1, 3)
-        inside = (flat.abs() <= 1.0).all(dim=-1)
+        inside = inside_box(flat)
         out = grid.new_empty(blocks, levels, channels, n)
         ctx.matrices, ctx.shapes = [], []
         for k in range(levels):
@@ -141,7 +147,6 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
             out[:, k] = torch.sparse.mm(matrix, table).view(blocks, n, channels).transpose(1, 2)
             ctx.matrices.append(matrix)
             ctx.shapes.append(tuple(level.shape))
-        ctx.grid_shape = grid.shape
         return out.view(blocks, levels * channels, n)
 
     @staticmethod
@@ -151,7 +156,7 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
         blocks, _, n = grad_out.shape
         levels = len(ctx.shapes)
         grad = grad_out.reshape(blocks, levels, -1, n)
-        grad_grid = grad_out.new_zeros(ctx.grid_shape)
+        grad_grid = grad_out.new_zeros(ctx.shapes[0])
         for k, (matrix, (c, d, h, w)) in enumerate(zip(ctx.matrices, ctx.shapes)):
             grad_table = torch.sparse.mm(matrix.t(), grad[:, k].transpose(1, 2).reshape(-1, c))  # (vertices, C)
             _level(grad_grid, k).add_(grad_table.view(d, h, w, c).permute(3, 0, 1, 2))
@@ -189,7 +194,7 @@ def _slab_coordinates(shapes: list[tuple[int, ...]], points_norm: torch.Tensor):
     """For ``K`` levels of ``(C, D, H, W)`` vertices read as ``(C, D * H, W)`` images and ``(B, N, 3)`` points:
     the 2D sampling coordinates ``(K, B, 1, 2N, 2)`` in slices ``z0`` then ``z0 + 1``, the ``(K, B, 1, N)``
     blend weight of the second and the ``(B, 1, N)`` mask of the points inside the box."""
-    inside = (points_norm.abs() <= 1.0).all(dim=-1)[:, None]
+    inside = inside_box(points_norm)[:, None]
     x, y, z = points_norm.clamp(-1.0, 1.0).unbind(dim=-1)  # (B, N)
     depth, height = (points_norm.new_tensor([shape[i] for shape in shapes]).view(-1, 1, 1) for i in (1, 2))
     _, slices_per_z = _slab_scales(shapes, points_norm)
