@@ -72,7 +72,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     if args.resume:
         given = [
-            "--" + name.replace("_", "-") for name in ("preset", "motion", "rays", "samples", "seed", "checkpoint_every")
+            "--" + name.replace("_", "-")
+            for name in ("preset", "motion", "precision", "rays", "samples", "seed", "checkpoint_every")
             if getattr(args, name) is not None
         ]
         if given:
@@ -85,7 +86,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if args.dataset is None:
             raise AvatarMavError("give a DATASET folder to train on (or --resume to continue a run)")
         config = RunConfig.from_preset(
-            Path(args.dataset), args.preset or "paper", args.motion, iterations=args.iterations,
+            Path(args.dataset), args.preset or "paper", args.motion, args.precision, iterations=args.iterations,
             rays_per_batch=args.rays, samples_per_ray=args.samples, seed=args.seed,
             checkpoint_every=args.checkpoint_every,
         )
@@ -101,7 +102,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .model import MOTION_KINDS
+    from .model import MOTION_KINDS, PRECISIONS
     from .train import PRESETS
 
     parser = argparse.ArgumentParser(
@@ -176,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="random seed (default: 0)")
     p.add_argument("--checkpoint-every", type=positive_int, help="iterations between checkpoints (overrides the "
                    "preset; a checkpoint is also written every 2 minutes and on stop)")
+    p.add_argument("--precision", choices=PRECISIONS, help="the MLPs' matrix products: auto (default: bfloat16 on a "
+                   "CPU with bfloat16 instructions, AVX512-BF16 or AMX, float32 elsewhere), float32 or bfloat16 "
+                   "(docs/model.md, 'Performance notes')")
     p.add_argument("--max-minutes", type=positive_float, help="stop (with a checkpoint) after this many minutes")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")

@@ -91,12 +91,13 @@ class RunConfig:
         return asdict(self)
 
     @staticmethod
-    def from_preset(dataset: Path, preset: str, motion: str | None = None, **overrides) -> "RunConfig":
-        """A preset's recipe with the given :class:`TrainConfig` fields replaced (None values are ignored) and
-        the preset's motion variant unless ``motion`` names one."""
+    def from_preset(dataset: Path, preset: str, motion: str | None = None, mlp_precision: str | None = None,
+                    **overrides) -> "RunConfig":
+        """A preset's recipe with the given :class:`TrainConfig` fields replaced (None values are ignored), the
+        preset's motion variant unless ``motion`` names one, and ``auto`` MLP precision unless given."""
         train_cfg = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
-        return RunConfig(dataset=str(Path(dataset).resolve()), preset=preset,
-                         model=ModelConfig(motion=motion or PRESET_MOTION[preset]), train=train_cfg)
+        model = ModelConfig(motion=motion or PRESET_MOTION[preset], mlp_precision=mlp_precision or "auto")
+        return RunConfig(dataset=str(Path(dataset).resolve()), preset=preset, model=model, train=train_cfg)
 
     @staticmethod
     def from_json(data: dict) -> "RunConfig":

@@ -62,6 +62,7 @@ def test_user_mistakes_get_one_line_errors(tmp_path, tiny_dataset):
     assert_user_error(run_cli("train", "--resume", tmp_path / "missing-run"), "not a run folder")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--preset", "gpu"), "invalid choice")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--iterations", "0"), "positive")
+    assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--precision", "half"), "invalid choice")
     assert_user_error(run_cli("train", tmp_path / "run"), "give a DATASET")
 
 
@@ -82,7 +83,8 @@ def test_train_survives_a_kill_and_resumes(tmp_path, tiny_dataset):
     assert killed_at, "nothing was logged before the kill"
 
     assert_user_error(run_cli("train", tiny_dataset, run, *TINY), "already holds a run", "--resume")
-    assert_user_error(run_cli("train", "--resume", run, "--motion", "sum"), "drop --motion")
+    assert_user_error(run_cli("train", "--resume", run, "--motion", "sum", "--precision", "float32"),
+                      "drop --motion, --precision")
     target = max(killed_at) + 20  # beyond anything done before the kill
     result = run_cli("train", "--resume", run, "--iterations", target, "--device", "cpu", timeout=300)
     assert result.returncode == 0, result.stderr

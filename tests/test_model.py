@@ -8,7 +8,7 @@ import torch
 import avatarmav.model.field as field_module
 from avatarmav.model import MOTION_KINDS, AvatarField, ModelConfig
 from avatarmav.model.encoding import encoded_dim, positional_encoding
-from avatarmav.model.field import MLP, ConcatMotion
+from avatarmav.model.field import MLP, ConcatMotion, matmul_dtype
 from avatarmav.model.grids import grid_vertices, multi_distance_sample, sample_grid
 
 SMALL = dict(appearance_resolution=8, motion_resolution=4, expression_dim=5)
@@ -113,6 +113,48 @@ def test_mlp_shared_inputs_equal_plain_concatenation():
     for i, layer in enumerate(net.layers):
         reference = layer(reference if i == 0 else torch.relu(reference))
     assert torch.allclose(out, reference.transpose(1, 2), atol=1e-5)
+
+
+@pytest.mark.parametrize("by_index", [False, True])
+def test_a_bfloat16_mlp_matches_float32_within_bfloat16_rounding(by_index):
+    torch.manual_seed(7)
+    net = MLP(in_dim=12, width=32, depth=1, out_dim=4, ray_dim=3, cond_dim=5)
+    rays, samples = 50, 20  # 1000 samples per block: padded to 1024 inside with bfloat16
+    x = torch.randn(2, 12, rays * samples, requires_grad=True)
+    cond = torch.randn(5)
+    if by_index:
+        ray_input, ray_index = torch.randn(1, 3, rays), torch.randint(0, rays, (2, rays * samples))
+    else:
+        ray_input, ray_index = torch.randn(2, 3, rays), None
+    upstream = torch.randn(2, 4, rays * samples)
+    results = {}
+    for precision in ("float32", "bfloat16"):
+        net.precision = precision
+        out = net(x, ray_input=ray_input, cond=cond, ray_index=ray_index)
+        grads = torch.autograd.grad(out, [x, net.layers[0].weight], upstream)
+        results[precision] = (out, *grads)
+    for (want, got), tolerance in zip(zip(results["float32"], results["bfloat16"]), (0.01, 0.1, 0.1)):
+        assert got.dtype == torch.float32 and got.shape == want.shape
+        # 8 significant bits. The gradients differ more: a few hidden units near zero round to the other side
+        # of the ReLU, which switches them on or off for that sample.
+        assert (got - want).norm() < tolerance * want.norm()
+
+
+def test_mlp_precision_auto_means_bfloat16_only_on_cpus_with_bfloat16_instructions(monkeypatch):
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert matmul_dtype("float32", cpu) == torch.float32 and matmul_dtype("bfloat16", cpu) == torch.bfloat16
+    assert matmul_dtype("auto", gpu) == torch.float32
+    for native, dtype in ((True, torch.bfloat16), (False, torch.float32)):
+        monkeypatch.setattr(field_module, "_native_cpu_bfloat16", lambda native=native: native)
+        assert matmul_dtype("auto", cpu) == dtype
+    with pytest.raises(ValueError, match="precision"):
+        ModelConfig(mlp_precision="half")
+
+
+def test_bucketed_sample_counts_take_16_sizes_per_octave_and_add_at_most_a_sixteenth():
+    sizes = {n: field_module._bucket(n) for n in range(1, 5000)}
+    assert all(n <= size < n * (1 + 1 / 16) for n, size in sizes.items())
+    assert len({sizes[n] for n in range(2049, 4097)}) == 16
 
 
 def test_concat_motion_equals_per_sample_weighting():

@@ -18,6 +18,7 @@ Every motion variant and ablation is a small module with the same interface, cho
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -31,6 +32,8 @@ from .occupancy import OccupancyGrid
 
 MotionKind = Literal["concat", "sum", "mlp", "direct", "none"]
 MOTION_KINDS: tuple[str, ...] = ("concat", "sum", "mlp", "direct", "none")
+Precision = Literal["auto", "float32", "bfloat16"]
+PRECISIONS: tuple[str, ...] = ("auto", "float32", "bfloat16")
 
 
 @dataclass
@@ -52,10 +55,28 @@ class ModelConfig:
     sum_offset_scale: float = 0.1  # the "sum" variant scales f_d's output, as the authors' code does
     density_shift: float = -1.0  # sigma = softplus(raw + shift): a thin fog at start, no dead ReLU
     occupancy_resolution: int = 64  # cells per axis of the empty-space-skipping grid (occupancy.py)
+    mlp_precision: Precision = "auto"  # the MLPs' matrix products (matmul_dtype)
 
     def __post_init__(self) -> None:
         if self.motion not in MOTION_KINDS:
             raise ValueError(f"unknown motion variant {self.motion!r}; choose one of {', '.join(MOTION_KINDS)}")
+        if self.mlp_precision not in PRECISIONS:
+            raise ValueError(f"unknown MLP precision {self.mlp_precision!r}; choose one of {', '.join(PRECISIONS)}")
+
+
+def matmul_dtype(precision: Precision, device: torch.device) -> torch.dtype:
+    """The dtype of an MLP's products on ``device``. ``auto``: bfloat16 on a CPU with bfloat16 arithmetic
+    (AVX512-BF16 or AMX: products 4-7x faster than in float32 on 2 cores), float32 elsewhere (emulated
+    bfloat16 is slower; on a GPU unmeasured, docs/model.md "Performance notes"). Products accumulate in float32
+    either way; inputs, weights and hidden activations are rounded to 8 significant bits."""
+    if precision == "auto":
+        return torch.bfloat16 if device.type == "cpu" and _native_cpu_bfloat16() else torch.float32
+    return torch.bfloat16 if precision == "bfloat16" else torch.float32
+
+
+@functools.cache
+def _native_cpu_bfloat16() -> bool:
+    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
 
 
 class MLP(nn.Module):
@@ -67,14 +88,15 @@ class MLP(nn.Module):
     of each ray (a view direction), ``cond`` ``(D_cond,)`` by all samples (a frame's expression); their part
     of the first layer is computed once per ray or once per call and added as a bias.
     ``zero_last`` starts the output at exactly zero (offsets: the avatar starts undeformed) while the hidden
-    layers still get gradients once the output layer moves.
+    layers still get gradients once the output layer moves. ``precision``: see :func:`matmul_dtype`.
     """
 
     def __init__(
         self, in_dim: int, width: int, depth: int, out_dim: int, ray_dim: int = 0, cond_dim: int = 0,
-        zero_last: bool = False,
+        zero_last: bool = False, precision: Precision = "float32",
     ):
         super().__init__()
+        self.precision = precision
         dims = [in_dim + ray_dim + cond_dim] + [width] * depth + [out_dim]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.in_dim, self.ray_dim = in_dim, ray_dim
@@ -87,28 +109,46 @@ class MLP(nn.Module):
         ray_index: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``x`` ``(B, D_in, N)``. ``ray_input``: ``(B, D_ray, R)`` with the ``N / R`` samples of each ray
-        consecutive, or, with ``ray_index`` ``(B, N)`` (the ray of each sample), ``(1, D_ray, R)`` for all rays."""
-        first = self.layers[0]
+        consecutive, or, with ``ray_index`` ``(B, N)`` (the ray of each sample), ``(1, D_ray, R)`` for all rays.
+        The products run in :func:`matmul_dtype` of ``precision``; the output has ``x``'s dtype."""
+        dtype = matmul_dtype(self.precision, x.device)
+        weights = [layer.weight.to(dtype) for layer in self.layers]
+        biases = [layer.bias.to(dtype) for layer in self.layers]
         d, r = self.in_dim, self.ray_dim
-        bias = first.bias
+        first, bias = weights[0], biases[0]
+        out_dtype, n_samples = x.dtype, x.shape[-1]
+        x = x.to(dtype)
+        if dtype != out_dtype and (ray_input is None or ray_index is not None):
+            # oneDNN compiles a bfloat16 kernel per matrix shape, and the number of samples changes every step:
+            # padding it to one of 16 sizes per octave (<= 6 % more) lets the kernels be reused.
+            pad = _bucket(n_samples) - n_samples
+            x = F.pad(x, (0, pad))
+            ray_index = None if ray_index is None else F.pad(ray_index, (0, pad))
         if cond is not None:
-            bias = bias + first.weight[:, d + r :] @ cond
+            bias = bias + first[:, d + r :] @ cond.to(dtype)
         if ray_input is None:
-            h = torch.baddbmm(bias[:, None], _batched(first.weight[:, :d], x), x)
+            h = torch.baddbmm(bias[:, None], _batched(first[:, :d], x), x)
         else:
-            h = _batched(first.weight[:, :d], x) @ x
+            ray_input = ray_input.to(dtype)
+            h = _batched(first[:, :d], x) @ x
             blocks, width, n = h.shape
             if ray_index is not None:
                 # Rows of a (R, width) table: index_select's backward is a row-wise index_add, several times
                 # faster on a CPU than the scatter of gathering columns.
-                per_ray = torch.addmm(bias, ray_input[0].T, first.weight[:, d : d + r].T)
+                per_ray = torch.addmm(bias, ray_input[0].T, first[:, d : d + r].T)
                 h = h + per_ray.index_select(0, ray_index.reshape(-1)).view(blocks, n, width).transpose(1, 2)
             else:
-                per_ray = torch.baddbmm(bias[:, None], _batched(first.weight[:, d : d + r], ray_input), ray_input)
+                per_ray = torch.baddbmm(bias[:, None], _batched(first[:, d : d + r], ray_input), ray_input)
                 h = (h.view(blocks, width, per_ray.shape[2], -1) + per_ray[..., None]).view(blocks, width, n)
-        for layer in self.layers[1:]:
-            h = torch.baddbmm(layer.bias[:, None], _batched(layer.weight, h), torch.relu_(h))
-        return h
+        for weight, bias in zip(weights[1:], biases[1:]):
+            h = torch.baddbmm(bias[:, None], _batched(weight, h), torch.relu_(h))
+        return h[..., :n_samples].to(out_dtype)
+
+
+def _bucket(n: int) -> int:
+    """``n`` rounded up to a multiple of a sixteenth of the power of two below it."""
+    step = 1 << max(0, n.bit_length() - 5)
+    return -(-n // step) * step
 
 
 def _batched(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -128,7 +168,8 @@ class ConcatMotion(nn.Module):
         super().__init__()
         self.levels, self.channels = cfg.interp_levels, cfg.motion_channels
         self.basis = _zero_grid(cfg.expression_dim * cfg.motion_channels, cfg.motion_resolution, cfg.interp_levels)
-        self.f_d = MLP(self.basis.shape[0] * self.levels, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True)
+        self.f_d = MLP(self.basis.shape[0] * self.levels, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True,
+                       precision=cfg.mlp_precision)
 
     def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
         # Interpolation is linear, so weighting the grids once equals weighting every sample's features.
@@ -146,7 +187,7 @@ class SumMotion(nn.Module):
         self.basis = nn.Parameter(torch.zeros(cfg.expression_dim, cfg.motion_channels, n, n, n))
         self.mean = _zero_grid(cfg.motion_channels, cfg.motion_resolution, cfg.interp_levels)
         in_dim = encoded_dim(cfg.motion_channels * self.levels, self.n_freqs)
-        self.f_d = MLP(in_dim, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True)
+        self.f_d = MLP(in_dim, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True, precision=cfg.mlp_precision)
 
     def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
         grid = self.mean + torch.einsum("n,ncxyz->cxyz", expression, self.basis)  # once per frame, on the grids
@@ -162,7 +203,7 @@ class MLPMotion(nn.Module):
         self.n_freqs = cfg.n_freqs
         self.net = MLP(
             encoded_dim(3, cfg.n_freqs), cfg.deform_mlp_width, cfg.deform_mlp_depth, 3,
-            cond_dim=cfg.expression_dim, zero_last=True,
+            cond_dim=cfg.expression_dim, zero_last=True, precision=cfg.mlp_precision,
         )
 
     def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
@@ -209,7 +250,7 @@ class AvatarField(nn.Module):
         feat_dim = self.appearance.shape[0] * cfg.interp_levels
         self.f_a = MLP(
             encoded_dim(feat_dim, cfg.n_freqs), cfg.mlp_width, cfg.mlp_depth, 4,
-            ray_dim=encoded_dim(3, cfg.n_freqs), cond_dim=cfg.expression_dim,
+            ray_dim=encoded_dim(3, cfg.n_freqs), cond_dim=cfg.expression_dim, precision=cfg.mlp_precision,
         )
         self.occupancy = OccupancyGrid(cfg.occupancy_resolution, self.bbox_min, self.bbox_max)
 

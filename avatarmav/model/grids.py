@@ -10,6 +10,8 @@ PyTorch's CPU kernels parallelise ``grid_sample`` over the batch only; on a GPU 
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn.functional as F
 
@@ -127,10 +129,12 @@ class _MultiDistanceSample(torch.autograd.Function):
 
 class _SparseMultiDistanceSample(torch.autograd.Function):
     """:class:`_MultiDistanceSample` for grids of many channels and points that need no gradient, on a CPU: each
-    level's lookup is a product with a sparse ``(B * N, vertices)`` matrix of trilinear weights (8 per row),
-    its backward the product with the transpose. Each point's weights are computed once for all channels, and
-    the backward adds whole rows of channels where ``grid_sample`` scatters channel by channel: 2.3x faster
-    forward and backward for the 64-channel ``concat`` basis (docs/model.md, "Performance notes")."""
+    level's lookup is a product with a sparse CSR ``(B * N, vertices)`` matrix of trilinear weights (8 per
+    row). A point's weights are computed once for all channels and whole rows of channels are added, where
+    ``grid_sample`` goes channel by channel. The backward is the product with the transpose: the 8 corners of
+    every point sorted by vertex, each vertex a weighted sum of its points' gradient rows (an embedding bag).
+    For the 64-channel ``concat`` basis: 3.6x faster forward and backward than ``grid_sample`` (docs/model.md,
+    "Performance notes")."""
 
     @staticmethod
     def forward(ctx, grid: torch.Tensor, points_norm: torch.Tensor, levels: int) -> torch.Tensor:
@@ -139,13 +143,18 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
         flat = points_norm.reshape(-1, 3)
         inside = inside_box(flat)
         out = grid.new_empty(blocks, levels, channels, n)
-        ctx.matrices, ctx.shapes = [], []
+        ctx.corners, ctx.shapes = [], []
         for k in range(levels):
             level = _level(grid, k)
-            matrix = _interpolation_matrix(flat.clamp(-1.0, 1.0), inside, level.shape[1:])
+            vertices, weights = _trilinear_corners(flat.clamp(-1.0, 1.0), inside, level.shape[1:])
             table = level.permute(1, 2, 3, 0).reshape(-1, channels)  # (vertices, C)
+            rows = torch.arange(0, vertices.numel() + 1, 8, device=flat.device)
+            with warnings.catch_warnings():  # "CSR support is in beta": PyTorch's note, nothing for our users
+                warnings.simplefilter("ignore")
+                matrix = torch.sparse_csr_tensor(rows, vertices.view(-1), weights.view(-1),
+                                                 (len(flat), len(table)), check_invariants=False)  # valid by construction
             out[:, k] = torch.sparse.mm(matrix, table).view(blocks, n, channels).transpose(1, 2)
-            ctx.matrices.append(matrix)
+            ctx.corners.append((vertices, weights))
             ctx.shapes.append(tuple(level.shape))
         return out.view(blocks, levels * channels, n)
 
@@ -157,15 +166,22 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
         levels = len(ctx.shapes)
         grad = grad_out.reshape(blocks, levels, -1, n)
         grad_grid = grad_out.new_zeros(ctx.shapes[0])
-        for k, (matrix, (c, d, h, w)) in enumerate(zip(ctx.matrices, ctx.shapes)):
-            grad_table = torch.sparse.mm(matrix.t(), grad[:, k].transpose(1, 2).reshape(-1, c))  # (vertices, C)
+        for k, ((vertices, weights), (c, d, h, w)) in enumerate(zip(ctx.corners, ctx.shapes)):
+            grad_points = grad[:, k].transpose(1, 2).reshape(-1, c)  # (P, C)
+            sorted_vertices, order = torch.sort(vertices.view(-1), stable=True)
+            starts = torch.zeros(d * h * w, dtype=torch.long, device=grad_out.device)
+            starts[1:] = torch.bincount(sorted_vertices, minlength=d * h * w)[:-1].cumsum(0)
+            grad_table = F.embedding_bag(order // 8, grad_points, starts, mode="sum",
+                                         per_sample_weights=weights.view(-1)[order])  # (vertices, C)
             _level(grad_grid, k).add_(grad_table.view(d, h, w, c).permute(3, 0, 1, 2))
         return grad_grid, None, None
 
 
-def _interpolation_matrix(points_norm: torch.Tensor, inside: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
-    """The sparse ``(P, D * H * W)`` matrix of trilinear weights of ``(P, 3)`` points in the box on the vertices
-    of a ``(D, H, W)`` grid (rows of points outside the box, ``inside`` false, are zero)."""
+def _trilinear_corners(points_norm: torch.Tensor, inside: torch.Tensor,
+                       shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(P, 3)`` points in the box on the vertices of a ``(D, H, W)`` grid -> the flat indices ``(P, 8)`` of
+    their cells' corners, in increasing order, and the corners' trilinear weights ``(P, 8)`` (zero for the
+    points outside the box, ``inside`` false)."""
     depth, height, width = shape
     last = points_norm.new_tensor([width - 1, height - 1, depth - 1])
     position = (points_norm + 1.0) * (0.5 * last)
@@ -173,14 +189,10 @@ def _interpolation_matrix(points_norm: torch.Tensor, inside: torch.Tensor, shape
     fx, fy, fz = (position - base).unbind(dim=-1)
     bx, by, bz = base.long().unbind(dim=-1)
     weights = [wz * wy * wx for wz in (1 - fz, fz) for wy in (1 - fy, fy) for wx in (1 - fx, fx)]
-    weights = torch.stack(weights, dim=-1) * inside[:, None]  # (P, 8), corners in increasing vertex order
+    weights = torch.stack(weights, dim=-1) * inside[:, None]
     offsets = torch.tensor([(dz * height + dy) * width + dx for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)],
                            device=points_norm.device)
-    columns = ((bz * height + by) * width + bx)[:, None] + offsets
-    rows = torch.arange(len(points_norm), device=points_norm.device).repeat_interleave(8)
-    return torch.sparse_coo_tensor(torch.stack([rows, columns.view(-1)]), weights.view(-1),
-                                   (len(points_norm), depth * height * width), is_coalesced=True,
-                                   check_invariants=False)  # valid by construction
+    return ((bz * height + by) * width + bx)[:, None] + offsets, weights
 
 
 def _slab_scales(shapes: list[tuple[int, ...]], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

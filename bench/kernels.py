@@ -1,0 +1,107 @@
+"""Micro-benchmarks of the per-sample kernels (docs/model.md, "Performance notes"), forward and backward.
+
+    python bench/kernels.py [--samples 78000] [--device cpu] [--json bench/results/kernels.json]
+
+- ``lookup``: the K = 3 level lookups of a grid at random points in the box: the `concat` motion basis
+  (64 x 17^3, points without gradient) and the appearance grid (4 x 65^3, gradients for grid and points),
+  each through 3D ``grid_sample`` (the reference) and the package's own path (``multi_distance_sample``);
+- ``mlp``: ``F_a``'s MLP (108 inputs, 64 hidden units, 4 outputs, per-ray direction bias by ray index) in
+  float32 and bfloat16 at a sample count that changes from call to call, as in training.
+
+Median milliseconds of 7 calls after 2 to warm up. Prints each figure and writes all as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from avatarmav.model.field import MLP
+from avatarmav.model.grids import multi_distance_sample, sample_blocks
+
+
+def median_ms(call, device: torch.device, repeats: int = 7) -> float:
+    for i in range(2):
+        call(i)
+    times = []
+    for i in range(repeats):
+        sync(device)
+        start = time.perf_counter()
+        call(i)
+        sync(device)
+        times.append(time.perf_counter() - start)
+    return 1000.0 * statistics.median(times)
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def reference_lookup(grid: torch.Tensor, points: torch.Tensor, levels: int) -> torch.Tensor:
+    blocks, n = points.shape[:2]
+    return torch.cat([
+        F.grid_sample(grid[:, :: 2**k, :: 2**k, :: 2**k][None].expand(blocks, -1, -1, -1, -1),
+                      points.view(blocks, 1, 1, n, 3), align_corners=True).view(blocks, grid.shape[0], n)
+        for k in range(levels)
+    ], dim=1)
+
+
+def lookup_figures(samples: int, device: torch.device) -> list[dict]:
+    rows = []
+    blocks = sample_blocks(samples, device, pad=True)
+    for name, channels, vertices, point_grad in (("concat basis", 64, 17, False), ("appearance", 4, 65, True)):
+        grid = torch.randn(channels, vertices, vertices, vertices, device=device, requires_grad=True)
+        points = (torch.rand(blocks, samples // blocks, 3, device=device) * 1.8 - 0.9).requires_grad_(point_grad)
+        upstream = torch.randn(blocks, 3 * channels, samples // blocks, device=device)
+        for impl, lookup in (("grid_sample 3D", reference_lookup), ("avatarmav", multi_distance_sample)):
+            with torch.no_grad():
+                forward = median_ms(lambda _: lookup(grid, points, 3), device)
+            both = median_ms(lambda _: lookup(grid, points, 3).backward(upstream), device)
+            rows.append({"grid": name, "impl": impl, "samples": samples, "forward_ms": forward,
+                         "forward_backward_ms": both})
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def mlp_figures(samples: int, device: torch.device) -> list[dict]:
+    rows = []
+    blocks, rays = sample_blocks(samples, device, pad=True), 1024
+    net = MLP(108, 64, 1, 4, ray_dim=27, cond_dim=32).to(device)
+    for precision in ("float32", "bfloat16"):
+        net.precision = precision
+
+        def step(i: int) -> None:
+            n = (samples + 97 * i) // blocks  # a new sample count each call
+            x = torch.randn(blocks, 108, n, device=device, requires_grad=True)
+            index = torch.randint(0, rays, (blocks, n), device=device)
+            net(x, torch.randn(1, 27, rays, device=device), torch.randn(32, device=device), index).sum().backward()
+
+        rows.append({"precision": precision, "samples": samples, "forward_backward_ms": median_ms(step, device)})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--samples", type=int, default=78_000, help="samples per call (default: 78000, the "
+                        "motion field's share of a paper-setting batch)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "kernels.json")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    result = {"threads": torch.get_num_threads(), "device": str(device),
+              "lookup": lookup_figures(args.samples, device), "mlp": mlp_figures(args.samples // 4, device)}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
