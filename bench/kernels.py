@@ -1,14 +1,14 @@
 """Micro-benchmarks of the per-sample kernels (docs/model.md, "Performance notes"), forward and backward.
 
-    python bench/kernels.py [--samples 78000] [--device cpu] [--json bench/results/kernels.json]
+    python bench/kernels.py [--samples 20000] [--device cpu] [--json bench/results/kernels.json]
 
 - ``lookup``: the K = 3 level lookups of a grid at random points in the box: the `concat` motion basis
   (64 x 17^3, points without gradient) and the appearance grid (4 x 65^3, gradients for grid and points),
   each through 3D ``grid_sample`` (the reference) and the package's own path (``multi_distance_sample``);
 - ``mlp``: ``F_a``'s MLP (108 inputs, 64 hidden units, 4 outputs, per-ray direction bias by ray index) in
-  float32 and bfloat16 at a sample count that changes from call to call, as in training.
+  float32 and bfloat16, the sample count changing from call to call as in training.
 
-Median milliseconds of 7 calls after 2 to warm up. Prints each figure and writes all as JSON.
+Median milliseconds of 7 calls after 2 to warm up (the memory of the first calls is reused, as in training). Prints each figure and writes all as JSON.
 """
 
 from __future__ import annotations
@@ -74,14 +74,18 @@ def mlp_figures(samples: int, device: torch.device) -> list[dict]:
     rows = []
     blocks, rays = sample_blocks(samples, device, pad=True), 1024
     net = MLP(108, 64, 1, 4, ray_dim=27, cond_dim=32).to(device)
+    inputs = []
+    for i in range(9):  # a new sample count for each call, as in training
+        n = (samples + 97 * i) // blocks
+        inputs.append((torch.randn(blocks, 108, n, device=device, requires_grad=True),
+                       torch.randint(0, rays, (blocks, n), device=device)))
+    ray_input, cond = torch.randn(1, 27, rays, device=device), torch.randn(32, device=device)
     for precision in ("float32", "bfloat16"):
         net.precision = precision
 
         def step(i: int) -> None:
-            n = (samples + 97 * i) // blocks  # a new sample count each call
-            x = torch.randn(blocks, 108, n, device=device, requires_grad=True)
-            index = torch.randint(0, rays, (blocks, n), device=device)
-            net(x, torch.randn(1, 27, rays, device=device), torch.randn(32, device=device), index).sum().backward()
+            x, index = inputs[i]
+            net(x, ray_input, cond, index).sum().backward()
 
         rows.append({"precision": precision, "samples": samples, "forward_backward_ms": median_ms(step, device)})
         print(json.dumps(rows[-1]), flush=True)
@@ -90,14 +94,14 @@ def mlp_figures(samples: int, device: torch.device) -> list[dict]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--samples", type=int, default=78_000, help="samples per call (default: 78000, the "
-                        "motion field's share of a paper-setting batch)")
+    parser.add_argument("--samples", type=int, default=20_000, help="samples per call (default: 20000, about "
+                        "the motion field's share of a chunk of 1024 rays x 64 samples)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "kernels.json")
     args = parser.parse_args()
     device = torch.device(args.device)
     result = {"threads": torch.get_num_threads(), "device": str(device),
-              "lookup": lookup_figures(args.samples, device), "mlp": mlp_figures(args.samples // 4, device)}
+              "lookup": lookup_figures(args.samples, device), "mlp": mlp_figures(args.samples, device)}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=1))
     print(f"wrote {args.json}")

@@ -115,17 +115,18 @@ def test_mlp_shared_inputs_equal_plain_concatenation():
     assert torch.allclose(out, reference.transpose(1, 2), atol=1e-5)
 
 
-@pytest.mark.parametrize("by_index", [False, True])
-def test_a_bfloat16_mlp_matches_float32_within_bfloat16_rounding(by_index):
+@pytest.mark.parametrize("layout", ["plain", "per ray", "by index"])
+def test_a_bfloat16_mlp_matches_float32_within_bfloat16_rounding(layout):
     torch.manual_seed(7)
     net = MLP(in_dim=12, width=32, depth=1, out_dim=4, ray_dim=3, cond_dim=5)
-    rays, samples = 50, 20  # 1000 samples per block: padded to 1024 inside with bfloat16
+    rays, samples = 37, 20  # 740 samples: padded to 768 inside with bfloat16, unless they come ray by ray
     x = torch.randn(2, 12, rays * samples, requires_grad=True)
     cond = torch.randn(5)
-    if by_index:
-        ray_input, ray_index = torch.randn(1, 3, rays), torch.randint(0, rays, (2, rays * samples))
-    else:
-        ray_input, ray_index = torch.randn(2, 3, rays), None
+    ray_input, ray_index = {
+        "plain": (None, None),
+        "per ray": (torch.randn(2, 3, rays), None),
+        "by index": (torch.randn(1, 3, rays), torch.randint(0, rays, (2, rays * samples))),
+    }[layout]
     upstream = torch.randn(2, 4, rays * samples)
     results = {}
     for precision in ("float32", "bfloat16"):

@@ -76,7 +76,9 @@ def matmul_dtype(precision: Precision, device: torch.device) -> torch.dtype:
 
 @functools.cache
 def _native_cpu_bfloat16() -> bool:
-    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    # Private helpers of torch.cpu (torch 2.13); a torch without them gets float32.
+    return any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_avx512_bf16_supported",
+                                                                        "_is_amx_tile_supported"))
 
 
 class MLP(nn.Module):
@@ -119,8 +121,9 @@ class MLP(nn.Module):
         out_dtype, n_samples = x.dtype, x.shape[-1]
         x = x.to(dtype)
         if dtype != out_dtype and (ray_input is None or ray_index is not None):
-            # oneDNN compiles a bfloat16 kernel per matrix shape, and the number of samples changes every step:
-            # padding it to one of 16 sizes per octave (<= 6 % more) lets the kernels be reused.
+            # oneDNN compiles a bfloat16 kernel per matrix shape, and the number of samples after skipping
+            # changes every step: padded to one of 16 sizes per octave (<= 6 % more), the kernels are reused.
+            # (Rays of consecutive samples come in chunks of a fixed size: not padded.)
             pad = _bucket(n_samples) - n_samples
             x = F.pad(x, (0, pad))
             ray_index = None if ray_index is None else F.pad(ray_index, (0, pad))
