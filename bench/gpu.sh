@@ -13,6 +13,7 @@ baseline=none
 if git rev-parse --verify -q 734dc69 >/dev/null 2>&1; then baseline=734dc69; fi
 data=$(mktemp -d)/wojtek
 $py -m avatarmav.cli preprocess ../shared/data/videos/mt_wojtek.mp4 "$data" --no-overlay-video >/dev/null 2>&1
-timeout 30 $py bench/kernels.py --device cuda --json "$out/kernels_gpu.json"  # lookups; MLP float32 vs bfloat16
+# lookups, and the MLP in float32 against bfloat16 (whether `--precision auto` should pick bfloat16 on a GPU)
+timeout 30 $py bench/kernels.py --device cuda --json "$out/kernels_gpu.json" || echo "bench/kernels.py did not finish"
 timeout 240 $py bench/speed.py --device cuda --dataset "$data" --preset paper --budgets 0.25 0.5 1 \
     --eval-frames 6 --baseline "$baseline" --json "$out/speed_gpu.json"

@@ -6,7 +6,8 @@
   (64 x 17^3, points without gradient) and the appearance grid (4 x 65^3, gradients for grid and points),
   each through 3D ``grid_sample`` (the reference) and the package's own path (``multi_distance_sample``);
 - ``mlp``: ``F_a``'s MLP (108 inputs, 64 hidden units, 4 outputs, per-ray direction bias by ray index) in
-  float32 and bfloat16, the sample count changing from call to call as in training.
+  float32 and bfloat16, the sample count changing from call to call as in training (each count met once
+  before it is timed: oneDNN compiles a bfloat16 kernel per padded size, once).
 
 Median milliseconds of 7 calls after 2 to warm up (the memory of the first calls is reused, as in training). Prints each figure and writes all as JSON.
 """
@@ -26,8 +27,8 @@ from avatarmav.model.field import MLP
 from avatarmav.model.grids import multi_distance_sample, sample_blocks
 
 
-def median_ms(call, device: torch.device, repeats: int = 7) -> float:
-    for i in range(2):
+def median_ms(call, device: torch.device, repeats: int = 7, warmup: int = 2) -> float:
+    for i in range(warmup):
         call(i)
     times = []
     for i in range(repeats):
@@ -75,7 +76,7 @@ def mlp_figures(samples: int, device: torch.device) -> list[dict]:
     blocks, rays = sample_blocks(samples, device, pad=True), 1024
     net = MLP(108, 64, 1, 4, ray_dim=27, cond_dim=32).to(device)
     inputs = []
-    for i in range(9):  # a new sample count for each call, as in training
+    for i in range(7):  # a new sample count for each call, as in training
         n = (samples + 97 * i) // blocks
         inputs.append((torch.randn(blocks, 108, n, device=device, requires_grad=True),
                        torch.randint(0, rays, (blocks, n), device=device)))
@@ -87,7 +88,7 @@ def mlp_figures(samples: int, device: torch.device) -> list[dict]:
             x, index = inputs[i]
             net(x, ray_input, cond, index).sum().backward()
 
-        rows.append({"precision": precision, "samples": samples, "forward_backward_ms": median_ms(step, device)})
+        rows.append({"precision": precision, "samples": samples, "forward_backward_ms": median_ms(step, device, warmup=7)})
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
