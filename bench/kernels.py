@@ -9,7 +9,8 @@
   float32 and bfloat16, the sample count changing from call to call as in training (each count met once
   before it is timed: oneDNN compiles a bfloat16 kernel per padded size, once).
 
-Median milliseconds of 7 calls after 2 to warm up (the memory of the first calls is reused, as in training). Prints each figure and writes all as JSON.
+Median milliseconds of 7 calls after 2 to warm up (the memory of the first calls is reused, as in training).
+Prints each figure and writes all as JSON.
 """
 
 from __future__ import annotations
@@ -88,7 +89,8 @@ def mlp_figures(samples: int, device: torch.device) -> list[dict]:
             x, index = inputs[i]
             net(x, ray_input, cond, index).sum().backward()
 
-        rows.append({"precision": precision, "samples": samples, "forward_backward_ms": median_ms(step, device, warmup=7)})
+        timing = median_ms(step, device, warmup=len(inputs))
+        rows.append({"precision": precision, "samples": samples, "forward_backward_ms": timing})
         print(json.dumps(rows[-1]), flush=True)
     return rows
 

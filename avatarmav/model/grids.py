@@ -133,8 +133,8 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
     row). A point's weights are computed once for all channels and whole rows of channels are added, where
     ``grid_sample`` goes channel by channel. The backward is the product with the transpose: the 8 corners of
     every point sorted by vertex, each vertex a weighted sum of its points' gradient rows (an embedding bag).
-    For the 64-channel ``concat`` basis: 3.6x faster forward and backward than ``grid_sample`` (docs/model.md,
-    "Performance notes")."""
+    For the 64-channel ``concat`` basis: 3.2-3.6x faster forward and backward than ``grid_sample``
+    (docs/model.md, "Performance notes")."""
 
     @staticmethod
     def forward(ctx, grid: torch.Tensor, points_norm: torch.Tensor, levels: int) -> torch.Tensor:
@@ -151,8 +151,8 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
             rows = torch.arange(0, vertices.numel() + 1, 8, device=flat.device)
             with warnings.catch_warnings():  # "CSR support is in beta": PyTorch's note, nothing for our users
                 warnings.simplefilter("ignore")
-                matrix = torch.sparse_csr_tensor(rows, vertices.view(-1), weights.view(-1),
-                                                 (len(flat), len(table)), check_invariants=False)  # valid by construction
+                matrix = torch.sparse_csr_tensor(rows, vertices.view(-1), weights.view(-1), (len(flat), len(table)),
+                                                 check_invariants=False)  # valid by construction
             out[:, k] = torch.sparse.mm(matrix, table).view(blocks, n, channels).transpose(1, 2)
             ctx.corners.append((vertices, weights))
             ctx.shapes.append(tuple(level.shape))
@@ -167,11 +167,11 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
         grad = grad_out.reshape(blocks, levels, -1, n)
         grad_grid = grad_out.new_zeros(ctx.shapes[0])
         for k, ((vertices, weights), (c, d, h, w)) in enumerate(zip(ctx.corners, ctx.shapes)):
-            grad_points = grad[:, k].transpose(1, 2).reshape(-1, c)  # (P, C)
+            grad_rows = grad[:, k].transpose(1, 2).reshape(-1, c)  # (P, C): each point's gradient
             sorted_vertices, order = torch.sort(vertices.view(-1), stable=True)
             starts = torch.zeros(d * h * w, dtype=torch.long, device=grad_out.device)
             starts[1:] = torch.bincount(sorted_vertices, minlength=d * h * w)[:-1].cumsum(0)
-            grad_table = F.embedding_bag(order // 8, grad_points, starts, mode="sum",
+            grad_table = F.embedding_bag(order // 8, grad_rows, starts, mode="sum",
                                          per_sample_weights=weights.view(-1)[order])  # (vertices, C)
             _level(grad_grid, k).add_(grad_table.view(d, h, w, c).permute(3, 0, 1, 2))
         return grad_grid, None, None
