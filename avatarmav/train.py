@@ -26,7 +26,7 @@ from .fileio import atomic_path, write_json
 from .geometry import pixel_grid
 from .model import AvatarField, ModelConfig
 from .model.occupancy import OccupancyConfig, refresh_occupancy
-from .render import frame_rays, render_image, render_rays
+from .render import Rays, frame_rays, render_image, render_rays
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -229,33 +229,34 @@ class Trainer:
         train = ds.train_indices
         frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
         intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self._pixel_grid(width)
-        idx = self._pixels_crossing_box(intr, pose, pixels, cfg.rays_per_batch)
-        rays, _ = frame_rays(intr, pose, pixels[idx], self.model.bbox_min, self.model.bbox_max)
+        idx, rays = self._rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch)
         image = ds.images_at(width)[frame].view(-1, 4)
         target = image[idx.cpu(), :3].to(self.device).float() / 255.0
         return rays, target, ds.expressions[frame].to(self.device)
 
-    def _pixels_crossing_box(self, intr, pose, pixels: torch.Tensor, count: int) -> torch.Tensor:
+    def _rays_crossing_box(self, intr, pose, pixels: torch.Tensor, count: int) -> tuple[torch.Tensor, Rays]:
         """``(count,)`` indices into ``(P, 2)`` pixels, drawn uniformly (with replacement) among those whose
-        ray crosses the canonical box.
+        ray crosses the canonical box, and their rays.
 
         Pixels are drawn over the whole image and those that miss dropped, which is uniform over the hits as
         well: a few thousand rays are cast instead of the whole frame (a portrait's box covers most of it).
-        A frame where few rays hit is tested whole.
+        A draw of 2, 4, then 8x ``count`` pixels is kept once it holds ``count`` hits; a frame where fewer
+        rays hit is cast whole.
         """
         bbox_min, bbox_max = self.model.bbox_min, self.model.bbox_max
-        found, total = [], 0
-        for _ in range(4):
-            draw = torch.randint(len(pixels), (2 * count,), generator=self.generator).to(self.device)
-            found.append(draw[frame_rays(intr, pose, pixels[draw], bbox_min, bbox_max)[1]])
-            total += len(found[-1])
-            if total >= count:
-                return torch.cat(found)[:count]
-        hit_idx = frame_rays(intr, pose, pixels, bbox_min, bbox_max)[1].nonzero().squeeze(-1)
+        for factor in (2, 4, 8):
+            draw = torch.randint(len(pixels), (factor * count,), generator=self.generator).to(self.device)
+            rays, hit = frame_rays(intr, pose, pixels[draw], bbox_min, bbox_max)
+            kept = hit.nonzero().squeeze(-1)[:count]
+            if len(kept) == count:
+                return draw[kept], rays[kept]
+        rays, hit = frame_rays(intr, pose, pixels, bbox_min, bbox_max)
+        hit_idx = hit.nonzero().squeeze(-1)
         if hit_idx.numel() == 0:
             raise DatasetError(f"no pixel's ray of a training frame of {self.config.dataset} crosses the canonical "
                                "box: its tracked head pose does not face the camera; preprocess the video again")
-        return hit_idx[torch.randint(hit_idx.numel(), (count,), generator=self.generator).to(self.device)]
+        idx = hit_idx[torch.randint(hit_idx.numel(), (count,), generator=self.generator).to(self.device)]
+        return idx, rays[idx]
 
     def train_step(self) -> dict:
         cfg = self.config.train

@@ -109,7 +109,7 @@ def test_training_rays_are_drawn_uniformly_among_the_pixels_that_see_the_box(syn
     assert 0 < hit.sum() < len(hit)
     counts = torch.zeros(len(pixels))
     for _ in range(40):
-        counts += torch.bincount(trainer._pixels_crossing_box(intr, pose, pixels, 256), minlength=len(pixels))
+        counts += torch.bincount(trainer._rays_crossing_box(intr, pose, pixels, 256)[0], minlength=len(pixels))
     assert counts[~hit].sum() == 0
     expected = 40 * 256 / hit.sum()
     assert (counts[hit] - expected).abs().max() < 6 * expected**0.5  # Poisson spread around uniform

@@ -141,12 +141,12 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
         blocks, n = points_norm.shape[:2]
         channels = grid.shape[0]
         flat = points_norm.reshape(-1, 3)
-        inside = inside_box(flat)
+        inside, clamped = inside_box(flat), flat.clamp(-1.0, 1.0)
         out = grid.new_empty(blocks, levels, channels, n)
         ctx.corners, ctx.shapes = [], []
         for k in range(levels):
             level = _level(grid, k)
-            vertices, weights = _trilinear_corners(flat.clamp(-1.0, 1.0), inside, level.shape[1:])
+            vertices, weights = _trilinear_corners(clamped, inside, level.shape[1:])
             table = level.permute(1, 2, 3, 0).reshape(-1, channels)  # (vertices, C)
             rows = torch.arange(0, vertices.numel() + 1, 8, device=flat.device)
             with warnings.catch_warnings():  # "CSR support is in beta": PyTorch's note, nothing for our users

@@ -177,10 +177,10 @@ def _grow(values: torch.Tensor) -> torch.Tensor:
 
     A 3x3x3 maximum is three 1-D maxima, one per axis, taken in place on shifted views: ~30x faster on a CPU
     than ``max_pool3d``, whose five calls were a sixth of a refresh."""
-    out = values.clone()
+    out = values
     for dim in range(3):
         n = values.shape[dim]
-        before = out.clone()
+        before, out = out, out.clone()
         lower, upper = out.narrow(dim, 1, n - 1), out.narrow(dim, 0, n - 1)
         torch.maximum(lower, before.narrow(dim, 0, n - 1), out=lower)
         torch.maximum(upper, before.narrow(dim, 1, n - 1), out=upper)
