@@ -138,6 +138,28 @@ def psnr(mse: float) -> float:
     return -10.0 * math.log10(max(mse, 1e-10))
 
 
+# Adam moments smaller than this are zeroed every CLEAN_MOMENTS_EVERY steps (see zero_vanishing_moments).
+VANISHING_MOMENT = 1e-30
+CLEAN_MOMENTS_EVERY = 64
+
+
+def zero_vanishing_moments(optimizer: torch.optim.Optimizer) -> None:
+    """Set Adam's moments below :data:`VANISHING_MOMENT` in magnitude to zero.
+
+    The first moments of grid vertices that no longer get gradients decay by beta_1 = 0.9 per step into
+    denormal floats (below 1.2e-38), which x86 CPUs compute many times slower: after 3000 cpu-preset steps 29 %
+    of the optimizer's moments were denormal (docs/model.md, "Performance notes"). A moment of 1e-30 or more
+    takes 180 steps to get there, so zeroing the smaller ones every 64 steps keeps them out. It changes no
+    update that matters: a parameter moves by lr * m / (sqrt(v) + 1e-8), under lr * 1e-21 for such m, and a
+    v below 1e-30 is under the 1e-8 in the denominator.
+    """
+    for state in optimizer.state.values():
+        for key in ("exp_avg", "exp_avg_sq"):
+            moment = state.get(key)
+            if moment is not None:
+                moment.masked_fill_(moment.abs() < VANISHING_MOMENT, 0.0)
+
+
 class Trainer:
     """Trains one run. Use :meth:`create` for a new run folder and :meth:`resume` for an existing one."""
 
@@ -283,6 +305,8 @@ class Trainer:
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
+        if self.step % CLEAN_MOMENTS_EVERY == 0:
+            zero_vanishing_moments(self.optimizer)
         occ = cfg.occupancy
         if occ is not None and self.step >= occ.warmup and self.step % occ.update_every == 0:
             self.update_occupancy()

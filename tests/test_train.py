@@ -9,7 +9,10 @@ import torch
 
 from avatarmav.model import ModelConfig
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import CHECKPOINT_FILE, METRICS_FILE, RunConfig, Trainer, TrainConfig, load_avatar
+from avatarmav.train import (
+    CHECKPOINT_FILE, CLEAN_MOMENTS_EVERY, METRICS_FILE, RunConfig, Trainer, TrainConfig, load_avatar,
+    zero_vanishing_moments,
+)
 
 # Stated threshold: 150 iterations of 256 rays on a 32 px synthetic head reach at least 20 dB held-out PSNR
 # (measured: about 23 dB; the untrained fog scores about 12 dB).
@@ -123,3 +126,35 @@ def test_a_frame_whose_rays_miss_the_box_is_a_clear_error(synth_dataset, tmp_pat
     trainer.model.bbox_max += 100.0
     with pytest.raises(DatasetError, match="crosses the canonical box"):
         trainer.sample_batch(32)
+
+
+def denormal_count(tensor: torch.Tensor) -> int:
+    return int(((tensor != 0) & (tensor.abs() < torch.finfo(tensor.dtype).tiny)).sum())
+
+
+def test_adam_moments_never_stay_denormal(synth_dataset, tmp_path):
+    trainer = make_trainer(synth_dataset, tmp_path / "run", SMALL_TRAIN)
+    trainer.train_step()
+    moments = [state["exp_avg"] for state in trainer.optimizer.state.values()]
+    for moment in moments:  # as if every vertex's gradient had stopped long ago: decayed into denormals
+        moment.fill_(1e-39)
+    trainer.step = CLEAN_MOMENTS_EVERY - 2
+    trainer.train_step()
+    assert sum(denormal_count(m) for m in moments) > 0  # those still without gradients: 0.9 * 1e-39
+    trainer.train_step()  # the step that reaches a multiple of CLEAN_MOMENTS_EVERY
+    assert sum(denormal_count(m) for m in moments) == 0
+    assert all(m.count_nonzero() > 0 for m in moments)  # the moments of vertices with gradients stay
+
+
+def test_only_vanishing_moments_are_zeroed():
+    weight = torch.nn.Parameter(torch.zeros(5))
+    optimizer = torch.optim.Adam([weight])
+    weight.grad = torch.ones(5)
+    optimizer.step()
+    values = torch.tensor([1e-39, -1e-31, 1e-30, -1e-5, 0.3])
+    optimizer.state[weight]["exp_avg"].copy_(values)
+    optimizer.state[weight]["exp_avg_sq"].copy_(values.abs())
+    zero_vanishing_moments(optimizer)
+    expected = torch.tensor([0.0, 0.0, 1e-30, -1e-5, 0.3])
+    assert torch.equal(optimizer.state[weight]["exp_avg"], expected)
+    assert torch.equal(optimizer.state[weight]["exp_avg_sq"], expected.abs())

@@ -105,14 +105,16 @@ class _MultiDistanceSample(torch.autograd.Function):
         grad = grad_out.reshape(blocks, levels, shapes[0][0], n).transpose(0, 1) * inside  # (K, B, C, N)
         grad_high = grad * blend
         grad_pairs = torch.stack([grad - grad_high, grad_high], dim=3)  # (K, B, C, 2, N)
-        grad_grid = grad_out.new_zeros(shapes[0]) if need_grid else None
+        grad_grid = None
         grad_coords = []
         for k, (c, d, h, w) in enumerate(shapes):
             grad_image, grad_coord = torch.ops.aten.grid_sampler_2d_backward(
                 grad_pairs[k].view(blocks, c, 1, 2 * n), images[k][None].expand(blocks, -1, -1, -1),
                 coords[k], 0, 0, True, [need_grid, need_points],  # bilinear, zeros padding, align_corners
             )
-            if need_grid:
+            if need_grid and k == 0:  # the first level is the whole grid: its gradient starts the grid's
+                grad_grid = grad_image.sum(dim=0).view(c, d, h, w)
+            elif need_grid:
                 _level(grad_grid, k).add_(grad_image.sum(dim=0).view(c, d, h, w))
             grad_coords.append(grad_coord)
         if not need_points:
