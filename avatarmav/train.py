@@ -154,10 +154,8 @@ def zero_vanishing_moments(optimizer: torch.optim.Optimizer) -> None:
     v below 1e-30 is under the 1e-8 in the denominator.
     """
     for state in optimizer.state.values():
-        for key in ("exp_avg", "exp_avg_sq"):
-            moment = state.get(key)
-            if moment is not None:
-                moment.masked_fill_(moment.abs() < VANISHING_MOMENT, 0.0)
+        for moment in (state["exp_avg"], state["exp_avg_sq"]):
+            moment.masked_fill_(moment.abs() < VANISHING_MOMENT, 0.0)
 
 
 class Trainer:

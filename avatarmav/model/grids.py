@@ -112,10 +112,8 @@ class _MultiDistanceSample(torch.autograd.Function):
                 grad_pairs[k].view(blocks, c, 1, 2 * n), images[k][None].expand(blocks, -1, -1, -1),
                 coords[k], 0, 0, True, [need_grid, need_points],  # bilinear, zeros padding, align_corners
             )
-            if need_grid and k == 0:  # the first level is the whole grid: its gradient starts the grid's
-                grad_grid = grad_image.sum(dim=0).view(c, d, h, w)
-            elif need_grid:
-                _level(grad_grid, k).add_(grad_image.sum(dim=0).view(c, d, h, w))
+            if need_grid:
+                grad_grid = _add_level_gradient(grad_grid, k, grad_image.sum(dim=0).view(c, d, h, w))
             grad_coords.append(grad_coord)
         if not need_points:
             return grad_grid, None, None
@@ -167,7 +165,7 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
         blocks, _, n = grad_out.shape
         levels = len(ctx.shapes)
         grad = grad_out.reshape(blocks, levels, -1, n)
-        grad_grid = grad_out.new_zeros(ctx.shapes[0])
+        grad_grid = None
         for k, ((vertices, weights), (c, d, h, w)) in enumerate(zip(ctx.corners, ctx.shapes)):
             grad_rows = grad[:, k].transpose(1, 2).reshape(-1, c)  # (P, C): each point's gradient
             sorted_vertices, order = torch.sort(vertices.view(-1), stable=True)
@@ -175,8 +173,18 @@ class _SparseMultiDistanceSample(torch.autograd.Function):
             starts[1:] = torch.bincount(sorted_vertices, minlength=d * h * w)[:-1].cumsum(0)
             grad_table = F.embedding_bag(order // 8, grad_rows, starts, mode="sum",
                                          per_sample_weights=weights.view(-1)[order])  # (vertices, C)
-            _level(grad_grid, k).add_(grad_table.view(d, h, w, c).permute(3, 0, 1, 2))
+            grad_grid = _add_level_gradient(grad_grid, k, grad_table.view(d, h, w, c).permute(3, 0, 1, 2))
         return grad_grid, None, None
+
+
+def _add_level_gradient(grad_grid: torch.Tensor | None, k: int, grad_level: torch.Tensor) -> torch.Tensor:
+    """A grid's gradient with that of its level ``k`` (a ``(C, D, H, W)`` view of the level's vertices) added,
+    levels in order: level 0 has the whole grid's shape and starts it (no zeroed gradient to add it into), the
+    coarser levels are added into its strided views (:func:`_level`)."""
+    if k == 0:
+        return grad_level.contiguous()
+    _level(grad_grid, k).add_(grad_level)
+    return grad_grid
 
 
 def _trilinear_corners(points_norm: torch.Tensor, inside: torch.Tensor,
