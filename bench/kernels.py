@@ -5,7 +5,8 @@
 - ``lookup``: the K = 3 level lookups of a grid at random points in the box: the `concat` motion basis
   (64 x 17^3, points without gradient) and the appearance grid (4 x 65^3, gradients for grid and points),
   each through 3D ``grid_sample`` (the reference) and the package's own path (``multi_distance_sample``);
-- ``mlp``: ``F_a``'s MLP (108 inputs, 64 hidden units, 4 outputs, per-ray direction bias by ray index) in
+- ``mlp``: ``F_a``'s encoding and MLP (12 grid features and the ray directions positionally encoded with 4
+  frequencies: 108 + 27 inputs; 64 hidden units, 4 outputs, per-ray direction bias by ray index) in
   float32 and bfloat16, the sample count changing from call to call as in training (each count met once
   before it is timed: oneDNN compiles a bfloat16 kernel per padded size, once).
 
@@ -75,13 +76,13 @@ def lookup_figures(samples: int, device: torch.device) -> list[dict]:
 def mlp_figures(samples: int, device: torch.device) -> list[dict]:
     rows = []
     blocks, rays = sample_blocks(samples, device, pad=True), 1024
-    net = MLP(108, 64, 1, 4, ray_dim=27, cond_dim=32).to(device)
+    net = MLP(12, 64, 1, 4, ray_dim=3, cond_dim=32, n_freqs=4).to(device)
     inputs = []
     for i in range(7):  # a new sample count for each call, as in training
         n = (samples + 97 * i) // blocks
-        inputs.append((torch.randn(blocks, 108, n, device=device, requires_grad=True),
+        inputs.append((torch.randn(blocks, 12, n, device=device, requires_grad=True),
                        torch.randint(0, rays, (blocks, n), device=device)))
-    ray_input, cond = torch.randn(1, 27, rays, device=device), torch.randn(32, device=device)
+    ray_input, cond = torch.randn(1, 3, rays, device=device), torch.randn(32, device=device)
     for precision in ("float32", "bfloat16"):
         net.precision = precision
 

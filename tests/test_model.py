@@ -58,6 +58,22 @@ def test_positional_encoding_values_and_gradient_match_the_direct_formula():
     assert torch.autograd.gradcheck(lambda v: positional_encoding(v, 3), (x64,))
 
 
+def test_positional_encoding_written_into_a_padded_bfloat16_input():
+    torch.manual_seed(1)
+    x = (torch.randn(2, 5, 300) * 3).requires_grad_()
+    enc = positional_encoding(x, 4, torch.bfloat16, 320)
+    assert enc.shape == (2, encoded_dim(5, 4), 320) and enc.dtype == torch.bfloat16
+    slow = reference_positional_encoding(x, 4)
+    assert torch.equal(enc[..., 300:], torch.zeros_like(enc[..., 300:]))
+    assert torch.allclose(enc[..., :300].float(), slow, rtol=8e-3, atol=1e-5)  # rounded once, to 8 bits
+    upstream = torch.randn(2, encoded_dim(5, 4), 320).to(torch.bfloat16)
+    (grad,) = torch.autograd.grad(enc, x, upstream)
+    (grad_slow,) = torch.autograd.grad(slow, x, upstream[..., :300].float())
+    assert grad.dtype == torch.float32 and torch.allclose(grad, grad_slow, rtol=1e-4, atol=1e-4)
+    converted = positional_encoding(x, 0, torch.bfloat16, 310)  # no frequencies: converted and padded only
+    assert torch.equal(converted[..., :300], x.to(torch.bfloat16)) and not converted[..., 300:].any()
+
+
 @pytest.mark.parametrize("blocks", [1, 2])
 def test_sample_grid_matches_slow_trilinear(blocks):
     torch.manual_seed(0)
@@ -98,17 +114,18 @@ def test_grid_vertices_requires_subsamplable_sizes():
         grid_vertices(10, 3)
 
 
-def test_mlp_shared_inputs_equal_plain_concatenation():
+@pytest.mark.parametrize("n_freqs", [0, 2])
+def test_mlp_shared_inputs_equal_plain_concatenation(n_freqs):
     torch.manual_seed(2)
-    net = MLP(in_dim=6, width=16, depth=2, out_dim=4, ray_dim=3, cond_dim=5)
+    net = MLP(in_dim=6, width=16, depth=2, out_dim=4, ray_dim=3, cond_dim=5, n_freqs=n_freqs)
     blocks, rays, samples = 2, 3, 4
     x = torch.randn(blocks, 6, rays * samples)
     ray_input = torch.randn(blocks, 3, rays)
     cond = torch.randn(5)
     out = net(x, ray_input=ray_input, cond=cond)
-    full = torch.cat(
-        [x, ray_input.repeat_interleave(samples, dim=2), cond[None, :, None].expand(blocks, 5, rays * samples)], 1
-    )
+    encoded_rays = reference_positional_encoding(ray_input, n_freqs).repeat_interleave(samples, dim=2)
+    full = torch.cat([reference_positional_encoding(x, n_freqs), encoded_rays,
+                      cond[None, :, None].expand(blocks, 5, rays * samples)], 1)
     reference = full.transpose(1, 2)
     for i, layer in enumerate(net.layers):
         reference = layer(reference if i == 0 else torch.relu(reference))

@@ -36,6 +36,10 @@ def test_cell_points_are_the_centres_in_grid_order():
     assert grid.query(points).nonzero().squeeze(-1).tolist() == [37]
     jittered = cell_points(4, BOX_MIN, BOX_MAX, jitter=torch.Generator().manual_seed(0))
     assert ((jittered - points).abs() <= 0.25).all() and not torch.allclose(jittered, points)
+    some = torch.tensor([37, 0, 63])  # only these cells (a refresh measures a subset)
+    assert torch.equal(cell_points(4, BOX_MIN, BOX_MAX, cells=some), points[some])
+    jittered = cell_points(4, BOX_MIN, BOX_MAX, jitter=torch.Generator().manual_seed(0), cells=some)
+    assert jittered.shape == (3, 3) and ((jittered - points[some]).abs() <= 0.25).all()
 
 
 @pytest.mark.parametrize("dtype", [torch.bool, torch.float32])

@@ -83,25 +83,26 @@ def _native_cpu_bfloat16() -> bool:
 
 class MLP(nn.Module):
     """A small MLP on channel-first sample blocks: ``(B, D_in, N) -> (B, D_out, N)``, ``depth`` hidden ReLU
-    layers of ``width`` units.
+    layers of ``width`` units, its inputs ``x`` and ``ray_input`` positionally encoded with ``n_freqs``
+    frequencies first (:func:`positional_encoding`, written straight into the products' dtype).
 
     Inputs shared by many samples are not copied out to every sample. The first layer's input is
-    ``[x | ray_input | cond]``: ``ray_input`` ``(B, D_ray, R)`` is shared by the ``N / R`` consecutive samples
-    of each ray (a view direction), ``cond`` ``(D_cond,)`` by all samples (a frame's expression); their part
-    of the first layer is computed once per ray or once per call and added as a bias.
+    ``[gamma(x) | gamma(ray_input) | cond]``: ``ray_input`` ``(B, D_ray, R)`` is shared by the ``N / R``
+    consecutive samples of each ray (a view direction), ``cond`` ``(D_cond,)`` by all samples (a frame's
+    expression); their part of the first layer is computed once per ray or once per call and added as a bias.
     ``zero_last`` starts the output at exactly zero (offsets: the avatar starts undeformed) while the hidden
     layers still get gradients once the output layer moves. ``precision``: see :func:`matmul_dtype`.
     """
 
     def __init__(
         self, in_dim: int, width: int, depth: int, out_dim: int, ray_dim: int = 0, cond_dim: int = 0,
-        zero_last: bool = False, precision: Precision = "float32",
+        zero_last: bool = False, precision: Precision = "float32", n_freqs: int = 0,
     ):
         super().__init__()
-        self.precision = precision
-        dims = [in_dim + ray_dim + cond_dim] + [width] * depth + [out_dim]
+        self.precision, self.n_freqs = precision, n_freqs
+        self.in_dim, self.ray_dim = encoded_dim(in_dim, n_freqs), encoded_dim(ray_dim, n_freqs)
+        dims = [self.in_dim + self.ray_dim + cond_dim] + [width] * depth + [out_dim]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
-        self.in_dim, self.ray_dim = in_dim, ray_dim
         if zero_last:
             nn.init.zeros_(self.layers[-1].weight)
             nn.init.zeros_(self.layers[-1].bias)
@@ -119,30 +120,31 @@ class MLP(nn.Module):
         d, r = self.in_dim, self.ray_dim
         first, bias = weights[0], biases[0]
         out_dtype, n_samples = x.dtype, x.shape[-1]
-        x = x.to(dtype)
+        length = n_samples
         if dtype != out_dtype and (ray_input is None or ray_index is not None):
             # oneDNN compiles a bfloat16 kernel per matrix shape, and the number of samples after skipping
             # changes every step: padded to one of 16 sizes per octave (<= 6 % more), the kernels are reused.
             # (Rays of consecutive samples come in chunks of a fixed size: not padded.)
-            pad = _bucket(n_samples) - n_samples
-            x = F.pad(x, (0, pad))
-            ray_index = None if ray_index is None else F.pad(ray_index, (0, pad))
+            length = _bucket(n_samples)
+            ray_index = None if ray_index is None else F.pad(ray_index, (0, length - n_samples))
+        x = positional_encoding(x, self.n_freqs, dtype, length)
         if cond is not None:
             bias = bias + first[:, d + r :] @ cond.to(dtype)
         if ray_input is None:
             h = torch.baddbmm(bias[:, None], _batched(first[:, :d], x), x)
         else:
-            ray_input = ray_input.to(dtype)
-            h = _batched(first[:, :d], x) @ x
-            blocks, width, n = h.shape
+            ray_input = positional_encoding(ray_input, self.n_freqs, dtype)
+            blocks, n = x.shape[0], x.shape[2]
             if ray_index is not None:
                 # Rows of a (R, width) table: index_select's backward is a row-wise index_add, several times
                 # faster on a CPU than the scatter of gathering columns.
                 per_ray = torch.addmm(bias, ray_input[0].T, first[:, d : d + r].T)
-                h = h + per_ray.index_select(0, ray_index.reshape(-1)).view(blocks, n, width).transpose(1, 2)
+                per_sample = per_ray.index_select(0, ray_index.reshape(-1)).view(blocks, n, -1).transpose(1, 2)
             else:
                 per_ray = torch.baddbmm(bias[:, None], _batched(first[:, d : d + r], ray_input), ray_input)
-                h = (h.view(blocks, width, per_ray.shape[2], -1) + per_ray[..., None]).view(blocks, width, n)
+                per_sample = per_ray[..., None].expand(-1, -1, -1, n // per_ray.shape[2]).reshape(blocks, -1, n)
+            # The samples' product added onto their rays' part (both layouts round the same way)
+            h = torch.baddbmm(per_sample, _batched(first[:, :d], x), x)
         for weight, bias in zip(weights[1:], biases[1:]):
             h = torch.baddbmm(bias[:, None], _batched(weight, h), torch.relu_(h))
         return h[..., :n_samples].to(out_dtype)
@@ -185,17 +187,17 @@ class SumMotion(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.levels, self.n_freqs, self.offset_scale = cfg.interp_levels, cfg.n_freqs, cfg.sum_offset_scale
+        self.levels, self.offset_scale = cfg.interp_levels, cfg.sum_offset_scale
         n = grid_vertices(cfg.motion_resolution, cfg.interp_levels)
         self.basis = nn.Parameter(torch.zeros(cfg.expression_dim, cfg.motion_channels, n, n, n))
         self.mean = _zero_grid(cfg.motion_channels, cfg.motion_resolution, cfg.interp_levels)
-        in_dim = encoded_dim(cfg.motion_channels * self.levels, self.n_freqs)
-        self.f_d = MLP(in_dim, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True, precision=cfg.mlp_precision)
+        self.f_d = MLP(cfg.motion_channels * self.levels, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True,
+                       precision=cfg.mlp_precision, n_freqs=cfg.n_freqs)
 
     def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
         grid = self.mean + torch.einsum("n,ncxyz->cxyz", expression, self.basis)  # once per frame, on the grids
         feats = multi_distance_sample(grid, points_norm, self.levels)
-        return self.offset_scale * self.f_d(positional_encoding(feats, self.n_freqs))
+        return self.offset_scale * self.f_d(feats)
 
 
 class MLPMotion(nn.Module):
@@ -203,14 +205,11 @@ class MLPMotion(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.n_freqs = cfg.n_freqs
-        self.net = MLP(
-            encoded_dim(3, cfg.n_freqs), cfg.deform_mlp_width, cfg.deform_mlp_depth, 3,
-            cond_dim=cfg.expression_dim, zero_last=True, precision=cfg.mlp_precision,
-        )
+        self.net = MLP(3, cfg.deform_mlp_width, cfg.deform_mlp_depth, 3, cond_dim=cfg.expression_dim,
+                       zero_last=True, precision=cfg.mlp_precision, n_freqs=cfg.n_freqs)
 
     def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.net(positional_encoding(points_norm.transpose(1, 2), self.n_freqs), cond=expression)
+        return self.net(points_norm.transpose(1, 2), cond=expression)
 
 
 class DirectMotion(nn.Module):
@@ -251,10 +250,8 @@ class AvatarField(nn.Module):
         n_app = cfg.expression_dim + 1 if cfg.motion == "none" else 1
         self.appearance = _zero_grid(n_app * cfg.appearance_channels, cfg.appearance_resolution, cfg.interp_levels)
         feat_dim = self.appearance.shape[0] * cfg.interp_levels
-        self.f_a = MLP(
-            encoded_dim(feat_dim, cfg.n_freqs), cfg.mlp_width, cfg.mlp_depth, 4,
-            ray_dim=encoded_dim(3, cfg.n_freqs), cond_dim=cfg.expression_dim, precision=cfg.mlp_precision,
-        )
+        self.f_a = MLP(feat_dim, cfg.mlp_width, cfg.mlp_depth, 4, ray_dim=3, cond_dim=cfg.expression_dim,
+                       precision=cfg.mlp_precision, n_freqs=cfg.n_freqs)
         self.occupancy = OccupancyGrid(cfg.occupancy_resolution, self.bbox_min, self.bbox_max)
 
     def grid_parameters(self) -> list[nn.Parameter]:
@@ -352,11 +349,8 @@ class AvatarField(nn.Module):
                     expression: torch.Tensor) -> torch.Tensor:
         """Raw ``(B, 4, N)`` output of F_a at warped normalised points (eq. 7: F_a(gamma(v_a), gamma(d), theta);
         d is per ray and theta per frame, so they enter as biases)."""
-        n_freqs = self.cfg.n_freqs
         feats = multi_distance_sample(self.appearance_grid(expression), warped_norm, self.cfg.interp_levels)
-        dirs_enc = positional_encoding(dirs_blocks.transpose(1, 2), n_freqs)
-        return self.f_a(positional_encoding(feats, n_freqs), ray_input=dirs_enc, cond=expression,
-                        ray_index=index_blocks)
+        return self.f_a(feats, ray_input=dirs_blocks.transpose(1, 2), cond=expression, ray_index=index_blocks)
 
     @torch.no_grad()
     def motion_offsets(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:

@@ -58,17 +58,19 @@ class OccupancyConfig:
 
 
 def cell_points(resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tensor,
-                jitter: torch.Generator | None = None) -> torch.Tensor:
+                jitter: torch.Generator | None = None, cells: torch.Tensor | None = None) -> torch.Tensor:
     """``(R^3, 3)`` canonical ``(x, y, z)`` points, one per cell of an ``R^3`` grid over the box, in ``(z, y, x)``
-    order; at the cell centres, or with a (CPU) generator uniformly placed inside their cells."""
-    idx = torch.arange(resolution, device=bbox_min.device, dtype=torch.float32)
-    z, y, x = torch.meshgrid(idx, idx, idx, indexing="ij")
-    cells = torch.stack([x, y, z], dim=-1).reshape(-1, 3)
+    order; at the cell centres, or with a (CPU) generator uniformly placed inside their cells. ``cells``: the
+    ``(P,)`` flat indices (in that order) of the cells to place points in, ``(P, 3)`` points (default: all)."""
+    if cells is None:
+        cells = torch.arange(resolution**3, device=bbox_min.device)
+    x, y, z = cells % resolution, cells // resolution % resolution, cells // resolution**2
+    corner = torch.stack([x, y, z], dim=-1).float()  # in cells
     if jitter is None:
-        offset = torch.full_like(cells, 0.5)
+        offset = torch.full_like(corner, 0.5)
     else:
-        offset = torch.rand(cells.shape, generator=jitter).to(cells.device)
-    return bbox_min + (cells + offset) * (bbox_max - bbox_min) / resolution
+        offset = torch.rand(corner.shape, generator=jitter).to(corner.device)
+    return bbox_min + (corner + offset) * (bbox_max - bbox_min) / resolution
 
 
 class OccupancyGrid(nn.Module):
@@ -97,9 +99,9 @@ class OccupancyGrid(nn.Module):
         """``(3,)`` cell edge lengths ``(x, y, z)`` in canonical units."""
         return (self.bbox_max - self.bbox_min) / self.resolution
 
-    def cell_centres(self, jitter: torch.Generator | None = None) -> torch.Tensor:
+    def cell_centres(self, jitter: torch.Generator | None = None, cells: torch.Tensor | None = None) -> torch.Tensor:
         """See :func:`cell_points` (this grid's cells)."""
-        return cell_points(self.resolution, self.bbox_min, self.bbox_max, jitter)
+        return cell_points(self.resolution, self.bbox_min, self.bbox_max, jitter, cells)
 
     def cells_to_measure(self, cfg: OccupancyConfig) -> torch.Tensor:
         """``(R^3,)`` bool in :meth:`cell_centres` order: the cells whose density the next update measures
@@ -205,7 +207,7 @@ def refresh_occupancy(field: "AvatarField", expressions: torch.Tensor, cfg: Occu
     """
     grid = field.occupancy
     measured = grid.cells_to_measure(cfg).nonzero().squeeze(-1)
-    centres = grid.cell_centres(jitter=generator)[measured]
+    centres = grid.cell_centres(jitter=generator, cells=measured)
     dirs = F.normalize(torch.randn(centres.shape, generator=generator), dim=-1).to(centres.device)
     chunk = min(CHUNK, -(-len(centres) // len(expressions)))  # at least one chunk per expression
     density = centres.new_zeros(grid.resolution**3).index_copy(0, measured, torch.cat([
