@@ -3,7 +3,8 @@
     python bench/speed.py [--dataset DATA] [--budgets 1 2 5 10] [--device cpu] [--json bench/results/speed.json]
 
 *plain* is the package as it was before any of the speed work (``--baseline``, a git revision: its
-``avatarmav/`` is extracted with ``git archive`` and imported in a worker process); *fast* is this checkout.
+``avatarmav/`` is extracted with ``git archive``, or a folder holding it; imported in a worker process);
+*fast* is this checkout.
 Both workers make the same measurements on the preprocessed ``mt_wojtek.mp4`` (made here with ``avatarmav
 preprocess`` when ``--dataset`` is not given; the video comes from ../shared/data/videos), at 256 px. The
 training budgets run one version after the other; the timings of 2. and 3. alternate between the versions
@@ -268,6 +269,14 @@ def measure(workers: list[Worker], results: dict) -> None:
                     print(f"{name}: render {width} px, {'fast' if fast else 'every sample'}: {ms:.0f} ms", flush=True)
 
 
+def baseline_package(baseline: str, tmp: Path) -> Path:
+    """The plain version's package root: a folder that holds its ``avatarmav/`` (``bench/gpu.sh --prepare``
+    leaves one for a machine without the git history), or else a git revision, extracted into ``tmp``."""
+    if (Path(baseline) / "avatarmav").is_dir():
+        return Path(baseline).resolve()
+    return extract_baseline(baseline, tmp)
+
+
 def extract_baseline(revision: str, tmp: Path) -> Path:
     target = tmp / "baseline"
     target.mkdir()
@@ -288,7 +297,8 @@ def main() -> None:
     parser.add_argument("--preset", choices=sorted(MOTION), default="cpu", help="recipe of the budget runs (cpu)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     parser.add_argument("--baseline", default=BASELINE,
-                        help=f"git revision of the plain version ({BASELINE}), or 'none' to measure this checkout only")
+                        help=f"the plain version: a git revision ({BASELINE}) or a folder holding its avatarmav/ "
+                             "package; 'none' measures this checkout only")
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "speed.json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--tmp", help=argparse.SUPPRESS)
@@ -302,7 +312,7 @@ def main() -> None:
         tmp = Path(tmp_name)
         dataset = prepare(args.dataset, tmp).resolve()
         workers = [] if args.baseline == "none" else [
-            Worker("plain", extract_baseline(args.baseline, tmp), args, dataset, tmp)]
+            Worker("plain", baseline_package(args.baseline, tmp), args, dataset, tmp)]
         workers.append(Worker("fast", ROOT, args, dataset, tmp))
         try:
             measure(workers, results)
