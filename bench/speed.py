@@ -21,7 +21,8 @@ round by round (the other worker waits meanwhile), so that the machine's drift o
 3. ``render``: milliseconds per full frame at 256 and 512 px on the model of 1. (median of 2 rounds of 2).
 
 *fast* also reports its numbers with empty-space skipping off (``skip_empty: false``: its own per-sample code
-on every sample) and the share of samples evaluated. Prints each figure as it comes and writes all as JSON.
+on every sample) and the share of samples evaluated. Prints each figure as it comes and writes the JSON anew
+after each (atomically: a run stopped by a time limit keeps what it measured).
 """
 
 from __future__ import annotations
@@ -246,10 +247,12 @@ def interleaved(workers: list[Worker], rounds: int, warmup: bool, **request) -> 
     return {name: statistics.median(values) if values else None for name, values in answers.items()}
 
 
-def measure(workers: list[Worker], results: dict) -> None:
-    """Budgets one version after the other, then iteration and render timings interleaved; into ``results``."""
+def measure(workers: list[Worker], results: dict, save) -> None:
+    """Budgets one version after the other, then iteration and render timings interleaved; into ``results``,
+    calling ``save()`` after each figure (a run stopped by a time limit keeps what it measured)."""
     for w in workers:
         results[w.name] = {"variant": w.name, **w.ask(do="train"), "iterations": [], "render": []}
+        save()
     for preset, rays in SETTINGS:
         for on in (True, False):
             medians = interleaved(workers, 3, True, do="iterations", preset=preset, rays=rays, skip_empty=on)
@@ -260,6 +263,7 @@ def measure(workers: list[Worker], results: dict) -> None:
                                                     "skip_empty": on, "seconds_per_iter": s})
                 print(f"{name}: {preset} setting ({rays} rays x 64 samples), skipping {'on' if on else 'off'}: "
                       f"{s:.3f} s/iter", flush=True)
+            save()
     for width in (256, 512):
         for fast in (True, False):
             medians = interleaved(workers, 2, False, do="render", width=width, fast=fast)  # warms itself up
@@ -267,6 +271,7 @@ def measure(workers: list[Worker], results: dict) -> None:
                 if ms is not None:
                     results[name]["render"].append({"width": width, "fast": fast, "ms_per_frame": ms})
                     print(f"{name}: render {width} px, {'fast' if fast else 'every sample'}: {ms:.0f} ms", flush=True)
+            save()
 
 
 def baseline_package(baseline: str, tmp: Path) -> Path:
@@ -308,6 +313,9 @@ def main() -> None:
         return
     results: dict = {"threads": torch.get_num_threads(), "device": args.device, "baseline": args.baseline,
                      "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None}
+    from avatarmav.fileio import write_json  # this checkout's, here in the parent only (workers import theirs)
+
+    args.json.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         dataset = prepare(args.dataset, tmp).resolve()
@@ -315,12 +323,10 @@ def main() -> None:
             Worker("plain", baseline_package(args.baseline, tmp), args, dataset, tmp)]
         workers.append(Worker("fast", ROOT, args, dataset, tmp))
         try:
-            measure(workers, results)
+            measure(workers, results, lambda: write_json(args.json, results))
         finally:
             for w in workers:
                 w.close()
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {args.json}")
 
 
