@@ -72,6 +72,8 @@ def test_positional_encoding_written_into_a_padded_bfloat16_input():
     assert grad.dtype == torch.float32 and torch.allclose(grad, grad_slow, rtol=1e-4, atol=1e-4)
     converted = positional_encoding(x, 0, torch.bfloat16, 310)  # no frequencies: converted and padded only
     assert torch.equal(converted[..., :300], x.to(torch.bfloat16)) and not converted[..., 300:].any()
+    with pytest.raises(ValueError, match="shorter"):
+        positional_encoding(x, 4, length=299)
 
 
 @pytest.mark.parametrize("blocks", [1, 2])

@@ -25,6 +25,8 @@ def positional_encoding(x: torch.Tensor, n_freqs: int, dtype: torch.dtype | None
         ``x`` itself when there is nothing to encode, convert or pad.
     """
     dtype, length = dtype or x.dtype, length or x.shape[-1]
+    if length < x.shape[-1]:
+        raise ValueError(f"the encoding's length ({length}) is shorter than its input's ({x.shape[-1]} samples)")
     if n_freqs == 0 and dtype == x.dtype and length == x.shape[-1]:
         return x
     return _Encoding.apply(x, n_freqs, dtype, length)
