@@ -35,14 +35,20 @@ def positional_encoding(x: torch.Tensor, n_freqs: int, dtype: torch.dtype | None
 class _Encoding(torch.autograd.Function):
     """One sine and cosine per input, the higher frequencies by the double-angle formulas (a few
     multiplications instead of transcendental functions; the error doubles per octave, ~1e-6 at 4 octaves in
-    float32), written straight into the output's dtype and length; the backward pass uses the saved sines and
-    cosines instead of evaluating them again."""
+    float32), written straight into the output (computed in place when it has the input's dtype, else rounded
+    once into it), padded to its length; the backward pass uses the saved sines and cosines instead of
+    evaluating them again."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, n_freqs: int, dtype: torch.dtype, length: int) -> torch.Tensor:
         d, n = x.shape[-2:]
-        per_freq = (*x.shape[:-2], n_freqs * d, n)
-        sines, cosines = x.new_empty(per_freq), x.new_empty(per_freq)
+        encoded = x.new_empty(*x.shape[:-2], encoded_dim(d, n_freqs), length, dtype=dtype)
+        written = encoded.narrow(-1, 0, n)
+        written.narrow(-2, 0, d).copy_(x)
+        encoded.narrow(-1, n, length - n).zero_()
+        in_place = dtype == x.dtype  # computed straight into the output; else in x's dtype, then rounded once
+        sines, cosines = (_sines_and_cosines(written, d, n_freqs) if in_place
+                          else (x.new_empty(*x.shape[:-2], n_freqs * d, n) for _ in range(2)))
         if n_freqs:
             torch.sin(x, out=sines.narrow(-2, 0, d))
             torch.cos(x, out=cosines.narrow(-2, 0, d))
@@ -50,19 +56,19 @@ class _Encoding(torch.autograd.Function):
             sin, cos = sines.narrow(-2, (k - 1) * d, d), cosines.narrow(-2, (k - 1) * d, d)
             torch.mul(sin, cos, out=sines.narrow(-2, k * d, d)).mul_(2.0)  # sin 2a = 2 sin a cos a
             torch.mul(sin, sin, out=cosines.narrow(-2, k * d, d)).mul_(-2.0).add_(1.0)  # cos 2a = 1 - 2 sin^2 a
-        encoded = x.new_empty(*x.shape[:-2], encoded_dim(d, n_freqs), length, dtype=dtype)
-        written = encoded.narrow(-1, 0, n)
-        for start, part in ((0, x), (d, sines), (d + n_freqs * d, cosines)):
-            written.narrow(-2, start, part.shape[-2]).copy_(part)
-        encoded.narrow(-1, n, length - n).zero_()
-        ctx.save_for_backward(sines, cosines)
-        ctx.shape, ctx.n_freqs = x.shape, n_freqs
+        if not in_place:
+            for part, values in zip(_sines_and_cosines(written, d, n_freqs), (sines, cosines)):
+                part.copy_(values)
+        # the output itself when the sines and cosines are in it (a view of it would not survive autograd's checks)
+        ctx.save_for_backward(*((encoded,) if in_place else (sines, cosines)))
+        ctx.shape, ctx.n_freqs, ctx.in_place = x.shape, n_freqs, in_place
         return encoded
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
-        sines, cosines = ctx.saved_tensors
         n_freqs, (d, n) = ctx.n_freqs, ctx.shape[-2:]
+        saved = ctx.saved_tensors
+        sines, cosines = _sines_and_cosines(saved[0].narrow(-1, 0, n), d, n_freqs) if ctx.in_place else saved
         grad = grad.narrow(-1, 0, n)
         grad_x = grad.narrow(-2, 0, d).to(sines.dtype, copy=True)
         # d sin(2^k x) / dx = 2^k cos(2^k x), d cos(2^k x) / dx = -2^k sin(2^k x): accumulated slice by slice
@@ -71,3 +77,8 @@ class _Encoding(torch.autograd.Function):
             grad_x.addcmul_(grad.narrow(-2, d + k * d, d), cosines.narrow(-2, k * d, d), value=2.0**k)
             grad_x.addcmul_(grad.narrow(-2, d + (n_freqs + k) * d, d), sines.narrow(-2, k * d, d), value=-(2.0**k))
         return grad_x, None, None, None
+
+
+def _sines_and_cosines(encoded: torch.Tensor, d: int, n_freqs: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``(..., F * D, N)`` sine and cosine channels of an encoding ``(..., D * (1 + 2F), N)``, as views."""
+    return encoded.narrow(-2, d, n_freqs * d), encoded.narrow(-2, d + n_freqs * d, n_freqs * d)
