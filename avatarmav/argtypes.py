@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def positive_int(text: str) -> int:
@@ -19,8 +20,15 @@ def non_negative_int(text: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
+def finite_float(text: str) -> float:
     value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = finite_float(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
@@ -31,4 +39,9 @@ def add_rendering_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resolution", type=positive_int, help="image width in pixels (default: the run's final "
                         "training width; at most the dataset's)")
     parser.add_argument("--samples", type=positive_int, help="samples per ray (default: the run's)")
-    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+    add_device_option(parser)
+
+
+def add_device_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default: auto, a GPU when "
+                        "present)")

@@ -6,11 +6,15 @@ import argparse
 import sys
 from pathlib import Path
 
+import torch
+
 from . import __version__
-from .argtypes import non_negative_int, positive_float, positive_int
+from .argtypes import add_device_option, non_negative_int, positive_float, positive_int
 from .errors import AvatarMavError
+from .fileio import check_output_file
 
 EXIT_USER_ERROR = 2
+OUT_OF_MEMORY = "out of memory: lower --samples, --rays or --resolution, or use a machine with more memory"
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
@@ -26,7 +30,7 @@ def cmd_clip(args: argparse.Namespace) -> int:
     from .talking import TalkingConfig, write_talking_video
 
     cfg = TalkingConfig(seed=args.seed, seconds=args.seconds)
-    frames = write_talking_video(Path(args.out), cfg)
+    frames = write_talking_video(check_output_file(Path(args.out), ".mp4"), cfg)
     print(f"wrote {frames} frames ({cfg.seconds:g} s at {cfg.fps:g} fps) to {args.out}")
     return 0
 
@@ -43,10 +47,6 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
     from .prepare import PrepareConfig, prepare_dataset
     from .tracking import TrackingConfig
 
-    if args.stop is not None and args.stop <= args.start:
-        raise AvatarMavError(f"--stop ({args.stop}) must be larger than --start ({args.start})")
-    if not 0 <= args.eval_fraction < 1:
-        raise AvatarMavError(f"--eval-fraction must be in [0, 1), got {args.eval_fraction}")
     cfg = PrepareConfig(
         image=PreprocessConfig(size=args.size, start=args.start, stop=args.stop, stride=args.stride,
                                max_frames=args.max_frames),
@@ -150,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride", type=positive_int, default=1, help="use every N-th frame (default: 1)")
     p.add_argument("--max-frames", type=positive_int, help="use at most this many frames")
     p.add_argument("--fov", type=positive_float, default=20.0, help="horizontal field of view of the head crop, "
-                   "degrees (default: 20, a portrait lens)")
+                   "degrees, 1 to 90 (default: 20, a portrait lens)")
     p.add_argument("--eval-fraction", type=float, default=0.15, help="share of frames at the end held out for "
                    "evaluation (default: 0.15)")
     p.add_argument("--no-overlay-video", action="store_true", help="skip writing overlay.mp4")
@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(docs/model.md, 'Performance notes')")
     p.add_argument("--max-minutes", type=positive_float, help="stop (with a checkpoint) after this many minutes")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
-    p.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+    add_device_option(p)
     p.set_defaults(func=cmd_train)
 
     from .evaluate import add_eval_arguments, cmd_eval
@@ -264,6 +264,11 @@ def _add_pipeline_commands(sub) -> None:
     p.set_defaults(func=cmd_run)
 
 
+def _error(message: str) -> int:
+    print(f"avatarmav: error: {message}", file=sys.stderr)
+    return EXIT_USER_ERROR
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -274,6 +279,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("avatarmav: interrupted", file=sys.stderr)
         return 130
+    # What the machine refuses while the work runs (the checks before it estimate, they cannot foresee all):
+    # the work written so far is kept (atomic writes), and the user gets one line, not a traceback.
+    except OSError as exc:
+        where = f": {exc.filename}" if exc.filename else ""
+        return _error(f"{exc.strerror or exc}{where}")
+    except (MemoryError, torch.OutOfMemoryError):
+        return _error(OUT_OF_MEMORY)
+    except RuntimeError as exc:
+        if "can't allocate memory" not in str(exc):  # PyTorch's CPU allocator; anything else is a bug: show it
+            raise
+        return _error(OUT_OF_MEMORY)
 
 
 if __name__ == "__main__":

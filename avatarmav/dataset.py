@@ -7,11 +7,13 @@ into one ``uint8`` tensor; resized copies for other training resolutions are mad
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import torch
@@ -20,13 +22,25 @@ from PIL import Image
 from tqdm import tqdm
 
 from .errors import DatasetError
-from .fileio import atomic_folder, write_json
+from .fileio import FolderKind, atomic_folder, read_file, write_json
 from .geometry import HeadPose, Intrinsics
+from .resources import require_memory
 
 FORMAT_NAME = "avatarmav-tracked-dataset"
 FORMAT_VERSION = 1
 DATASET_FILE = "dataset.json"
+FRAMES_DIR = "frames"
 DEFAULT_EVAL_FRACTION = 0.15
+# Files `avatarmav preprocess` adds to a dataset (docs/preprocessing.md).
+FACE_MODEL_FILE = "face_model.npz"
+LANDMARKS_FILE = "landmarks.npz"
+PREPROCESS_REPORT_FILE = "report.json"
+CONTACT_SHEET_FILE = "contact_sheet.png"
+OVERLAY_FILE = "overlay.mp4"
+DATASET_FOLDER = FolderKind("dataset", (
+    DATASET_FILE, f"{FRAMES_DIR}/*.png", FACE_MODEL_FILE, LANDMARKS_FILE, PREPROCESS_REPORT_FILE, CONTACT_SHEET_FILE,
+    OVERLAY_FILE,
+))
 
 
 def num_eval_frames(eval_fraction: float, num_frames: int) -> int:
@@ -47,6 +61,7 @@ class TrackedDataset:
         eval_fraction: share of frames held out at the end of the video.
         fps: frame rate of the source video (informative).
         extra: further JSON fields written by the producer (tracker settings, etc.), kept as they are.
+        fingerprint: of the ``dataset.json`` it was loaded from (:func:`fingerprint`); None when made in memory.
     """
 
     intrinsics: Intrinsics
@@ -60,6 +75,7 @@ class TrackedDataset:
     eval_fraction: float = DEFAULT_EVAL_FRACTION
     fps: float = 25.0
     extra: dict = field(default_factory=dict)
+    fingerprint: str | None = None
     _resized: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -109,33 +125,27 @@ class TrackedDataset:
             self._resized[width] = out
         return self._resized[width]
 
-    def save(self, path: Path, overwrite: bool = False) -> None:
-        """Write the dataset folder atomically: it appears under ``path`` only once complete."""
-        with atomic_folder(Path(path), overwrite=overwrite) as tmp:
+    def save(self, path: Path, overwrite: bool = False, inputs: Iterable[Path] = ()) -> None:
+        """Write the dataset folder atomically: it appears under ``path`` only once complete. ``overwrite``
+        replaces only a dataset folder avatarmav made, without ``inputs`` in it (fileio.check_output_folder)."""
+        with atomic_folder(Path(path), DATASET_FOLDER, overwrite=overwrite, inputs=inputs) as tmp:
             self.write_into(tmp)
 
     def write_into(self, folder: Path) -> None:
-        """Write ``dataset.json`` and ``frames/`` into an existing (temporary) folder."""
+        """Write ``dataset.json`` and ``frames/`` into an existing (temporary) folder. The metadata is checked
+        as :func:`load_dataset` checks it first: avatarmav never writes a dataset it would refuse to read."""
         folder = Path(folder)
-        (folder / "frames").mkdir()
-        names = [f"frames/{i:06d}.png" for i in range(self.num_frames)]
-
-        def encode(i: int) -> None:
-            Image.fromarray(self.images[i].numpy()).save(folder / names[i], compress_level=1)
-
-        with ThreadPoolExecutor(max_workers=4) as pool:  # zlib releases the GIL: PNGs compress in parallel
-            list(pool.map(encode, range(self.num_frames)))
-        frames = []
-        for i, name in enumerate(names):
-            frames.append(
-                {
-                    "image": name,
-                    "rotation": self.rotations[i].tolist(),
-                    "translation": self.translations[i].tolist(),
-                    "scale": float(self.scales[i]),
-                    "expression": self.expressions[i].tolist(),
-                }
-            )
+        names = [f"{FRAMES_DIR}/{i:06d}.png" for i in range(self.num_frames)]
+        frames = [
+            {
+                "image": name,
+                "rotation": self.rotations[i].tolist(),
+                "translation": self.translations[i].tolist(),
+                "scale": float(self.scales[i]),
+                "expression": self.expressions[i].tolist(),
+            }
+            for i, name in enumerate(names)
+        ]
         intr = self.intrinsics
         meta = {
             "format": FORMAT_NAME,
@@ -151,10 +161,26 @@ class TrackedDataset:
             **self.extra,
             "frames": frames,
         }
+        _parse_meta(meta, folder)
+        (folder / FRAMES_DIR).mkdir()
+
+        def encode(i: int) -> None:
+            Image.fromarray(self.images[i].numpy()).save(folder / names[i], compress_level=1)
+
+        with ThreadPoolExecutor(max_workers=4) as pool:  # zlib releases the GIL: PNGs compress in parallel
+            list(pool.map(encode, range(self.num_frames)))
         write_json(folder / DATASET_FILE, meta)
 
 
 # ---------------------------------------------------------------------------------------------- loading
+
+# Physically sensible magnitudes (docs/dataset-format.md): a tracker's coefficients are a few standard
+# deviations at most; poses, boxes and cameras beyond these are broken numbers, not a head in front of a camera.
+EXPRESSION_LIMIT = 100.0
+POSE_LIMIT = 1e4  # translation (camera units) and scale
+BOX_LIMIT = 1e4  # canonical head units
+CAMERA_LIMIT = 1e6  # pixels
+MAX_SIDE = 8192  # pixels per image side
 
 
 def _require(cond: bool, message: str) -> None:
@@ -162,48 +188,70 @@ def _require(cond: bool, message: str) -> None:
         raise DatasetError(message)
 
 
-def _number_array(value, shape: tuple[int, ...], what: str) -> np.ndarray:
+def _is_numbers(value) -> bool:
+    """JSON numbers, or (nested) lists of them: not strings, booleans or nulls."""
+    if isinstance(value, list):
+        return all(_is_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _number_array(value, shape: tuple[int, ...], what: str, limit: float | None = None) -> np.ndarray:
+    """``value`` as a float64 array of ``shape``: finite JSON numbers, at most ``limit`` in magnitude."""
+    _require(_is_numbers(value), f"{what} is not a list of numbers" if shape else f"{what} is not a number")
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except ValueError:  # ragged lists
         raise DatasetError(f"{what} is not a list of numbers") from None
     _require(arr.shape == shape, f"{what} has shape {list(arr.shape)}, expected {list(shape)}")
-    _require(bool(np.isfinite(arr).all()), f"{what} contains NaN or infinity")
+    # float32 is what training computes in: 1e300 is finite here and infinite there.
+    finite = np.isfinite(arr) & (np.abs(arr) <= np.finfo(np.float32).max)
+    _require(bool(finite.all()), f"{what} contains NaN or infinity")
+    if limit is not None:
+        _require(bool((np.abs(arr) <= limit).all()),
+                 f"{what} has a value beyond {limit:g} in magnitude (largest {float(np.abs(arr).max()):g})")
     return arr
 
 
-def _read_meta(root: Path) -> dict:
+def _read_meta(root: Path) -> tuple[dict, bytes]:
+    """``dataset.json`` of the folder ``root``, parsed, and its bytes."""
     _require(root.exists(), f"dataset folder {root} does not exist")
     _require(root.is_dir(), f"{root} is not a folder (a dataset is a folder with {DATASET_FILE})")
     meta_path = root / DATASET_FILE
     _require(meta_path.exists(), f"{meta_path} is missing: {root} is not a tracked dataset")
+    data = read_file(meta_path, DatasetError)
     try:
-        meta = json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{meta_path} is not valid JSON: {exc}") from None
+        meta = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise DatasetError(f"{meta_path} is not valid JSON: {str(exc)[:200]}") from None
     _require(isinstance(meta, dict), f"{meta_path} must hold a JSON object")
     _require(meta.get("format") == FORMAT_NAME, f"{meta_path}: 'format' must be '{FORMAT_NAME}'")
     version = meta.get("version")
     _require(
-        version == FORMAT_VERSION,
+        version == FORMAT_VERSION and type(version) is int,
         f"{meta_path}: format version {version!r} is not supported (this avatarmav reads version {FORMAT_VERSION})",
     )
-    for key in ("width", "height", "camera", "bbox_min", "bbox_max", "expression_dim", "frames"):
-        _require(key in meta, f"{meta_path}: required field '{key}' is missing")
-    return meta
+    return meta, data
 
 
 def _parse_camera(meta: dict) -> Intrinsics:
     width, height = meta["width"], meta["height"]
     _require(
-        isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0,
-        f"width and height must be positive integers, got {width!r} x {height!r}",
+        all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_SIDE for v in (width, height)),
+        f"width and height must be whole numbers from 1 to {MAX_SIDE}, got {width!r} x {height!r}",
     )
     cam = meta["camera"]
     _require(isinstance(cam, dict), "'camera' must be an object with fx, fy, cx, cy")
-    values = [_number_array(cam.get(k), (), f"camera.{k}") for k in ("fx", "fy", "cx", "cy")]
+    values = [_number_array(cam.get(k), (), f"camera.{k}", CAMERA_LIMIT) for k in ("fx", "fy", "cx", "cy")]
     _require(values[0] > 0 and values[1] > 0, "camera focal lengths fx, fy must be positive")
     return Intrinsics(*(float(v) for v in values), width=width, height=height)
+
+
+def _check_image_name(name, where: str) -> None:
+    """A frame's image path must be relative and stay inside the dataset folder."""
+    _require(isinstance(name, str) and name != "", f"{where}: 'image' must be a file name")
+    path = PurePosixPath(name)
+    _require(not path.is_absolute() and ".." not in path.parts,
+             f"{where}: image {name!r} must be a path inside the dataset folder")
 
 
 def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
@@ -215,14 +263,17 @@ def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
         _require(isinstance(fr, dict), f"{where}: must be an object")
         for key in ("image", "rotation", "translation", "scale", "expression"):
             _require(key in fr, f"{where}: field '{key}' is missing")
+        _check_image_name(fr["image"], where)
         r = _number_array(fr["rotation"], (3, 3), f"{where}: rotation")
         _require(
             np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0,
             f"{where}: rotation is not a rotation matrix (orthonormal, determinant +1)",
         )
         rot.append(r)
-        trans.append(_number_array(fr["translation"], (3,), f"{where}: translation"))
-        s = _number_array(fr["scale"], (), f"{where}: scale")
+        t = _number_array(fr["translation"], (3,), f"{where}: translation", POSE_LIMIT)
+        _require(t[2] > 0, f"{where}: translation z is {t[2]:g}: the head must be in front of the camera (z > 0)")
+        trans.append(t)
+        s = _number_array(fr["scale"], (), f"{where}: scale", POSE_LIMIT)
         _require(s > 0, f"{where}: scale must be positive, got {float(s)}")
         scale.append(s)
         n_expr = len(fr["expression"]) if isinstance(fr["expression"], list) else None
@@ -230,7 +281,7 @@ def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
             n_expr == expression_dim,
             f"{where}: expression has {n_expr} coefficients but expression_dim is {expression_dim}",
         )
-        expr.append(_number_array(fr["expression"], (expression_dim,), f"{where}: expression"))
+        expr.append(_number_array(fr["expression"], (expression_dim,), f"{where}: expression", EXPRESSION_LIMIT))
     return {
         "rotations": np.stack(rot),
         "translations": np.stack(trans),
@@ -239,43 +290,74 @@ def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
     }
 
 
-def _decode_frame(root: Path, name, index: int, width: int, height: int) -> np.ndarray:
-    _require(isinstance(name, str), f"frame {index}: 'image' must be a file name")
-    path = root / name
-    _require(path.exists(), f"frame {index}: image file {path} is missing")
-    try:
-        with Image.open(path) as img:
-            img.load()
-            has_alpha = img.mode in ("RGBA", "LA") or "transparency" in img.info
-            rgba = np.array(img.convert("RGBA"))  # a writable copy for torch
-    except (OSError, SyntaxError, ValueError) as exc:
-        raise DatasetError(f"frame {index}: cannot read image {path}: {exc}") from None
-    _require(has_alpha, f"frame {index}: image {path} has no alpha channel (frames are RGBA PNGs)")
-    _require(
-        rgba.shape[:2] == (height, width),
-        f"frame {index}: image {path} is {rgba.shape[1]}x{rgba.shape[0]}, the dataset says {width}x{height}",
-    )
-    return rgba
+@dataclass
+class _Meta:
+    """What :func:`_parse_meta` checked, ready to build a :class:`TrackedDataset`."""
+
+    intrinsics: Intrinsics
+    arrays: dict[str, np.ndarray]
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+    eval_fraction: float
+    fps: float
 
 
-def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
-    """Read and validate a tracked dataset folder. Raises :class:`DatasetError` on any problem."""
-    root = Path(path)
-    meta = _read_meta(root)
+def _parse_meta(meta: dict, root: Path) -> _Meta:
+    """Check every field of a dataset's metadata (docs/dataset-format.md, "What the loader checks")."""
+    for key in ("width", "height", "camera", "bbox_min", "bbox_max", "expression_dim", "frames"):
+        _require(key in meta, f"{root / DATASET_FILE}: required field '{key}' is missing")
     intr = _parse_camera(meta)
     expression_dim = meta["expression_dim"]
     _require(
-        isinstance(expression_dim, int) and expression_dim > 0, "expression_dim must be a positive integer"
+        isinstance(expression_dim, int) and not isinstance(expression_dim, bool) and 0 < expression_dim <= 1024,
+        "expression_dim must be a whole number from 1 to 1024",
     )
-    bbox_min = _number_array(meta["bbox_min"], (3,), "bbox_min")
-    bbox_max = _number_array(meta["bbox_max"], (3,), "bbox_max")
+    bbox_min = _number_array(meta["bbox_min"], (3,), "bbox_min", BOX_LIMIT)
+    bbox_max = _number_array(meta["bbox_max"], (3,), "bbox_max", BOX_LIMIT)
     _require(bool((bbox_max > bbox_min).all()), "bbox_max must be larger than bbox_min on every axis")
     eval_fraction = float(_number_array(meta.get("eval_fraction", DEFAULT_EVAL_FRACTION), (), "eval_fraction"))
     _require(0.0 <= eval_fraction < 1.0, f"eval_fraction must be in [0, 1), got {eval_fraction}")
+    fps = float(_number_array(meta.get("fps", 25.0), (), "fps"))
+    _require(0 < fps <= 1000, f"fps must be in (0, 1000], got {fps:g}")
     arrays = _parse_frames(meta, expression_dim)
     n = len(meta["frames"])
     _require(n - num_eval_frames(eval_fraction, n) >= 1, f"{n} frame(s) leave no training frame after the split")
+    return _Meta(intr, arrays, bbox_min, bbox_max, eval_fraction, fps)
 
+
+def _decode_frame(root: Path, name: str, index: int, width: int, height: int) -> np.ndarray:
+    path = root / name
+    _require(path.is_file(), f"frame {index}: image file {path} is missing")
+    _require(path.resolve().is_relative_to(root.resolve()), f"frame {index}: image {path} lies outside the dataset")
+    try:
+        with Image.open(path) as img:
+            # The header's size first: a file that would decode to something else is not decoded at all.
+            _require(img.size == (width, height),
+                     f"frame {index}: image {path} is {img.size[0]}x{img.size[1]}, the dataset says {width}x{height}")
+            img.load()
+            has_alpha = img.mode in ("RGBA", "LA") or "transparency" in img.info
+            rgba = np.array(img.convert("RGBA"))  # a writable copy for torch
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        raise DatasetError(f"frame {index}: cannot read image {path}: {exc}") from None
+    _require(has_alpha, f"frame {index}: image {path} has no alpha channel (frames are RGBA PNGs)")
+    return rgba
+
+
+def fingerprint(meta_bytes: bytes) -> str:
+    """The identity of a dataset: a hash of its ``dataset.json`` (poses, expressions, frame names, camera)."""
+    return hashlib.sha256(meta_bytes).hexdigest()[:16]
+
+
+def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
+    """Read and validate a tracked dataset folder. Raises :class:`DatasetError` on any problem, and
+    :class:`~avatarmav.errors.ResourceError` when its frames do not fit in memory."""
+    root = Path(path)
+    meta, meta_bytes = _read_meta(root)
+    parsed = _parse_meta(meta, root)
+    intr, arrays = parsed.intrinsics, parsed.arrays
+    n = len(meta["frames"])
+    require_memory(n * intr.height * intr.width * 4, f"the {n} frames of {root} ({intr.width}x{intr.height} px)",
+                   torch.device("cpu"))
     images = torch.empty((n, intr.height, intr.width, 4), dtype=torch.uint8)
 
     def decode(i: int) -> None:
@@ -294,9 +376,10 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
         translations=torch.from_numpy(arrays["translations"]).float(),
         scales=torch.from_numpy(arrays["scales"]).float(),
         expressions=torch.from_numpy(arrays["expressions"]).float(),
-        bbox_min=torch.from_numpy(bbox_min).float(),
-        bbox_max=torch.from_numpy(bbox_max).float(),
-        eval_fraction=eval_fraction,
-        fps=float(_number_array(meta.get("fps", 25.0), (), "fps")),
+        bbox_min=torch.from_numpy(parsed.bbox_min).float(),
+        bbox_max=torch.from_numpy(parsed.bbox_max).float(),
+        eval_fraction=parsed.eval_fraction,
+        fps=parsed.fps,
         extra={k: v for k, v in meta.items() if k not in known},
+        fingerprint=fingerprint(meta_bytes),
     )

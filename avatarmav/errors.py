@@ -2,7 +2,7 @@
 
 
 class AvatarMavError(Exception):
-    """Base class of every error caused by input the user gave (files, arguments)."""
+    """Base class of every error caused by input the user gave (files, arguments) or by the machine it runs on."""
 
 
 class DatasetError(AvatarMavError):
@@ -19,3 +19,15 @@ class VideoError(AvatarMavError):
 
 class PreprocessError(AvatarMavError):
     """A video cannot be turned into a tracked dataset (no face, too few usable frames, ...)."""
+
+
+class ConfigError(AvatarMavError, ValueError):
+    """A setting, given on the command line or read from a file, has the wrong type or is out of its range."""
+
+
+class OutputError(AvatarMavError):
+    """An output cannot be written where asked: not writable, or a folder avatarmav may not replace."""
+
+
+class ResourceError(AvatarMavError):
+    """The machine lacks the memory or the disk space a setting needs."""

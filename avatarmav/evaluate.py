@@ -13,7 +13,6 @@ import csv
 import importlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -23,33 +22,30 @@ from PIL import Image
 from skimage.metrics import structural_similarity
 from tqdm import tqdm
 
-from .dataset import TrackedDataset, load_dataset
-from .errors import AvatarMavError, RunError
-from .fileio import atomic_path, write_json
-from .model import AvatarField
-from .render import render_image
 from .argtypes import add_rendering_options
-from .train import RunConfig, load_avatar, psnr, resolve_device
+from .dataset import TrackedDataset
+from .errors import AvatarMavError, RunError
+from .fileio import atomic_path, require_writable, write_json
+from .render import CHUNK, render_image, require_render_memory
+from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE
+from .train import RunConfig, load_run, psnr, resolve_device
+from .validation import PositiveInt, config
 
-EVAL_DIR = "eval"
-FRAMES_FILE = "frames.csv"
-SUMMARY_FILE = "summary.json"
-COMPARISON_FILE = "comparison.png"
 SSIM_WINDOW = 11  # the 11-tap Gaussian window of sigma 1.5 (Wang et al. 2004): images need at least 11 px a side
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
 
 LpipsFn = Callable[[torch.Tensor, torch.Tensor], float]
 
 
-@dataclass
+@config
 class EvalConfig:
     """Settings of ``avatarmav eval``; ``None`` means "as the run was trained"."""
 
-    resolution: int | None = None  # image width; default: the run's final training resolution
-    samples: int | None = None  # samples per ray; default: the run's samples_per_ray
+    resolution: PositiveInt | None = None  # image width; default: the run's final training resolution
+    samples: PositiveInt | None = None  # samples per ray; default: the run's samples_per_ray
     device: str = "auto"
-    grid_frames: int = 4  # rows of comparison.png
-    chunk: int = 8192  # rays per rendering pass
+    grid_frames: PositiveInt = 4  # rows of comparison.png
+    chunk: PositiveInt = CHUNK  # rays per rendering pass
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -115,36 +111,6 @@ def lpips_metric(device: torch.device | str = "cpu") -> LpipsFn | None:
 # ---------------------------------------------------------------------------------------------- loading
 
 
-def _check_config(cfg: EvalConfig) -> None:
-    """Reject impossible settings before anything is loaded."""
-    if cfg.resolution is not None and cfg.resolution <= 0:
-        raise AvatarMavError(f"cannot evaluate at {cfg.resolution} px: the resolution must be positive")
-    for value, what in ((cfg.samples, "samples per ray"), (cfg.grid_frames, "grid_frames"), (cfg.chunk, "chunk")):
-        if value is not None and value <= 0:
-            raise AvatarMavError(f"{what} must be a positive whole number, got {value}")
-
-
-def _load_run(
-    run_dir: Path, device: torch.device, progress: bool
-) -> tuple[RunConfig, AvatarField, int, TrackedDataset]:
-    """The run's config, trained field, checkpoint step and dataset; RunError when any is missing."""
-    if not run_dir.is_dir():
-        raise RunError(f"run folder {run_dir} does not exist")
-    config, model, step = load_avatar(run_dir, device)
-    dataset_path = Path(config.dataset)
-    if not dataset_path.exists():
-        raise RunError(
-            f"the run's dataset {dataset_path} is missing (moved or deleted?): {run_dir / 'config.json'} names it"
-        )
-    dataset = load_dataset(dataset_path, progress=progress)
-    if dataset.expression_dim != config.model.expression_dim:
-        raise RunError(
-            f"the dataset has {dataset.expression_dim} expression coefficients, the model expects "
-            f"{config.model.expression_dim}"
-        )
-    return config, model, step, dataset
-
-
 def _eval_width(cfg: EvalConfig, config: RunConfig, dataset: TrackedDataset) -> int:
     """The evaluation image width: asked for, or the run's final training resolution."""
     native = dataset.resolution
@@ -193,15 +159,17 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     """Render every held-out frame of a run's dataset, score it, write ``RUN/eval/``; returns the summary."""
     cfg = cfg or EvalConfig()
     run_dir = Path(run_dir)
-    _check_config(cfg)
     device = resolve_device(cfg.device)
-    config, model, step, dataset = _load_run(run_dir, device, progress)
+    config, model, step, dataset = load_run(run_dir, device, progress)
     width = _eval_width(cfg, config, dataset)
     frames = dataset.eval_indices
     if not frames:
         raise RunError(f"the dataset has no held-out frames (its eval_fraction is {dataset.eval_fraction})")
     samples = cfg.samples or config.train.samples_per_ray
-    intr, targets = dataset.intrinsics_at(width), dataset.images_at(width)
+    intr = dataset.intrinsics_at(width)
+    require_render_memory(model, intr, samples, cfg.chunk)
+    require_writable(run_dir / EVAL_DIR)
+    targets = dataset.images_at(width)
     lpips_fn = lpips_metric(device)
     shown = {frames[i] for i in grid_rows(len(frames), cfg.grid_frames)}
 

@@ -19,26 +19,37 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, field
 from pathlib import Path
+from typing import Annotated
 
-from .argtypes import positive_float, positive_int
-from .dataset import DEFAULT_EVAL_FRACTION
-from .errors import AvatarMavError
-from .fileio import write_json
+from pydantic import Field, with_config
+from typing_extensions import TypedDict
+
+from .argtypes import add_device_option, positive_float, positive_int
+from .dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION
+from .errors import AvatarMavError, OutputError
+from .fileio import (
+    FolderKind, check_output_folder, folder_kind, mark_folder, read_file, read_json, remove_owned_folder, write_json,
+)
+from .model.field import MotionKind
 from .prepare import PrepareConfig, prepare_dataset
 from .preprocess import PreprocessConfig
-from .train import CONFIG_FILE, RunConfig, Trainer, resolve_device
+from .runfolder import CONFIG_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE, RUN_FOLDER
+from .train import Preset, RunConfig, Trainer, resolve_device
+from .validation import STRICT, ImageSide, NonNegativeFloat, PositiveFloat, PositiveInt, Seed, config, differences
+from .validation import parse_json
 from .video import check_video_file
 
 STATE_FILE = "pipeline.json"
-REPORT_FILE = "report.html"
+INPUT_VIDEO, DRIVER_VIDEO = "input.mp4", "driver.mp4"  # the demo's clips
 RUN_DIR, DATA_DIR, DRIVER_DIR = "run", "data", "driver"
-RENDERS_DIR = "renders"
-RENDER_INDEX = "index.json"  # in RUN/renders: caption and timing of each video, read by the report
+PIPELINE_FOLDER = (
+    FolderKind("pipeline", (STATE_FILE, INPUT_VIDEO, DRIVER_VIDEO, REPORT_FILE))
+    .with_folder(DATA_DIR, DATASET_FOLDER).with_folder(DRIVER_DIR, DATASET_FOLDER).with_folder(RUN_DIR, RUN_FOLDER)
+)
 CPU_RENDER_WIDTH = 128  # default width of the rendered videos on a CPU: a frame costs seconds there
 SHARED_VIDEOS = Path("shared") / "data" / "videos"
 PREFERRED_DRIVER = "styletalk_Obama_clip1.mp4"  # a talking head, when the shared videos are there
@@ -50,34 +61,52 @@ class PipelineInterrupted(AvatarMavError):
     exit_code = 130  # what a shell reports for Ctrl-C
 
 
-@dataclass
+@config
 class PipelineConfig:
     """Settings of ``avatarmav run``; None means the stage's own default."""
 
-    size: int = 512  # side of the head crop, px (preprocess --size)
-    max_frames: int | None = None  # use at most this many frames of the video
-    preset: str | None = None  # None: 'cpu' on a CPU, 'paper' on a GPU
-    motion: str | None = None
-    iterations: int | None = None
-    rays: int | None = None
-    max_minutes: float | None = None  # training budget, minutes
-    render_resolution: int | None = None  # None: 128 px on a CPU, the training width on a GPU
-    samples: int | None = None
-    self_frames: int | None = None  # re-render at most this many held-out frames
-    orbit_views: int = 48
-    orbit_yaw: float = 20.0  # the clips turn less than 10 degrees: farther views blur
+    size: ImageSide = 512  # side of the head crop, px (preprocess --size)
+    max_frames: PositiveInt | None = None  # use at most this many frames of the video
+    preset: Preset | None = None  # None: 'cpu' on a CPU, 'paper' on a GPU
+    motion: MotionKind | None = None
+    iterations: PositiveInt | None = None
+    rays: PositiveInt | None = None
+    max_minutes: PositiveFloat | None = None  # training budget, minutes
+    render_resolution: PositiveInt | None = None  # None: 128 px on a CPU, the training width on a GPU
+    samples: PositiveInt | None = None
+    self_frames: PositiveInt | None = None  # re-render at most this many held-out frames
+    orbit_views: PositiveInt = 48
+    orbit_yaw: Annotated[float, Field(ge=0, le=180)] = 20.0  # the clips turn less than 10 degrees: farther views blur
     drive_video: str | None = None  # another video to drive the avatar with
-    drive_frames: int = 75  # frames of the driving video used
+    drive_frames: PositiveInt = 75  # frames of the driving video used
     device: str = "auto"
 
 
-@dataclass
+@config
 class DemoConfig:
     """Settings of ``avatarmav demo``: the built-in clip and the pipeline run on it."""
 
-    seed: int = 0
-    seconds: float = 8.0
+    seed: Seed = 0
+    seconds: Annotated[float, Field(gt=0, le=600)] = 8.0
     pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(size=256, max_minutes=8.0))
+
+
+class StageRecord(TypedDict):
+    seconds: NonNegativeFloat
+    result: dict
+
+
+@with_config(STRICT)
+class PipelineState(TypedDict):
+    """``pipeline.json``: the settings, and per finished stage its seconds and result."""
+
+    settings: dict
+    stages: dict[str, StageRecord]
+
+
+def read_state(path: Path) -> dict:
+    """The checked content of a ``pipeline.json``; AvatarMavError with one line when it is damaged."""
+    return dict(parse_json(PipelineState, read_file(path, AvatarMavError), str(path), AvatarMavError))
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -86,28 +115,33 @@ class DemoConfig:
 class Pipeline:
     """The stage records of one OUT folder (``pipeline.json``): what is done, how long it took."""
 
-    def __init__(self, out: Path, settings: dict, overwrite: bool = False):
+    def __init__(self, out: Path, settings: dict, overwrite: bool = False, inputs: tuple[Path, ...] = ()):
         self.out = Path(out)
         self.settings = json.loads(json.dumps(settings))  # as it reads back from the file
-        self.state = self._open(overwrite)
+        self.state = self._open(overwrite, inputs)
 
-    def _open(self, overwrite: bool) -> dict:
+    def _open(self, overwrite: bool, inputs: tuple[Path, ...]) -> dict:
+        """Continue the pipeline in OUT, or start one: in a new or empty OUT, or with ``overwrite`` in place of
+        one that avatarmav run or demo made (fileio.py, ownership)."""
         path = self.out / STATE_FILE
-        if path.exists():
-            state = json.loads(path.read_text())
+        if self.out.is_dir() and not self.out.is_symlink() and any(self.out.iterdir()):
             if overwrite:
-                shutil.rmtree(self.out)
-            elif state.get("settings") != self.settings:
-                raise AvatarMavError(
-                    f"{self.out} was made with other settings ({_difference(state.get('settings'), self.settings)}); "
-                    "pass --overwrite to start again, or repeat the first command to continue it"
-                )
+                remove_owned_folder(self.out, PIPELINE_FOLDER, inputs)
+            elif folder_kind(self.out) != PIPELINE_FOLDER.name or not path.exists():
+                raise OutputError(f"{self.out} exists and was not made by avatarmav run or demo: choose a new folder")
             else:
+                state = read_state(path)
+                if state["settings"] != self.settings:
+                    changed = ", ".join(differences(state["settings"], self.settings))
+                    raise AvatarMavError(
+                        f"{self.out} was made with other settings (changed: {changed}); pass --overwrite to start "
+                        "again, or repeat the first command to continue it"
+                    )
                 print(f"continuing in {self.out}: finished stages are skipped")
                 return state
-        elif self.out.exists() and any(self.out.iterdir()):
-            raise AvatarMavError(f"{self.out} exists and was not made by avatarmav run or demo: choose a new folder")
+        check_output_folder(self.out, PIPELINE_FOLDER, overwrite=None)
         self.out.mkdir(parents=True, exist_ok=True)
+        mark_folder(self.out, PIPELINE_FOLDER)
         state = {"settings": self.settings, "stages": {}}
         write_json(path, state)
         return state
@@ -130,18 +164,12 @@ class Pipeline:
         return self.out / RUN_DIR
 
 
-def _difference(old: dict | None, new: dict) -> str:
-    old = old or {}
-    changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-    return "changed: " + ", ".join(changed)
-
-
 def stage_timings(run_dir: Path) -> dict[str, float] | None:
     """Seconds per stage of the pipeline that made ``run_dir``, or None when no pipeline did."""
     path = Path(run_dir).resolve().parent / STATE_FILE
     if Path(run_dir).name != RUN_DIR or not path.exists():
         return None
-    return {name: record["seconds"] for name, record in json.loads(path.read_text())["stages"].items()}
+    return {name: record["seconds"] for name, record in read_state(path)["stages"].items()}
 
 
 def _preprocess(video: Path, out: Path, size: int, max_frames: int | None,
@@ -180,7 +208,9 @@ def _render_width(cfg: PipelineConfig) -> int | None:
 def _record_render(run_dir: Path, name: str, caption: str, report: dict) -> dict:
     """Add a rendered video to ``RUN/renders/index.json`` (read by the report)."""
     path = run_dir / RENDERS_DIR / RENDER_INDEX
-    index = json.loads(path.read_text()) if path.exists() else {}
+    index = read_json(path) if path.exists() else {}
+    if not isinstance(index, dict):
+        raise AvatarMavError(f"{path} is not an index of rendered videos (a JSON object)")
     entry = {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"]}
     index[name] = {"caption": caption, **entry}
     write_json(path, index)
@@ -232,7 +262,8 @@ def run_pipeline(video: Path, out: Path, cfg: PipelineConfig = PipelineConfig(),
     for path in (video, cfg.drive_video):  # before OUT is made
         if path is not None:
             check_video_file(Path(path))
-    pipe = Pipeline(out, {"video": str(video.resolve()), "pipeline": asdict(cfg)}, overwrite)
+    inputs = tuple(Path(p) for p in (video, cfg.drive_video) if p is not None)
+    pipe = Pipeline(out, {"video": str(video.resolve()), "pipeline": asdict(cfg)}, overwrite, inputs)
     driver = Path(cfg.drive_video) if cfg.drive_video else None
     return run_stages(pipe, video, cfg, driver)
 
@@ -262,13 +293,14 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), overwrite: bool = False,
     driver = find_shared_video() if driver == "auto" else driver
     if driver is not None:
         check_video_file(Path(driver))
-    pipe = Pipeline(out, {"demo": asdict(cfg), "driver": str(driver) if driver else "synthetic"}, overwrite)
-    video = pipe.out / "input.mp4"
+    pipe = Pipeline(out, {"demo": asdict(cfg), "driver": str(driver) if driver else "synthetic"}, overwrite,
+                    (Path(driver),) if driver else ())
+    video = pipe.out / INPUT_VIDEO
     pipe.stage("make the clip", lambda: {"frames": write_talking_video(
         video, TalkingConfig(seed=cfg.seed, seconds=cfg.seconds))})
     name = None
     if driver is None:
-        driver, name = pipe.out / "driver.mp4", "a second synthetic motion"
+        driver, name = pipe.out / DRIVER_VIDEO, "a second synthetic motion"
         pipe.stage("make the driver clip", lambda: {"frames": write_talking_video(
             driver, TalkingConfig(seed=cfg.seed + 1, seconds=cfg.pipeline.drive_frames / TalkingConfig.fps))})
     return run_stages(pipe, video, cfg.pipeline, Path(driver), name)
@@ -302,7 +334,7 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser, defaults: PipelineCo
                         help=f"frames of the yaw sweep (default: {defaults.orbit_views})")
     parser.add_argument("--drive-frames", type=positive_int, default=defaults.drive_frames,
                         help=f"frames of the driving video to use (default: {defaults.drive_frames})")
-    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: auto, a GPU when present)")
+    add_device_option(parser)
     parser.add_argument("--overwrite", action="store_true", help="start again in OUT, deleting what a previous "
                         "run or demo left there (without it, the same command continues an unfinished OUT)")
 

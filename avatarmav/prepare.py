@@ -14,36 +14,49 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, field
 from pathlib import Path
+from typing import Annotated
 
 import cv2
 import numpy as np
 import torch
+from pydantic import Field
 from tqdm import tqdm
 
-from .dataset import DEFAULT_EVAL_FRACTION, TrackedDataset
+from .dataset import (
+    CONTACT_SHEET_FILE, DATASET_FOLDER, DEFAULT_EVAL_FRACTION, FACE_MODEL_FILE, LANDMARKS_FILE, OVERLAY_FILE,
+    PREPROCESS_REPORT_FILE, TrackedDataset,
+)
 from .errors import PreprocessError
-from .fileio import atomic_folder, check_writable, write_json
+from .fileio import atomic_folder, check_output_folder, write_json
 from .geometry import project
 from .preprocess import FrameProcessor, PreprocessConfig, draw_overlay, find_head_crop, require_enough_frames
+from .resources import require_memory, require_space
 from .tracking import TrackingConfig, head_box, track
+from .validation import Fraction, config
 from .video import VideoInfo, probe_video, read_frames, write_video
 
-REPORT_FILE = "report.json"
-CONTACT_SHEET_FILE = "contact_sheet.png"
-OVERLAY_FILE = "overlay.mp4"
+# Upper bounds per frame and pixel of the crop. In memory: the RGBA frame kept until tracking is done, the
+# dataset's copy of it, its alpha and the overlay being drawn (mt_wojtek, 400 frames at 512 px: 1.49 GB peak,
+# 1.16 GB above the imports: 11 bytes). On disk: an RGBA PNG (compress level 1) and the overlay video (0.6 bytes).
+FRAME_MEMORY_BYTES = 16
+FRAME_DISK_BYTES = 3
+# A landmark reprojection error (median, 95th percentile over frames) above these shares of the crop is no fit:
+# another face, cuts in the video, or a field of view far from the camera's. A good fit is 0.1 % and 0.2 % (0.5
+# and 0.8 px at 512 px on mt_wojtek).
+MAX_REPROJECTION = (0.02, 0.10)
 
 
-@dataclass
+@config
 class PrepareConfig:
     """All settings of ``avatarmav preprocess``; saved in ``report.json``."""
 
     image: PreprocessConfig = field(default_factory=PreprocessConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    eval_fraction: float = DEFAULT_EVAL_FRACTION
+    eval_fraction: Fraction = DEFAULT_EVAL_FRACTION
     overlay_video: bool = True
-    contact_sheet_frames: int = 12
+    contact_sheet_frames: Annotated[int, Field(ge=1, le=64)] = 12
 
 
 class StageTimer:
@@ -75,7 +88,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
                     progress: bool = True) -> dict:
     """Turn ``video`` into a tracked dataset folder ``out``; returns the report (also in ``out/report.json``)."""
     video, out = Path(video), Path(out)
-    check_writable(out, overwrite)
+    check_output_folder(out, DATASET_FOLDER, overwrite, inputs=[video])
     timer = StageTimer()
     image_cfg = cfg.image
     with timer.stage("probe"):
@@ -86,6 +99,11 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             f"{video} has only {total} frame(s) in the selected range; at least {image_cfg.min_face_frames} are "
             "needed (a few seconds of video)"
         )
+    if total is not None:
+        pixels = total * image_cfg.size**2
+        what = f"preprocessing {total} frames at {image_cfg.size} px"
+        require_memory(FRAME_MEMORY_BYTES * pixels, what, torch.device("cpu"), "lower --size or --max-frames")
+        require_space(out.parent, FRAME_DISK_BYTES * pixels, what)
 
     with timer.stage("crop"):
         frames = tqdm(_frames(video, image_cfg), total=total, desc="finding the head", unit="frame",
@@ -109,6 +127,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
 
     with timer.stage("tracking"):
         tracked = track(np.stack(landmarks), image_cfg.size, cfg.tracking)
+        _check_fit(tracked.reprojection_px, image_cfg.size, cfg.tracking.fov_degrees, str(video))
         alphas = np.stack([im[..., 3] for im in images])
         bbox_min, bbox_max = head_box(alphas, tracked.rotations, tracked.translations, tracked.intrinsics)
 
@@ -140,11 +159,11 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         "bbox_max": bbox_max.tolist(),
         "config": asdict(cfg),
     }
-    with atomic_folder(out, overwrite=overwrite) as tmp:
+    with atomic_folder(out, DATASET_FOLDER, overwrite=overwrite, inputs=[video]) as tmp:
         with timer.stage("writing"):
             dataset.write_into(tmp)
-            tracked.face_model.save(tmp / "face_model.npz")
-            np.savez(tmp / "landmarks.npz", detected=np.stack(landmarks), projected=tracked.projected,
+            tracked.face_model.save(tmp / FACE_MODEL_FILE)
+            np.savez(tmp / LANDMARKS_FILE, detected=np.stack(landmarks), projected=tracked.projected,
                      frames=np.asarray(kept_index))
         with timer.stage("checks"):
             overlay = lambda i: _overlay(dataset, i, landmarks[i], tracked.projected[i])  # noqa: E731
@@ -154,8 +173,19 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             if cfg.overlay_video:
                 write_video(tmp / OVERLAY_FILE, (overlay(i) for i in range(len(images))), dataset.fps)
         report["seconds"] = {**timer.seconds, "total": round(sum(timer.seconds.values()), 3)}
-        write_json(tmp / REPORT_FILE, report)
+        write_json(tmp / PREPROCESS_REPORT_FILE, report)
     return report
+
+
+def _check_fit(errors: np.ndarray, size: int, fov_degrees: float, source: str) -> None:
+    """Refuse a tracking whose face model does not fit the landmarks (:data:`MAX_REPROJECTION`)."""
+    median, p95 = float(np.median(errors)), float(np.percentile(errors, 95))
+    if median > MAX_REPROJECTION[0] * size or p95 > MAX_REPROJECTION[1] * size:
+        raise PreprocessError(
+            f"the face model does not fit the landmarks of {source}: reprojection error {median:.0f} px (median), "
+            f"{p95:.0f} px (95th percentile) in a {size} px crop. Check that one face is seen throughout, and "
+            f"--fov ({fov_degrees:g} degrees: the head crop's field of view; 20 suits phone and webcam portraits)"
+        )
 
 
 def _overlay(dataset: TrackedDataset, i: int, detected: np.ndarray, projected: np.ndarray) -> np.ndarray:

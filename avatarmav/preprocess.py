@@ -22,18 +22,25 @@ import sys
 from collections.abc import Iterable
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from .errors import PreprocessError
+from .validation import ImageSide, NonNegativeInt, PositiveInt, Probability, config
 
 FOREHEAD = 10  # top of the face oval
 CHIN = 152
 JAW_ANGLES = (58, 288)  # face-oval points at the angles of the jaw, about mouth height
 
 
-@dataclass
+Growth = Annotated[float, Field(ge=0, le=10)]  # of a face's height or width
+Share = Annotated[float, Field(ge=0, le=1)]  # of the crop side, or of the matte's range
+
+
+@config
 class PreprocessConfig:
     """Settings of the image part of preprocessing.
 
@@ -56,25 +63,31 @@ class PreprocessConfig:
     ``min_face_frames``: fewer frames with a face than this is an error.
     """
 
-    size: int = 512
-    start: int = 0
-    stop: int | None = None
-    stride: int = 1
-    max_frames: int | None = None
-    detect_width: int = 640
-    min_detection_confidence: float = 0.5
-    head_top: float = 0.6
-    head_bottom: float = 0.4
-    head_side: float = 0.35
-    outlier_percentile: float = 2.0
-    min_tracking_confidence: float = 0.5
-    matte_radius: float = 1 / 128
-    matte_eps: float = 1e-3
-    matte_low: float = 0.2
-    matte_high: float = 0.8
-    neck_margin: float = 0.1
-    cut_ramp: float = 1 / 128
-    min_face_frames: int = 10
+    size: ImageSide = 512
+    start: NonNegativeInt = 0
+    stop: PositiveInt | None = None
+    stride: PositiveInt = 1
+    max_frames: PositiveInt | None = None
+    detect_width: Annotated[int, Field(ge=64, le=4096)] = 640
+    min_detection_confidence: Probability = 0.5
+    head_top: Growth = 0.6
+    head_bottom: Growth = 0.4
+    head_side: Growth = 0.35
+    outlier_percentile: Annotated[float, Field(ge=0, lt=50)] = 2.0
+    min_tracking_confidence: Probability = 0.5
+    matte_radius: Share = 1 / 128
+    matte_eps: Annotated[float, Field(gt=0, le=1)] = 1e-3
+    matte_low: Share = 0.2
+    matte_high: Share = 0.8
+    neck_margin: Growth = 0.1
+    cut_ramp: Share = 1 / 128
+    min_face_frames: PositiveInt = 10
+
+    def __post_init__(self) -> None:
+        if self.stop is not None and self.stop <= self.start:
+            raise ValueError(f"the stop frame ({self.stop}) must come after the start frame ({self.start})")
+        if self.matte_low >= self.matte_high:
+            raise ValueError(f"matte_low ({self.matte_low}) must be below matte_high ({self.matte_high})")
 
 
 # ---------------------------------------------------------------------------------------------- the crop

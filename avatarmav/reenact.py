@@ -25,7 +25,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Literal
 
 import cv2
 import numpy as np
@@ -33,43 +33,43 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from .argtypes import add_rendering_options, positive_int
-from .dataset import TrackedDataset, load_dataset
-from .errors import AvatarMavError, DatasetError, RunError
-from .fileio import atomic_path
+from .argtypes import add_rendering_options, finite_float, positive_int
+from .dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
+from .errors import AvatarMavError, OutputError, RunError
+from .fileio import atomic_path, check_output_file, require_writable
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
-from .render import render_image
+from .render import render_image, require_render_memory
 from .tracking import FaceModel
-from .train import RunConfig, load_avatar, resolve_device
+from .train import RunConfig, load_run, resolve_device
+from .validation import PositiveInt, config
 from .video import write_video
 
-FACE_MODEL_FILE = "face_model.npz"
 # Transferred coefficients are clipped to this many standard deviations of the avatar's own coefficients over
 # its video: further out is far from anything the avatar was trained on.
 THETA_LIMIT = 4.0
 TRANSFER_RIDGE = 1e-3  # relative to the mean squared norm of the avatar's basis vectors
 
 
-@dataclass
+@config
 class RenderConfig:
     """Settings shared by every render: output size, quality, device, extra PNGs."""
 
-    resolution: int | None = None  # output width; None: the run's final training width
-    samples: int | None = None  # samples per ray; None: the run's training samples
+    resolution: PositiveInt | None = None  # output width; None: the run's final training width
+    samples: PositiveInt | None = None  # samples per ray; None: the run's training samples
     device: str = "auto"
     png_dir: Path | None = None  # also write every frame as PNG here
     progress: bool = True
 
 
-@dataclass
+@config
 class DriveConfig(RenderConfig):
     """Settings of :func:`render_driven`."""
 
-    frames: str | None = None  # "eval" | "all"; None: "eval" for self reenactment, "all" for another driver
+    frames: Literal["eval", "all"] | None = None  # None: "eval" for self reenactment, "all" for another driver
     head_motion: bool | None = None  # None: True for self reenactment (own poses), False for another driver
     side_by_side: bool = False  # the driver's ground-truth frame on the left, resized to the render's size
-    max_frames: int | None = None  # render only the first this many of the selected frames
+    max_frames: PositiveInt | None = None  # render only the first this many of the selected frames
 
 
 # ---------------------------------------------------------------------------------------------- poses
@@ -187,11 +187,7 @@ class Avatar:
     @staticmethod
     def load(run_dir: Path, device: str = "auto", samples: int | None = None, progress: bool = True) -> "Avatar":
         dev = resolve_device(device)
-        config, field, _ = load_avatar(Path(run_dir), dev)
-        try:
-            dataset = load_dataset(Path(config.dataset), progress=progress)
-        except DatasetError as exc:
-            raise RunError(f"cannot load the dataset of run {run_dir}: {exc}") from None
+        config, field, _, dataset = load_run(Path(run_dir), dev, progress)
         pose = dataset_mean_pose(dataset, dataset.train_indices)
         return Avatar(config, field, dataset, pose, samples or config.train.samples_per_ray, dev)
 
@@ -209,7 +205,9 @@ class Avatar:
                 f"resolution {resolution} is not possible: it must be positive and at most the avatar dataset's "
                 f"own width, {native} px"
             )
-        return self.dataset.intrinsics_at(resolution)
+        intr = self.dataset.intrinsics_at(resolution)
+        require_render_memory(self.field, intr, self.samples)
+        return intr
 
     def expression(self, spec: str | int | torch.Tensor | None) -> torch.Tensor:
         """``(E,)`` expression: None or ``"neutral"`` (zeros), a frame index of the avatar's dataset, or theta."""
@@ -241,9 +239,12 @@ def _write_frames(
     frames: Iterable[tuple[int, np.ndarray]], count: int, out_path: Path, fps: float, cfg: RenderConfig
 ) -> dict:
     """Render (lazily, through ``frames``: ``(index, H x W x 3 uint8)`` pairs) into an mp4 and optional PNGs."""
-    png_dir = Path(cfg.png_dir) if cfg.png_dir is not None else None
+    png_dir = cfg.png_dir
     if png_dir is not None:
+        if png_dir.exists() and not png_dir.is_dir():
+            raise OutputError(f"the PNG folder {png_dir} is a file")
         png_dir.mkdir(parents=True, exist_ok=True)
+        require_writable(png_dir)
     bar = tqdm(total=count, desc="rendering", unit="frame", disable=not cfg.progress)
 
     def stream() -> Iterator[np.ndarray]:
@@ -263,11 +264,10 @@ def _write_frames(
             "out": str(out_path)}
 
 
-def _check_out(out_path: Path) -> Path:
-    out_path = Path(out_path)
-    if out_path.suffix.lower() != ".mp4":
-        raise AvatarMavError(f"the output {out_path} must be an .mp4 file")
-    return out_path
+def _check_angles(yaw: float, pitch: float) -> None:
+    """Yaw within a half turn each way, pitch within a quarter (beyond, the views repeat or flip over)."""
+    if not (math.isfinite(yaw) and abs(yaw) <= 180 and math.isfinite(pitch) and abs(pitch) <= 90):
+        raise AvatarMavError(f"yaw must be within +-180 and pitch within +-90 degrees, got {yaw:g} and {pitch:g}")
 
 
 # ---------------------------------------------------------------------------------------------- driving
@@ -276,8 +276,6 @@ def _check_out(out_path: Path) -> Path:
 def _frame_selection(driver: TrackedDataset, frames: str) -> list[int]:
     if frames == "all":
         return list(range(driver.num_frames))
-    if frames != "eval":
-        raise AvatarMavError(f"frames must be 'eval' or 'all', got {frames!r}")
     if not driver.eval_indices:
         raise AvatarMavError("the driving dataset holds no held-out frames (eval_fraction 0): use frames 'all'")
     return driver.eval_indices
@@ -314,7 +312,7 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``, ``expressions`` (``own``, ``face models`` or
     ``passed through``) and ``head_motion``.
     """
-    out_path = _check_out(out_path)
+    out_path = check_output_file(out_path, ".mp4")
     avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
     same = Path(drive_dataset_dir).resolve() == avatar.dataset_dir.resolve()
@@ -351,6 +349,7 @@ def render_view(
 ) -> torch.Tensor:
     """``(H, W, 3)`` render from a free camera: yaw and pitch in degrees about the canonical origin, relative
     to the mean pose (:func:`view_pose`); expression as :meth:`Avatar.expression`."""
+    _check_angles(yaw, pitch)
     avatar = Avatar.load(run_dir, device, samples, progress=False)
     pose = view_pose(avatar.mean_pose, yaw, pitch)
     return avatar.render(avatar.intrinsics(resolution), pose, avatar.expression(expression))
@@ -362,9 +361,10 @@ def render_orbit(
 ) -> dict:
     """An mp4 of ``frames`` views sweeping around the head (:func:`orbit_angles`) at one expression, at the
     avatar dataset's fps. Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``."""
-    out_path = _check_out(out_path)
+    out_path = check_output_file(out_path, ".mp4")
     if frames < 1:
         raise AvatarMavError(f"an orbit needs at least one frame, got {frames}")
+    _check_angles(yaw_degrees, pitch_degrees)
     avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
     theta = avatar.expression(expression)
@@ -424,9 +424,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         "frame on the left")
     parser.add_argument("--max-frames", type=positive_int, help="with --drive: render only the first N of "
                         "those frames")
-    parser.add_argument("--yaw", type=float, help="with --orbit: yaw amplitude (default: 30), with --view: yaw "
+    parser.add_argument("--yaw", type=finite_float, help="with --orbit: yaw amplitude (default: 30), with --view: yaw "
                         "(default: 0), degrees; positive shows the head's left side")
-    parser.add_argument("--pitch", type=float, help="with --orbit: pitch amplitude (default: 10), with --view: "
+    parser.add_argument("--pitch", type=finite_float, help="with --orbit: pitch amplitude (default: 10), with --view: "
                         "pitch (default: 0), degrees; positive looks from above")
     parser.add_argument("--expression", help="with --orbit or --view: 'neutral' (default) or a frame index of the "
                         "avatar's dataset")
@@ -436,9 +436,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    if out.suffix.lower() != ".png":
-        raise AvatarMavError(f"--view writes one image: --out must be a .png file, got {out}")
+    out = check_output_file(Path(args.out), ".png")
     if args.png_dir is not None:
         raise AvatarMavError("--png-dir cannot be used with --view (--out is the PNG)")
     image = render_view(Path(args.run), args.yaw or 0.0, args.pitch or 0.0, _orbit_expression(args.expression),
@@ -468,7 +466,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         raise AvatarMavError(f"{', '.join(given)} cannot be used with {modes[0]}")
     if args.view:
         return _cmd_view(args)
-    common = {"resolution": args.resolution, "samples": args.samples, "device": args.device, "png_dir": args.png_dir}
+    common = {"resolution": args.resolution, "samples": args.samples, "device": args.device,
+              "png_dir": None if args.png_dir is None else Path(args.png_dir)}
     if args.orbit:
         report = render_orbit(
             Path(args.run), Path(args.out), RenderConfig(**common), expression=_orbit_expression(args.expression),

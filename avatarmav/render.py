@@ -12,6 +12,14 @@ import torch
 
 from .geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
 from .model import AvatarField
+from .model.field import sample_bytes
+from .resources import require_memory
+
+SEGMENT = 16  # samples per ray evaluated together by the early-stopping renderer
+CHUNK = 8192  # rays per pass of a full-image render
+# Per pixel of a full-image render: its ray (origin view, direction, near, far, hit), colour, alpha, depth
+PIXEL_BYTES = 64
+DISTANCE_BYTES = 16  # per sample of a chunk's rays: its distance, interval and their segment copies
 
 
 @dataclass
@@ -147,7 +155,7 @@ def render_rays(
 @torch.no_grad()
 def render_rays_early_stop(
     field: AvatarField, rays: Rays, expression: torch.Tensor, n_samples: int, min_transmittance: float = 1e-3,
-    segment: int = 16, skip_empty: bool = True,
+    segment: int = SEGMENT, skip_empty: bool = True,
 ) -> RenderOutput:
     """:func:`render_rays` (bin-centre samples, no gradients) front to back in segments of ``segment``
     samples, dropping a ray once its transmittance is below ``min_transmittance`` (early ray termination).
@@ -187,7 +195,7 @@ def render_image(
     pose: HeadPose,
     expression: torch.Tensor,
     n_samples: int = 64,
-    chunk: int = 8192,
+    chunk: int = CHUNK,
     fast: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Render a full ``intr.height x intr.width`` image in chunks of rays (bounded memory).
@@ -212,3 +220,19 @@ def render_image(
             out = render_rays(field, rays[idx], expression, n_samples, skip_empty=False)
         rgb[idx], alpha[idx], depth[idx] = out.rgb, out.alpha, out.depth
     return {"rgb": rgb.view(h, w, 3), "alpha": alpha.view(h, w), "depth": depth.view(h, w)}
+
+
+def render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = CHUNK) -> int:
+    """Bytes :func:`render_image` needs for one image: its pixels' rays and results, and a chunk's sample
+    distances with a segment of samples through the field (:func:`~avatarmav.model.field.sample_bytes`)."""
+    pixels = intr.width * intr.height
+    rays = min(chunk, pixels)
+    per_ray = n_samples * DISTANCE_BYTES + min(SEGMENT, n_samples) * sample_bytes(field.cfg)
+    return pixels * PIXEL_BYTES + rays * per_ray
+
+
+def require_render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = CHUNK) -> None:
+    """Refuse a render whose :func:`render_memory` does not fit the field's device."""
+    require_memory(render_memory(field, intr, n_samples, chunk),
+                   f"rendering {intr.width}x{intr.height} px with {n_samples} samples per ray",
+                   field.bbox_min.device, "lower --samples or --resolution")

@@ -21,11 +21,15 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+from pydantic import ConfigDict, with_config
+from typing_extensions import NotRequired, TypedDict
 
-from .dataset import TrackedDataset, load_dataset
-from .errors import DatasetError, RunError, VideoError
-from .fileio import atomic_path
+from .dataset import CONTACT_SHEET_FILE, OVERLAY_FILE, PREPROCESS_REPORT_FILE, TrackedDataset, load_dataset
+from .errors import AvatarMavError, DatasetError, RunError, VideoError
+from .fileio import atomic_path, check_output_file, read_file
+from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE, SUMMARY_FILE
 from .train import load_run_config, read_metrics
+from .validation import parse_json
 
 STILLS = 6
 STILL_HEIGHT = 192
@@ -44,32 +48,88 @@ figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { 
 # ---------------------------------------------------------------------------------------------- reading
 
 
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+# What the report reads of the stages' files (more fields may be there). A file that does not fit is shown
+# as damaged, in place of its section.
+READS = ConfigDict(strict=True, allow_inf_nan=False, extra="ignore")
+
+
+@with_config(READS)
+class EvalSummary(TypedDict):
+    psnr: float
+    ssim: float
+    mse: float
+    lpips: float | None
+    lpips_unavailable: NotRequired[str]
+    frames: int
+    resolution: int
+    render_ms_per_frame: float
+    step: int
+
+
+@with_config(READS)
+class Reprojection(TypedDict):
+    median: float
+    p95: float
+
+
+@with_config(READS)
+class PreprocessReport(TypedDict):
+    frames_in: int
+    frames_kept: int
+    reprojection_px: Reprojection
+    seconds: dict[str, float]
+
+
+@with_config(READS)
+class RenderEntry(TypedDict):
+    caption: str
+    ms_per_frame: float | None
+
+
+def _read_part(path: Path, kind, problems: list[str]):
+    """The JSON in ``path`` once checked as ``kind``; None when it is absent, or damaged (then named in
+    ``problems``)."""
+    if not path.exists():
         return None
+    try:
+        data = read_file(path, AvatarMavError, max_bytes=1 << 26)
+        parse_json(kind, data, str(path), AvatarMavError)
+    except AvatarMavError as exc:
+        problems.append(str(exc))
+        return None
+    return json.loads(data)  # all of it, for the page's embedded data
 
 
 def _existing(path: Path) -> str | None:
     return str(path) if path.exists() else None
 
 
-def _frame_psnr(path: Path) -> list[float]:
+def _frame_psnr(path: Path, problems: list[str]) -> list[float]:
     if not path.exists():
         return []
-    with open(path, newline="") as f:
-        return [float(row["psnr"]) for row in csv.DictReader(f)]
+    try:
+        with open(path, newline="") as f:
+            values = [float(row["psnr"]) for row in csv.DictReader(f)]
+    except (OSError, KeyError, TypeError, ValueError, UnicodeDecodeError, csv.Error):
+        problems.append(f"{path} is damaged: its psnr column cannot be read")
+        return []
+    if not all(np.isfinite(values)):
+        problems.append(f"{path} holds a PSNR that is not a finite number")
+        return []
+    return values
 
 
 def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray]:
     """The original video frames behind dataset frames ``picks``, or [] when the video is not readable."""
     from .video import read_frames
 
-    source = dataset.extra.get("source", {})
-    if source.get("kind") != "video" or not Path(source.get("video", "")).exists():
+    source = dataset.extra.get("source")
+    frames = source.get("frames") if isinstance(source, dict) else None
+    if not (source.get("kind") == "video" and isinstance(source.get("video"), str) and Path(source["video"]).exists()
+            and isinstance(frames, list) and len(frames) == dataset.num_frames
+            and all(isinstance(f, int) and not isinstance(f, bool) and f >= 0 for f in frames)):
         return []
-    wanted = {source["frames"][i] for i in picks}
+    wanted = {frames[i] for i in picks}
     try:
         return [rgb for index, rgb in read_frames(Path(source["video"]), 0, max(wanted) + 1) if index in wanted]
     except VideoError:
@@ -77,18 +137,25 @@ def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray
 
 
 def gather(run_dir: Path) -> dict:
-    """Everything the report shows, as plain data (paths as strings). Raises RunError for a non-run folder."""
-    from .pipeline import RENDER_INDEX, RENDERS_DIR, stage_timings
+    """Everything the report shows, as plain data (paths as strings). Raises RunError for a non-run folder or
+    a damaged config or metrics file; other damaged files are listed under ``problems``."""
+    from .pipeline import stage_timings
 
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
     data_dir = Path(config.dataset)
     metrics = read_metrics(run_dir)
-    eval_dir = run_dir / "eval"
+    eval_dir = run_dir / EVAL_DIR
     renders = run_dir / RENDERS_DIR
-    index = _read_json(renders / RENDER_INDEX) or {}
+    problems: list[str] = []
+    index = _read_part(renders / RENDER_INDEX, dict[str, RenderEntry], problems) or {}
     videos = [{"file": str(p), "caption": index.get(p.name, {}).get("caption", p.stem),
                "ms_per_frame": index.get(p.name, {}).get("ms_per_frame")} for p in sorted(renders.glob("*.mp4"))]
+    try:
+        stages = stage_timings(run_dir)
+    except AvatarMavError as exc:
+        stages = None
+        problems.append(str(exc))
     return {
         "run": str(run_dir.resolve()),
         "dataset": str(data_dir),
@@ -100,14 +167,15 @@ def gather(run_dir: Path) -> dict:
             "held_out": [{"time_s": m["time_s"], "step": m["step"], "psnr": m["eval_psnr"]}
                          for m in metrics if "eval_psnr" in m],
         },
-        "eval": _read_json(eval_dir / "summary.json"),
-        "eval_frame_psnr": _frame_psnr(eval_dir / "frames.csv"),
-        "comparison": _existing(eval_dir / "comparison.png"),
-        "preprocess": _read_json(data_dir / "report.json"),
-        "contact_sheet": _existing(data_dir / "contact_sheet.png"),
-        "overlay": _existing(data_dir / "overlay.mp4"),
+        "eval": _read_part(eval_dir / SUMMARY_FILE, EvalSummary, problems),
+        "eval_frame_psnr": _frame_psnr(eval_dir / FRAMES_FILE, problems),
+        "comparison": _existing(eval_dir / COMPARISON_FILE),
+        "preprocess": _read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
+        "contact_sheet": _existing(data_dir / CONTACT_SHEET_FILE),
+        "overlay": _existing(data_dir / OVERLAY_FILE),
         "videos": videos,
-        "stages": stage_timings(run_dir),
+        "stages": stages,
+        "problems": problems,
     }
 
 
@@ -273,13 +341,19 @@ def render_html(data: dict) -> str:
         ("Run configuration", f"<pre>{html.escape(json.dumps(data['config'], indent=2))}</pre>"),
     ]
     body = "".join(f"<h2>{title}</h2>{content}" for title, content in sections)
-    embedded = json.dumps(data).replace("</", "<\\/")
+    problems = "".join(MISSING.format(html.escape(p)) for p in data["problems"])
     return (
         f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>avatarmav report</title>'
         f"<style>{STYLE}</style></head><body><h1>avatarmav report</h1>"
-        f'<p class="lead">Run <code>{html.escape(data["run"])}</code>. {lead}</p>{body}'
-        f'<script type="application/json" id="report-data">{embedded}</script></body></html>\n'
+        f'<p class="lead">Run <code>{html.escape(data["run"])}</code>. {lead}</p>{problems}{body}'
+        f'<script type="application/json" id="report-data">{script_json(data)}</script></body></html>\n'
     )
+
+
+def script_json(data) -> str:
+    """``data`` as JSON that is safe inside a ``<script>`` element: without ``<``, ``>`` or ``&`` (written as
+    JSON escapes), no text in it can end the element, or open a comment that would swallow the page."""
+    return json.dumps(data).replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
 def write_report(run_dir: Path, out_path: Path | None = None) -> Path:
@@ -287,9 +361,7 @@ def write_report(run_dir: Path, out_path: Path | None = None) -> Path:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"{run_dir} is not a folder")
-    out_path = Path(out_path) if out_path is not None else run_dir / "report.html"
-    if out_path.suffix.lower() not in (".html", ".htm"):
-        raise RunError(f"the report {out_path} must be an .html file")
+    out_path = check_output_file(out_path if out_path is not None else run_dir / REPORT_FILE, ".html")
     page = render_html(gather(run_dir))
     with atomic_path(out_path) as tmp:
         tmp.write_text(page, encoding="utf-8")

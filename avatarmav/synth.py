@@ -14,37 +14,45 @@ camera, while the head turns and nods.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
+from typing import Annotated
 
 import torch
+from pydantic import Field
 from tqdm import tqdm
 
-from .dataset import DEFAULT_EVAL_FRACTION, TrackedDataset
-from .fileio import check_writable
+from .dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION, TrackedDataset
+from .fileio import check_output_folder
 from .geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid
 from .render import composite, frame_rays, sample_along_rays
+from .resources import require_memory, require_space
+from .validation import FieldOfView, Fraction, ImageSide, Seed, config
 
 BBOX_MIN = (-1.2, -1.3, -1.2)
 BBOX_MAX = (1.2, 1.3, 1.2)
 ACTIVE_COEFFICIENTS = 4  # theta_0..theta_3 act on the scene, the rest do not
 
 
-@dataclass
+Degrees = Annotated[float, Field(ge=0, le=60)]
+
+
+@config
 class SynthConfig:
     """Settings of ``avatarmav synth``."""
 
-    frames: int = 100
-    size: int = 128  # square image side, pixels
-    expression_dim: int = 32
-    fov_degrees: float = 30.0
-    camera_distance: float = 4.5
-    max_yaw_degrees: float = 20.0
-    max_pitch_degrees: float = 10.0
-    samples: int = 128  # ray-marching samples per ray for the ground truth
-    fps: float = 25.0
-    seed: int = 0
-    eval_fraction: float = DEFAULT_EVAL_FRACTION
+    frames: Annotated[int, Field(ge=1, le=100_000)] = 100
+    size: ImageSide = 128  # square image side, pixels
+    expression_dim: Annotated[int, Field(ge=ACTIVE_COEFFICIENTS, le=1024)] = 32
+    fov_degrees: FieldOfView = 30.0
+    # outside the box (its corners are 2.2 units from the origin), close enough to fill the frame
+    camera_distance: Annotated[float, Field(ge=2.5, le=100)] = 4.5
+    max_yaw_degrees: Degrees = 20.0
+    max_pitch_degrees: Degrees = 10.0
+    samples: Annotated[int, Field(ge=1, le=4096)] = 128  # ray-marching samples per ray for the ground truth
+    fps: Annotated[float, Field(gt=0, le=1000)] = 25.0
+    seed: Seed = 0
+    eval_fraction: Fraction = DEFAULT_EVAL_FRACTION
 
 
 def _ellipsoid_sdf(p: torch.Tensor, centre, radii) -> torch.Tensor:
@@ -117,25 +125,43 @@ def synth_motion(cfg: SynthConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     return expressions, rotations, translations
 
 
+RENDER_CHUNK = 4096  # rays per pass of the ground-truth renderer
+SCENE_BYTES_PER_SAMPLE = 400  # points, density, colour and the blobs' temporaries: twice the 200 measured
+
+
 @torch.no_grad()
 def render_scene(intr: Intrinsics, pose: HeadPose, theta: torch.Tensor, samples: int) -> torch.Tensor:
-    """Ground-truth ``(H, W, 4)`` uint8 RGBA frame of the analytic scene, composited over white."""
+    """Ground-truth ``(H, W, 4)`` uint8 RGBA frame of the analytic scene, composited over white (in chunks of
+    :data:`RENDER_CHUNK` rays: the memory does not grow with the image)."""
     bbox_min, bbox_max = torch.tensor(BBOX_MIN), torch.tensor(BBOX_MAX)
     rays, hit = frame_rays(intr, pose, pixel_grid(intr.height, intr.width), bbox_min, bbox_max)
     rgba = torch.ones(intr.height * intr.width, 4)
     rgba[:, 3] = 0.0
-    rays = rays[hit]
-    t, deltas = sample_along_rays(rays.near, rays.far, samples, stratified=False)
-    points = rays.origins[:, None] + t[..., None] * rays.dirs[:, None]
-    density, colour = scene_density_colour(points.reshape(-1, 3), theta)
-    rgb, alpha, _ = composite(colour.view(*t.shape, 3), density.view(t.shape), deltas)
-    rgba[hit] = torch.cat([rgb, alpha[:, None]], dim=-1)
+    hit_index = hit.nonzero().squeeze(-1)
+    for start in range(0, len(hit_index), RENDER_CHUNK):
+        index = hit_index[start : start + RENDER_CHUNK]
+        part = rays[index]
+        t, deltas = sample_along_rays(part.near, part.far, samples, stratified=False)
+        points = part.origins[:, None] + t[..., None] * part.dirs[:, None]
+        density, colour = scene_density_colour(points.reshape(-1, 3), theta)
+        rgb, alpha, _ = composite(colour.view(*t.shape, 3), density.view(t.shape), deltas)
+        rgba[index] = torch.cat([rgb, alpha[:, None]], dim=-1)
     return (rgba.view(intr.height, intr.width, 4) * 255).round().byte()
 
 
+def synthetic_memory(cfg: SynthConfig) -> int:
+    """Bytes :func:`make_synthetic_dataset` needs: the frames, one frame's rays and a chunk's samples."""
+    pixels = cfg.size * cfg.size
+    return 4 * pixels * cfg.frames + 80 * pixels + RENDER_CHUNK * cfg.samples * SCENE_BYTES_PER_SAMPLE
+
+
+def _require_memory(cfg: SynthConfig) -> None:
+    require_memory(synthetic_memory(cfg), f"a synthetic dataset of {cfg.frames} frames at {cfg.size} px",
+                   torch.device("cpu"), "lower --frames or --size")
+
+
 def make_synthetic_dataset(cfg: SynthConfig, progress: bool = True) -> TrackedDataset:
-    if cfg.expression_dim < ACTIVE_COEFFICIENTS:
-        raise ValueError(f"the synthetic scene needs expression_dim >= {ACTIVE_COEFFICIENTS}")
+    _require_memory(cfg)
     focal = 0.5 * cfg.size / math.tan(math.radians(cfg.fov_degrees) / 2)
     intr = Intrinsics(focal, focal, cfg.size / 2, cfg.size / 2, cfg.size, cfg.size)
     expressions, rotations, translations = synth_motion(cfg)
@@ -161,5 +187,8 @@ def make_synthetic_dataset(cfg: SynthConfig, progress: bool = True) -> TrackedDa
 
 
 def write_synthetic_dataset(cfg: SynthConfig, out: Path, overwrite: bool = False, progress: bool = True) -> None:
-    check_writable(out, overwrite)
+    check_output_folder(out, DATASET_FOLDER, overwrite)
+    _require_memory(cfg)
+    # PNGs of a smooth synthetic head: about a byte per pixel; 4 is an upper bound
+    require_space(Path(out).parent, 4 * cfg.size * cfg.size * cfg.frames, f"a synthetic dataset of {cfg.frames} frames")
     make_synthetic_dataset(cfg, progress).save(out, overwrite=overwrite)

@@ -21,13 +21,16 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Annotated
 
 import cv2
 import numpy as np
+from pydantic import Field
 from scipy.interpolate import RBFInterpolator
 from tqdm import tqdm
 
 from .errors import AvatarMavError
+from .validation import PositiveInt, Seed, config
 from .video import write_video
 
 # mediapipe FaceMesh contours (the topology is fixed), each listed from one corner to the other.
@@ -45,21 +48,26 @@ FOREHEAD, CHIN = 10, 152
 IRIS_START = 468  # 468..477: iris points, left to the warp (they sit under the lids)
 
 
-@dataclass
+FaceShare = Annotated[float, Field(ge=0, le=0.5)]  # of the face's height
+Turn = Annotated[float, Field(ge=0, le=30)]  # degrees: farther, the warp of a photograph tears
+
+
+@config
 class TalkingConfig:
     """Settings of the built-in clip. Amplitudes are in face heights (forehead to chin) or degrees."""
 
-    seed: int = 0
-    seconds: float = 8.0
-    fps: float = 25.0
-    jaw_drop: float = 0.12  # at a fully open mouth
-    brow_lift: float = 0.06
-    smile_width: float = 0.05
-    blink_closure: float = 0.85  # share of the lid gap closed at the bottom of a blink (1 would fold the warp)
-    yaw_degrees: float = 8.0
-    pitch_degrees: float = 5.0
-    roll_degrees: float = 3.0
-    grid_step: int = 4  # the warp is evaluated every grid_step pixels and interpolated between
+    seed: Seed = 0
+    seconds: Annotated[float, Field(gt=0, le=600)] = 8.0  # at most 10 minutes: a portrait clip
+    fps: Annotated[float, Field(gt=0, le=120)] = 25.0
+    jaw_drop: FaceShare = 0.12  # at a fully open mouth
+    brow_lift: FaceShare = 0.06
+    smile_width: FaceShare = 0.05
+    # share of the lid gap closed at the bottom of a blink (1 would fold the warp)
+    blink_closure: Annotated[float, Field(ge=0, lt=1)] = 0.85
+    yaw_degrees: Turn = 8.0
+    pitch_degrees: Turn = 5.0
+    roll_degrees: Turn = 3.0
+    grid_step: PositiveInt = 4  # the warp is evaluated every grid_step pixels and interpolated between
 
 
 @dataclass

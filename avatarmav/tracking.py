@@ -24,11 +24,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
+from pydantic import Field
 
+from .errors import DatasetError
+from .fileio import load_arrays
 from .geometry import Intrinsics, axis_angle_to_matrix
+from .validation import FieldOfView, NonNegativeFloat, NonNegativeInt, PositiveFloat, config
 
 N_LANDMARKS = 478
 # Landmarks of mediapipe's face mesh that hardly move with expression: forehead, nose bridge and tip, temples,
@@ -42,17 +47,17 @@ CHIN, FOREHEAD = 152, 10
 FACE_HALF_WIDTH = 0.75  # head units from the face centre to a face side: the head then spans about [-1, 1]
 
 
-@dataclass
+@config
 class TrackingConfig:
     """Settings of the tracker; ``fov_degrees`` is the horizontal field of view of the square crop."""
 
-    expression_dim: int = 32
-    fov_degrees: float = 20.0
-    iterations: int = 300
-    learning_rate: float = 0.01
-    smoothness: float = 1.0  # scales the temporal second-difference penalties below
-    basis_regulariser: float = 10.0  # keeps the refined basis and neutral close to their PCA start
-    huber_px: float = 2.0  # robust loss: errors beyond this many pixels count linearly
+    expression_dim: Annotated[int, Field(ge=1, le=256)] = 32
+    fov_degrees: FieldOfView = 20.0
+    iterations: NonNegativeInt = 300
+    learning_rate: Annotated[float, Field(gt=0, le=1)] = 0.01
+    smoothness: NonNegativeFloat = 1.0  # scales the temporal second-difference penalties below
+    basis_regulariser: NonNegativeFloat = 10.0  # keeps the refined basis and neutral close to their PCA start
+    huber_px: PositiveFloat = 2.0  # robust loss: errors beyond this many pixels count linearly
 
 
 @dataclass
@@ -76,8 +81,16 @@ class FaceModel:
 
     @staticmethod
     def load(path: Path) -> "FaceModel":
-        with np.load(path) as data:
-            return FaceModel(neutral=data["neutral"], basis=data["basis"])
+        """Read a saved model, checked: ``(478, 3)`` neutral, ``(E, 478, 3)`` basis, finite numbers (nothing is
+        unpickled). Raises DatasetError naming the problem."""
+        arrays = load_arrays(path, ("neutral", "basis"), DatasetError)
+        neutral, basis = arrays["neutral"], arrays["basis"]
+        if neutral.shape != (N_LANDMARKS, 3) or basis.ndim != 3 or basis.shape[1:] != (N_LANDMARKS, 3):
+            raise DatasetError(f"{path} is not a face model: neutral {list(neutral.shape)} and basis "
+                               f"{list(basis.shape)}, expected [{N_LANDMARKS}, 3] and [E, {N_LANDMARKS}, 3]")
+        if not (np.isfinite(neutral).all() and np.isfinite(basis).all()):
+            raise DatasetError(f"{path} holds NaN or infinite values")
+        return FaceModel(neutral=neutral, basis=basis)
 
 
 @dataclass

@@ -59,7 +59,7 @@ def test_user_mistakes_get_one_line_errors(tmp_path, tiny_dataset):
     not_a_dataset = tmp_path / "empty"
     not_a_dataset.mkdir()
     assert_user_error(run_cli("train", not_a_dataset, tmp_path / "run"), "dataset.json", "not a tracked dataset")
-    assert_user_error(run_cli("train", "--resume", tmp_path / "missing-run"), "not a run folder")
+    assert_user_error(run_cli("train", "--resume", tmp_path / "missing-run"), "run folder", "does not exist")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--preset", "gpu"), "invalid choice")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--iterations", "0"), "positive")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--precision", "half"), "invalid choice")

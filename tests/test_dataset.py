@@ -221,8 +221,10 @@ ERROR_CASES = {
         f"missing {key}": (del_field(key), f"required field '{key}' is missing")
         for key in ("width", "height", "camera", "bbox_min", "bbox_max", "expression_dim", "frames")
     },
-    "zero width": (set_field("width", 0), "width and height must be positive integers"),
-    "float height": (set_field("height", 6.5), "width and height must be positive integers"),
+    "zero width": (set_field("width", 0), "width and height must be whole numbers from 1 to 8192"),
+    "float height": (set_field("height", 6.5), "width and height must be whole numbers"),
+    "boolean height": (set_field("height", True), "width and height must be whole numbers"),
+    "huge width": (set_field("width", 100000), "width and height must be whole numbers from 1 to 8192"),
     "camera not an object": (set_field("camera", [1, 2, 3, 4]), "'camera' must be an object"),
     "camera missing cy": (edit_meta(lambda m: m["camera"].pop("cy")), "camera.cy"),
     "negative focal": (edit_meta(lambda m: m["camera"].__setitem__("fx", -3.0)), "fx, fy must be positive"),
@@ -230,10 +232,14 @@ ERROR_CASES = {
     "bbox swapped": (edit_meta(lambda m: m.update(bbox_min=m["bbox_max"], bbox_max=m["bbox_min"])),
                      "bbox_max must be larger than bbox_min"),
     "bbox wrong length": (set_field("bbox_min", [0.0, 0.0]), r"bbox_min has shape \[2\], expected \[3\]"),
-    "expression_dim zero": (set_field("expression_dim", 0), "expression_dim must be a positive integer"),
+    "expression_dim zero": (set_field("expression_dim", 0), "expression_dim must be a whole number from 1"),
+    "focal length absurd": (edit_meta(lambda m: m["camera"].__setitem__("fx", 1e300)), "camera.fx contains NaN or inf"),
+    "principal point text": (edit_meta(lambda m: m["camera"].__setitem__("cx", "4")), "camera.cx is not a number"),
+    "bbox huge": (set_field("bbox_max", [1.0, 1.5, 1e5]), "bbox_max has a value beyond 10000"),
     "eval_fraction one": (set_field("eval_fraction", 1.0), r"eval_fraction must be in \[0, 1\)"),
     "eval_fraction negative": (set_field("eval_fraction", -0.1), r"eval_fraction must be in \[0, 1\)"),
-    "fps not a number": (set_field("fps", "fast"), "fps is not a list of numbers"),
+    "fps not a number": (set_field("fps", "fast"), "fps is not a number"),
+    "fps zero": (set_field("fps", 0), r"fps must be in \(0, 1000\]"),
     "empty frames": (set_field("frames", []), "'frames' must be a non-empty list"),
     "frames not a list": (set_field("frames", {"0": {}}), "'frames' must be a non-empty list"),
     "frame not an object": (edit_meta(lambda m: m["frames"].__setitem__(1, "frames/000001.png")),
@@ -271,7 +277,20 @@ ERROR_CASES = {
     "scale zero": (set_frame("scale", 0.0), "frame 1: scale must be positive"),
     "scale negative": (set_frame("scale", -1.5), "frame 1: scale must be positive"),
     "scale inf": (set_frame("scale", math.inf), "frame 1: scale contains NaN or infinity"),
+    "scale text": (set_frame("scale", "2"), "frame 1: scale is not a number"),
+    "scale boolean": (set_frame("scale", True), "frame 1: scale is not a number"),
+    "scale absurd": (set_frame("scale", 1e5), "frame 1: scale has a value beyond 10000"),
+    "translation behind the camera": (set_frame("translation", [0.0, 0.0, -5.0]),
+                                      "frame 1: translation z is -5: the head must be in front of the camera"),
+    "translation far away": (set_frame("translation", [0.0, 1e6, 5.0]), "frame 1: translation has a value beyond"),
+    "image outside the folder": (set_frame("image", "../outside.png"), "must be a path inside the dataset folder"),
+    "image absolute": (set_frame("image", "/etc/passwd"), "must be a path inside the dataset folder"),
     "expression inf": (set_frame("expression", [0.0, math.inf, 1.0]), "frame 1: expression contains NaN or infinity"),
+    # finite in float64, infinite in the float32 training computes in
+    "expression 1e300": (set_frame("expression", [0.0, 1e300, 1.0]), "frame 1: expression contains NaN or infinity"),
+    "expression beyond the limit": (set_frame("expression", [0.0, 250.0, 1.0]),
+                                    "frame 1: expression has a value beyond 100 in magnitude"),
+    "expression with a null": (set_frame("expression", [0.0, None, 1.0]), "frame 1: expression is not a list"),
     "expression too short": (set_frame("expression", [0.0, 1.0]),
                              "frame 1: expression has 2 coefficients but expression_dim is 3"),
     "expression too long": (set_frame("expression", [0.0, 1.0, 2.0, 3.0]),
@@ -339,13 +358,21 @@ def test_save_refuses_existing_folder(tmp_path):
 
 def test_save_overwrite_replaces_folder(tmp_path):
     root = saved(tmp_path, n=3)
-    (root / "stale.txt").write_text("left over")
     new = make_dataset(n=2, seed=1)
     new.save(root, overwrite=True)
     back = load_dataset(root, progress=False)
     assert torch.equal(back.images, new.images)
     assert sorted(p.name for p in (root / "frames").iterdir()) == ["000000.png", "000001.png"]
-    assert not (root / "stale.txt").exists()
+    assert hidden_entries(tmp_path) == []
+
+
+def test_save_overwrite_keeps_a_folder_with_files_it_did_not_make(tmp_path):
+    root = saved(tmp_path, n=3)
+    (root / "notes.txt").write_text("mine")
+    before = read_meta(root)
+    with pytest.raises(AvatarMavError, match=r"holds files avatarmav did not make \(notes.txt\)"):
+        make_dataset(n=2, seed=1).save(root, overwrite=True)
+    assert read_meta(root) == before and (root / "notes.txt").read_text() == "mine"
     assert hidden_entries(tmp_path) == []
 
 

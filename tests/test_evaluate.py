@@ -33,7 +33,7 @@ CPU = {"device": "cpu"}
 
 
 def train_run(dataset: Path, run: Path, train: TrainConfig) -> None:
-    config = RunConfig(dataset=str(dataset), preset="test", model=ModelConfig(motion="sum"), train=train)
+    config = RunConfig(dataset=str(dataset), preset="cpu", model=ModelConfig(motion="sum"), train=train)
     Trainer.create(dataset, run, config, torch.device("cpu")).train(progress=False)
 
 
@@ -194,7 +194,7 @@ def test_missing_run_folder(tmp_path):
 
 
 def test_run_without_checkpoint(dataset, tmp_path):
-    config = RunConfig(dataset=str(dataset), preset="test", train=TINY_TRAIN)
+    config = RunConfig(dataset=str(dataset), preset="cpu", train=TINY_TRAIN)
     Trainer.create(dataset, tmp_path / "run", config, torch.device("cpu"))
     with pytest.raises(RunError, match="has no checkpoint"):
         evaluate_run(tmp_path / "run", EvalConfig(**CPU))
@@ -202,7 +202,7 @@ def test_run_without_checkpoint(dataset, tmp_path):
 
 @pytest.mark.parametrize(
     "resolution, error",
-    [(32, "cannot evaluate at 32 px: the dataset is 24 px"), (0, "cannot evaluate at 0 px: .*positive"),
+    [(32, "cannot evaluate at 32 px: the dataset is 24 px"), (0, "resolution = 0: .*greater than or equal to 1"),
      (8, "cannot evaluate at 8 px: SSIM needs .*11 px")],
 )
 def test_impossible_resolutions(run, resolution, error):

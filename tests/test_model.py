@@ -262,7 +262,7 @@ def test_samples_named_by_ray_index_match_the_same_samples_in_ray_order(monkeypa
 
 
 def test_unknown_variant_is_refused():
-    with pytest.raises(ValueError, match="unknown motion variant"):
+    with pytest.raises(ValueError, match="motion = .warp.: Input should be .concat., .sum."):
         ModelConfig(motion="warp")
 
 

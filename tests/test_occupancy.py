@@ -229,7 +229,7 @@ def trained(tmp_path_factory):
     model = ModelConfig(motion="sum", appearance_resolution=32, occupancy_resolution=32)
     runs = {}
     for name, cfg in (("fast", train), ("plain", replace(train, occupancy=None))):
-        config = RunConfig(dataset=str(root / "data"), preset="test", model=model, train=cfg)
+        config = RunConfig(dataset=str(root / "data"), preset="cpu", model=model, train=cfg)
         trainer = Trainer.create(root / "data", root / name, config, torch.device("cpu"))
         trainer.train(progress=False)
         runs[name] = trainer

@@ -14,7 +14,7 @@ import torch
 from avatarmav.dataset import load_dataset
 from avatarmav.errors import AvatarMavError
 from avatarmav.model import ModelConfig
-from avatarmav.prepare import PrepareConfig, prepare_dataset
+from avatarmav.prepare import PrepareConfig, _check_fit, prepare_dataset
 from avatarmav.preprocess import PreprocessConfig
 from avatarmav.train import PRESETS, RunConfig, Trainer
 from avatarmav.video import probe_video, read_frames, write_video
@@ -156,5 +156,15 @@ def test_too_short_and_too_few_faces_fail_cleanly(tmp_path):
 def test_existing_output_is_not_replaced_without_overwrite(tmp_path):
     out = tmp_path / "dataset"
     out.mkdir()
+    (out / "notes.txt").write_text("mine")
     with pytest.raises(AvatarMavError, match="already exists"):
         prepare_dataset(tmp_path / "whatever.mp4", out, progress=False)
+
+
+def test_a_tracking_that_does_not_fit_is_refused():
+    good = np.r_[np.full(95, 0.5), np.full(5, 3.0)]  # a few hard frames are fine
+    _check_fit(good, 512, 20.0, "clip.mp4")
+    with pytest.raises(AvatarMavError, match=r"does not fit .* 18 px \(median\)"):
+        _check_fit(np.full(100, 18.0), 512, 20.0, "clip.mp4")
+    with pytest.raises(AvatarMavError, match=r"18236 px \(95th percentile\) in a 512 px crop.*--fov \(80 degrees"):
+        _check_fit(np.r_[np.full(90, 0.5), np.full(10, 18236.0)], 512, 80.0, "clip.mp4")

@@ -45,7 +45,7 @@ def trained(tmp_path_factory) -> tuple[Path, Path]:
     """(dataset, run) of an avatar trained for 150 iterations on the synthetic head."""
     root = tmp_path_factory.mktemp("reenact")
     write_synthetic_dataset(SYNTH, root / "data", progress=False)
-    config = RunConfig(dataset=str(root / "data"), preset="test", model=MODEL, train=TRAIN)
+    config = RunConfig(dataset=str(root / "data"), preset="cpu", model=MODEL, train=TRAIN)
     Trainer.create(root / "data", root / "run", config, torch.device("cpu")).train(progress=False)
     return root / "data", root / "run"
 
@@ -243,15 +243,15 @@ def test_face_models_drive_a_driver_with_other_expression_dims(trained, tmp_path
 def test_bad_arguments_give_clear_errors(trained, tmp_path):
     dataset, run = trained
     out = tmp_path / "out.mp4"
-    with pytest.raises(AvatarMavError, match="not a run folder"):
+    with pytest.raises(AvatarMavError, match="run folder .* does not exist"):
         render_driven(tmp_path / "no_run", dataset, out, DriveConfig(**CPU))
     with pytest.raises(AvatarMavError, match="does not exist"):
         render_driven(run, tmp_path / "no_data", out, DriveConfig(**CPU))
     with pytest.raises(AvatarMavError, match="at most the avatar dataset's own width, 24 px"):
         render_driven(run, dataset, out, DriveConfig(resolution=48, **CPU))
-    with pytest.raises(AvatarMavError, match="frames must be 'eval' or 'all'"):
+    with pytest.raises(AvatarMavError, match="frames = 'some': Input should be 'eval' or 'all'"):
         render_driven(run, dataset, out, DriveConfig(frames="some", **CPU))
-    with pytest.raises(AvatarMavError, match="must be an .mp4 file"):
+    with pytest.raises(AvatarMavError, match="must be a .mp4 file"):
         render_orbit(run, tmp_path / "out.gif", RenderConfig(**CPU))
     with pytest.raises(AvatarMavError, match="neither 'neutral' nor a frame index"):
         render_view(run, expression=99, device="cpu")

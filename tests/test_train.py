@@ -32,7 +32,7 @@ def synth_dataset(tmp_path_factory) -> Path:
 
 
 def make_trainer(dataset: Path, run: Path, train: TrainConfig, motion: str = "sum") -> Trainer:
-    config = RunConfig(dataset=str(dataset), preset="test", model=ModelConfig(motion=motion), train=train)
+    config = RunConfig(dataset=str(dataset), preset="cpu", model=ModelConfig(motion=motion), train=train)
     return Trainer.create(dataset, run, config, torch.device("cpu"))
 
 
@@ -89,8 +89,9 @@ def test_resume_drops_metrics_written_after_the_checkpoint(synth_dataset, tmp_pa
     trainer = make_trainer(synth_dataset, tmp_path / "run", replace(SMALL_TRAIN, iterations=20))
     trainer.train(progress=False)
     # As after a crash: lines beyond the checkpoint, and a line cut in half.
+    last = read_metrics(tmp_path / "run")[-1]
     with open(tmp_path / "run" / METRICS_FILE, "a") as f:
-        f.write(json.dumps({"step": 30, "loss": 0.1}) + "\n" + '{"step": 40, "lo')
+        f.write(json.dumps({**last, "step": 30}) + "\n" + '{"step": 40, "lo')
     resumed = Trainer.resume(tmp_path / "run", torch.device("cpu"))
     assert resumed.step == 20
     assert [m["step"] for m in read_metrics(tmp_path / "run")] == [10, 20]

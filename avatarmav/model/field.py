@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from pydantic import Field
 
+from ..validation import config
 from .encoding import encoded_dim, positional_encoding
 from .grids import grid_vertices, inside_box, multi_distance_sample, normalise_points, sample_blocks, sample_grid
 from .occupancy import OccupancyGrid
@@ -36,32 +38,60 @@ Precision = Literal["auto", "float32", "bfloat16"]
 PRECISIONS: tuple[str, ...] = ("auto", "float32", "bfloat16")
 
 
-@dataclass
+Width = Annotated[int, Field(ge=1, le=4096)]  # channels or MLP units
+Depth = Annotated[int, Field(ge=0, le=16)]  # hidden layers
+GridCells = Annotated[int, Field(ge=1, le=512)]  # cells per axis of a voxel grid
+
+
+@config
 class ModelConfig:
     """Model hyper-parameters; defaults are the paper's (section 4.1). Resolutions count cells per axis."""
 
     motion: MotionKind = "concat"
-    expression_dim: int = 32
-    appearance_channels: int = 4
-    appearance_resolution: int = 64
-    motion_channels: int = 2
-    motion_resolution: int = 16
-    interp_levels: int = 3  # K of K-distance interpolation
-    n_freqs: int = 4  # positional encoding frequencies, for features and view directions
-    mlp_width: int = 64
-    mlp_depth: int = 1  # hidden layers: the paper's "2-layer" MLPs are two linear layers (as the authors' code)
-    deform_mlp_width: int = 128  # the "mlp" ablation's deformation network: "4-layer", 128 units
-    deform_mlp_depth: int = 3
-    sum_offset_scale: float = 0.1  # the "sum" variant scales f_d's output, as the authors' code does
-    density_shift: float = -1.0  # sigma = softplus(raw + shift): a thin fog at start, no dead ReLU
-    occupancy_resolution: int = 64  # cells per axis of the empty-space-skipping grid (occupancy.py)
+    expression_dim: Annotated[int, Field(ge=1, le=1024)] = 32
+    appearance_channels: Width = 4
+    appearance_resolution: GridCells = 64
+    motion_channels: Width = 2
+    motion_resolution: GridCells = 16
+    interp_levels: Annotated[int, Field(ge=1, le=8)] = 3  # K of K-distance interpolation
+    n_freqs: Annotated[int, Field(ge=0, le=16)] = 4  # positional encoding frequencies (features, view directions)
+    mlp_width: Width = 64
+    mlp_depth: Depth = 1  # hidden layers: the paper's "2-layer" MLPs are two linear layers (as the authors' code)
+    deform_mlp_width: Width = 128  # the "mlp" ablation's deformation network: "4-layer", 128 units
+    deform_mlp_depth: Depth = 3
+    sum_offset_scale: Annotated[float, Field(gt=0, le=100)] = 0.1  # "sum" scales f_d's output (the authors' code)
+    density_shift: Annotated[float, Field(ge=-100, le=100)] = -1.0  # sigma = softplus(raw + shift): thin fog at start
+    occupancy_resolution: GridCells = 64  # cells per axis of the empty-space-skipping grid (occupancy.py)
     mlp_precision: Precision = "auto"  # the MLPs' matrix products (matmul_dtype)
 
     def __post_init__(self) -> None:
-        if self.motion not in MOTION_KINDS:
-            raise ValueError(f"unknown motion variant {self.motion!r}; choose one of {', '.join(MOTION_KINDS)}")
-        if self.mlp_precision not in PRECISIONS:
-            raise ValueError(f"unknown MLP precision {self.mlp_precision!r}; choose one of {', '.join(PRECISIONS)}")
+        step = 2 ** (self.interp_levels - 1)
+        for name in ("appearance_resolution", "motion_resolution"):
+            if getattr(self, name) % step:
+                raise ValueError(f"{name} ({getattr(self, name)}) must be a multiple of {step} for "
+                                 f"{self.interp_levels} interpolation levels")
+
+
+# Values per sample besides the features and activations: points, offsets, warped points, colour, density,
+# distances, weights and their gradients.
+SAMPLE_OVERHEAD_VALUES = 32
+
+
+def sample_bytes(cfg: ModelConfig) -> int:
+    """An upper estimate of the memory one ray sample takes in a training step (forward and backward): ten
+    bytes per value of its grid features, their encodings and the MLPs' hidden units. Measured peaks on a CPU
+    are 1.3 to 3.3 times lower for every motion variant and precision (``bench/memory.py``)."""
+    levels, freqs, hidden = cfg.interp_levels, cfg.n_freqs, cfg.mlp_width * cfg.mlp_depth
+    n_app = cfg.expression_dim + 1 if cfg.motion == "none" else 1
+    appearance = encoded_dim(n_app * cfg.appearance_channels * levels, freqs) + hidden + 4
+    motion = {
+        "concat": cfg.expression_dim * cfg.motion_channels * levels + hidden + 3,
+        "sum": encoded_dim(cfg.motion_channels * levels, freqs) + hidden + 3,
+        "mlp": encoded_dim(3, freqs) + cfg.deform_mlp_width * cfg.deform_mlp_depth + 3,
+        "direct": 3,
+        "none": 0,
+    }[cfg.motion]
+    return 10 * (appearance + motion + SAMPLE_OVERHEAD_VALUES)
 
 
 def matmul_dtype(precision: Precision, device: torch.device) -> torch.dtype:
@@ -380,3 +410,12 @@ def _pad_to(values: torch.Tensor, blocks: int) -> torch.Tensor:
 
 def _is_grid(name: str) -> bool:
     return name in ("appearance", "motion.basis", "motion.mean")
+
+
+def state_bytes(cfg: ModelConfig) -> tuple[int, int]:
+    """``(parameters, buffer bytes)`` of an :class:`AvatarField` built from ``cfg``, counted on PyTorch's meta
+    device: nothing is allocated, so a configuration can be costed before it is built."""
+    with torch.device("meta"):
+        field = AvatarField(cfg, torch.zeros(3, device="meta"), torch.ones(3, device="meta"))
+    buffers = sum(b.numel() * b.element_size() for b in field.buffers())
+    return sum(p.numel() for p in field.parameters()), buffers

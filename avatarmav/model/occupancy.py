@@ -21,12 +21,14 @@ skipped too, before the appearance grid and MLP (``AvatarField.forward``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from pydantic import Field
+
+from ..validation import NonNegativeInt, PositiveInt, Probability, config
 
 if TYPE_CHECKING:
     from .field import AvatarField
@@ -34,7 +36,7 @@ if TYPE_CHECKING:
 CHUNK = 65536  # points per pass when the grid is refreshed
 
 
-@dataclass
+@config
 class OccupancyConfig:
     """When and how the grid is kept during training (its resolution is the model's).
 
@@ -42,19 +44,19 @@ class OccupancyConfig:
     (Instant-NGP's threshold; the thin fog left there no longer renders, and training proceeds without it).
     """
 
-    min_opacity: float = 0.01
-    decay: float = 0.95  # of the running maxima, per update
-    update_every: int = 16  # training steps between updates
-    warmup: int = 128  # steps before the first update (the field starts as fog; the head has formed by then)
-    expressions: int = 4  # training expressions per update (for the offsets and the appearance MLP's input)
-    offset_resolution: int = 32  # cells per axis where offsets are measured
+    min_opacity: Probability = 0.01
+    decay: Annotated[float, Field(gt=0, le=1)] = 0.95  # of the running maxima, per update
+    update_every: PositiveInt = 16  # training steps between updates
+    warmup: NonNegativeInt = 128  # steps before the first update (the field starts as fog; the head has formed by then)
+    expressions: PositiveInt = 4  # training expressions per update (for the offsets and the appearance MLP's input)
+    offset_resolution: Annotated[int, Field(ge=1, le=256)] = 32  # cells per axis where offsets are measured
     # After `full_updates` updates each cell is measured in turn, every `explore_every`-th update, and at every
     # update the `appearance` cells that could leave it before their turn: all but those inside the dense
     # region (with every neighbour dense) far enough above the threshold to stay dense until their turn.
     # Empty cells only need looking at now and then for density that appears there (found within
     # `explore_every` updates).
-    full_updates: int = 8
-    explore_every: int = 4
+    full_updates: NonNegativeInt = 8
+    explore_every: PositiveInt = 4
 
 
 def cell_points(resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tensor,

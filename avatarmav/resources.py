@@ -1,0 +1,98 @@
+"""What the machine can give a command: memory (RAM or the GPU's) and disk space, checked before the work.
+
+Each stage works out what its settings cost (the formulas sit beside the code that allocates: train.py,
+render.py, dataset.py, prepare.py, synth.py) and asks here; a setting that does not fit is refused with the
+figures, before anything big is allocated or written (docs/safety.md).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import torch
+
+from .errors import ResourceError
+
+
+def format_bytes(count: float) -> str:
+    """``1536000000`` -> ``"1.5 GB"`` (decimal units, as disks and ``free -h`` count)."""
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if abs(count) < 1000 or unit == "TB":
+            return f"{count:.0f} {unit}" if unit == "B" else f"{count:.1f} {unit}"
+        count /= 1000
+    raise AssertionError("unreachable")
+
+
+def _read_int(path: str) -> int | None:
+    try:
+        text = Path(path).read_text().split()[0]
+    except (OSError, IndexError):
+        return None
+    return int(text) if text.isdigit() else None
+
+
+def _meminfo_available() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _cgroup_available() -> int | None:
+    """What the process's memory cgroup (a container's limit) still allows, when it sets one."""
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        limit, usage = _read_int(limit_file), _read_int(usage_file)
+        if limit is not None and usage is not None and limit < 2**60:  # "max" or a huge number: no limit
+            return max(0, limit - usage)
+    return None
+
+
+def available_ram() -> int:
+    """Bytes of RAM a new allocation can get without swapping: MemAvailable, within the cgroup's limit."""
+    figures = [v for v in (_meminfo_available(), _cgroup_available()) if v is not None]
+    if not figures and hasattr(os, "sysconf"):
+        figures = [os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")]
+    return min(figures) if figures else 2**62
+
+
+def available_memory(device: torch.device) -> int:
+    """Free bytes on ``device``: the GPU's free memory for CUDA, :func:`available_ram` otherwise."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    return available_ram()
+
+
+def require_memory(needed: int, what: str, device: torch.device, hint: str = "") -> None:
+    """Refuse ``what`` (a phrase such as ``"training with 1024 rays x 64 samples per chunk"``) when its
+    estimated ``needed`` bytes exceed what ``device`` has free; ``hint`` says which setting to lower."""
+    available = available_memory(device)
+    if needed > available:
+        where = "GPU memory" if device.type == "cuda" else "memory"
+        raise ResourceError(
+            f"{what} needs about {format_bytes(needed)} of {where}; this machine has {format_bytes(available)} "
+            f"available{': ' + hint if hint else ''}"
+        )
+
+
+def nearest_existing(path: Path) -> Path:
+    """``path`` or its closest ancestor that exists (where a folder to be made would be made)."""
+    path = Path(path).absolute()
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def require_space(folder: Path, needed: int, what: str) -> None:
+    """Refuse ``what`` when the disk that holds (or will hold) ``folder`` has less than ``needed`` bytes free."""
+    free = shutil.disk_usage(nearest_existing(folder)).free
+    if needed > free:
+        raise ResourceError(
+            f"{what} needs about {format_bytes(needed)} free on the disk of {folder}; {format_bytes(free)} are free"
+        )

@@ -1,0 +1,264 @@
+"""Files on disk: atomic writes and their leftovers, safe reading of shared files, and the ownership rule."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from avatarmav import resources
+from avatarmav.errors import AvatarMavError, OutputError, ResourceError
+from avatarmav.fileio import (
+    MARKER_FILE, FolderKind, atomic_folder, atomic_path, check_output_folder, load_arrays, load_tensors,
+    mark_folder, read_json, remove_owned_folder, remove_stale_temporaries, require_writable,
+)
+
+KIND = FolderKind("thing", ("data.json", "frames/*.png"))
+OTHER = FolderKind("other", ("data.json",))
+
+
+def dead_pid() -> int:
+    """The id of a process that has exited (and been reaped)."""
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def owned(folder: Path, files=("data.json", "frames/000000.png")) -> Path:
+    for name in files:
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(name)
+    mark_folder(folder, KIND)
+    return folder
+
+
+# ---------------------------------------------------------------------------------------------- temporaries
+
+
+def test_a_killed_writers_temporaries_are_removed_by_the_next_write(tmp_path):
+    stale_file = tmp_path / f".checkpoint.pt.{dead_pid()}-abcd1234.tmp"
+    stale_folder = tmp_path / f".data.{dead_pid()}-abcd1234.partial"
+    live = tmp_path / f".checkpoint.pt.{os.getpid()}-efgh5678.tmp"  # this process: still writing it
+    foreign = tmp_path / ".my.notes.tmp"  # not a name avatarmav makes
+    stale_file.write_bytes(b"x" * 1000)
+    (stale_folder / "frames").mkdir(parents=True)
+    live.write_text("writing")
+    foreign.write_text("mine")
+    with atomic_path(tmp_path / "checkpoint.pt") as tmp:
+        tmp.write_text("new")
+    assert (tmp_path / "checkpoint.pt").read_text() == "new"
+    assert not stale_file.exists() and not stale_folder.exists()
+    assert live.exists() and foreign.exists()
+
+
+def test_a_failed_atomic_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    target = tmp_path / "a.json"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("crash")
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+
+
+def test_remove_stale_temporaries_ignores_a_missing_folder(tmp_path):
+    remove_stale_temporaries(tmp_path / "nowhere")  # nothing to do, no error
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+class Payload:
+    """Unpickling this runs ``touch MARK``: what a crafted checkpoint would do."""
+
+    def __init__(self, mark: Path):
+        self.mark = mark
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.mark}",)
+
+
+def test_a_pickle_that_would_run_code_is_refused_and_does_not_run(tmp_path):
+    mark = tmp_path / "pwned"
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"step": 1, "model": {}, "x": Payload(mark)}, path)
+    with pytest.raises(AvatarMavError, match="holds Python objects other than tensors"):
+        load_tensors(path, torch.device("cpu"))
+    assert not mark.exists()
+
+
+def test_tensors_and_plain_data_load(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"step": 3, "weights": torch.arange(4.0), "config": {"a": (1, 2), "b": None}}, path)
+    state = load_tensors(path, torch.device("cpu"))
+    assert state["step"] == 3 and torch.equal(state["weights"], torch.arange(4.0)) and state["config"]["a"] == (1, 2)
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint", b"PK\x03\x04 broken zip"])
+def test_a_damaged_checkpoint_is_one_error(tmp_path, content):
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(content)
+    with pytest.raises(AvatarMavError, match="not a checkpoint, or damaged"):
+        load_tensors(path, torch.device("cpu"))
+
+
+def test_npz_object_arrays_are_refused_not_unpickled(tmp_path):
+    path = tmp_path / "face_model.npz"
+    np.savez(path, neutral=np.array([Payload(tmp_path / "pwned")], dtype=object), basis=np.zeros(3))
+    with pytest.raises(AvatarMavError, match="refused"):
+        load_arrays(path, ["neutral", "basis"])
+    assert not (tmp_path / "pwned").exists()
+
+
+@pytest.mark.parametrize("write, message", [
+    (lambda p: np.savez(p, neutral=np.zeros(3)), "has no array basis"),
+    (lambda p: p.write_bytes(b"garbage"), "not an .npz file"),
+    (lambda p: np.savez(p, neutral=np.zeros(3), basis=np.array(["a", "b"])), "not real numbers"),
+    (lambda p: np.savez_compressed(p, neutral=np.zeros(3), basis=np.zeros(2**26)), "unpacks to"),
+])
+def test_npz_problems_are_one_error(tmp_path, write, message):
+    path = tmp_path / "face_model.npz"
+    write(path)
+    with pytest.raises(AvatarMavError, match=message):
+        load_arrays(path, ["neutral", "basis"])
+
+
+@pytest.mark.parametrize("content, message", [
+    (b'{"a": ', "not valid JSON"),
+    (b"\xff\xfe{}", "not valid JSON"),
+    (b"[" * 100_000 + b"]" * 100_000, "not valid JSON"),  # deeper than Python's recursion limit
+])
+def test_json_problems_are_one_error(tmp_path, content, message):
+    path = tmp_path / "x.json"
+    path.write_bytes(content)
+    with pytest.raises(AvatarMavError, match=message):
+        read_json(path)
+
+
+def test_json_missing_or_a_folder(tmp_path):
+    with pytest.raises(AvatarMavError, match="is missing"):
+        read_json(tmp_path / "nowhere.json")
+    with pytest.raises(AvatarMavError, match="is not a file"):
+        read_json(tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------- ownership
+
+
+def test_what_a_kind_owns():
+    nested = FolderKind("outer", ("state.json",)).with_folder("inner", KIND)
+    assert nested.owns("state.json", False) and nested.owns("inner/data.json", False)
+    assert nested.owns("inner/frames/000001.png", False) and nested.owns("inner/frames", True)
+    assert nested.owns(f"inner/{MARKER_FILE}", False) and nested.owns(MARKER_FILE, False)
+    assert nested.owns(".state.json.123-abcd1234.tmp", False)  # a killed writer's temporary
+    assert not nested.owns("data.json", False)  # only inside inner/
+    assert not nested.owns("inner/frames/a/b.png", False)  # * does not cross a /
+    assert not nested.owns("inner/frames/notes.txt", False)
+    assert not nested.owns("inner/data.json", True)  # a folder where a file belongs
+
+
+def test_a_new_or_empty_folder_may_be_written(tmp_path):
+    check_output_folder(tmp_path / "new" / "deeper", KIND)
+    (tmp_path / "empty").mkdir()
+    check_output_folder(tmp_path / "empty", KIND)
+
+
+def test_an_existing_folder_needs_overwrite(tmp_path):
+    folder = owned(tmp_path / "out")
+    with pytest.raises(OutputError, match="already exists .pass --overwrite"):
+        check_output_folder(folder, KIND)
+    with pytest.raises(OutputError, match="already exists .choose a new or an empty folder"):
+        check_output_folder(folder, KIND, overwrite=None)
+    check_output_folder(folder, KIND, overwrite=True)
+
+
+def test_overwrite_refuses_a_folder_avatarmav_did_not_make(tmp_path):
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "data.json").write_text("my own tracker's output")
+    with pytest.raises(OutputError, match="was not made by avatarmav as a thing folder"):
+        check_output_folder(folder, KIND, overwrite=True)
+    mark_folder(folder, OTHER)  # made by avatarmav, but as another kind
+    with pytest.raises(OutputError, match="was not made by avatarmav as a thing folder"):
+        check_output_folder(folder, KIND, overwrite=True)
+
+
+def test_overwrite_refuses_a_folder_with_files_it_did_not_make(tmp_path):
+    folder = owned(tmp_path / "out")
+    (folder / "thesis.tex").write_text("mine")
+    (folder / "frames" / "holiday").mkdir()
+    before = snapshot(folder)
+    with pytest.raises(OutputError, match=r"holds files avatarmav did not make \(frames/holiday/, thesis.tex\)"):
+        check_output_folder(folder, KIND, overwrite=True)
+    with pytest.raises(OutputError, match="did not make"):
+        remove_owned_folder(folder, KIND)
+    assert snapshot(folder) == before
+
+
+def test_overwrite_refuses_a_folder_holding_an_input(tmp_path):
+    folder = owned(tmp_path / "out", files=("data.json", "frames/000000.png"))
+    with pytest.raises(OutputError, match="holds .*000000.png, which this command reads"):
+        check_output_folder(folder, KIND, overwrite=True, inputs=[folder / "frames" / "000000.png"])
+
+
+def test_a_file_or_a_link_is_never_replaced_by_a_folder(tmp_path):
+    (tmp_path / "file").write_text("mine")
+    with pytest.raises(OutputError, match="is a file"):
+        check_output_folder(tmp_path / "file", KIND, overwrite=True)
+    owned(tmp_path / "target")
+    (tmp_path / "link").symlink_to(tmp_path / "target")
+    with pytest.raises(OutputError, match="symbolic link"):
+        check_output_folder(tmp_path / "link", KIND, overwrite=True)
+    with pytest.raises(OutputError, match="is a file, not a folder"):
+        check_output_folder(tmp_path / "file" / "out", KIND)
+
+
+def test_atomic_folder_replaces_only_at_the_end_and_marks_the_folder(tmp_path):
+    folder = owned(tmp_path / "out")
+    with pytest.raises(RuntimeError):
+        with atomic_folder(folder, KIND, overwrite=True) as tmp:
+            (tmp / "data.json").write_text("new")
+            raise RuntimeError("crash midway")
+    assert (folder / "data.json").read_text() == "data.json"  # the old folder is untouched
+    with atomic_folder(folder, KIND, overwrite=True) as tmp:
+        (tmp / "data.json").write_text("new")
+    assert (folder / "data.json").read_text() == "new" and not (folder / "frames").exists()
+    assert read_json(folder / MARKER_FILE)["kind"] == "thing"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary left beside it
+
+
+def test_a_folder_that_cannot_be_written_is_found_before_any_work(locked_folder):
+    with pytest.raises(OutputError, match=f"cannot write to {locked_folder}"):
+        require_writable(locked_folder / "out")
+    with pytest.raises(OutputError, match="cannot write to"):
+        check_output_folder(locked_folder / "out", KIND)
+
+
+# ---------------------------------------------------------------------------------------------- resources
+
+
+def test_space_and_memory_are_refused_with_the_figures(tmp_path, monkeypatch):
+    usage = shutil.disk_usage(tmp_path)._replace(free=10**6)
+    monkeypatch.setattr(resources.shutil, "disk_usage", lambda path: usage)
+    with pytest.raises(ResourceError, match=r"the dataset needs about 2.0 GB free on the disk of .*; 1.0 MB are free"):
+        resources.require_space(tmp_path / "out", 2 * 10**9, "the dataset")
+    resources.require_space(tmp_path / "out", 10**5, "the dataset")
+    with pytest.raises(ResourceError, match=r"a huge thing needs about 1000.0 TB of memory; this machine has .* avail"):
+        resources.require_memory(10**15, "a huge thing", torch.device("cpu"))
+    assert 0 < resources.available_ram() < 10**15
+
+
+def test_format_bytes():
+    assert [resources.format_bytes(n) for n in (512, 1536, 2.5e9, 3e13)] == ["512 B", "1.5 kB", "2.5 GB", "30.0 TB"]
+
