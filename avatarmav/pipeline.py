@@ -127,23 +127,28 @@ class Pipeline:
         if self.out.is_dir() and not self.out.is_symlink() and any(self.out.iterdir()):
             if overwrite:
                 remove_owned_folder(self.out, PIPELINE_FOLDER, inputs)
-            elif folder_kind(self.out) != PIPELINE_FOLDER.name or not path.exists():
+            elif folder_kind(self.out) != PIPELINE_FOLDER.name:
                 raise OutputError(f"{self.out} exists and was not made by avatarmav run or demo: choose a new folder")
-            else:
-                state = read_state(path)
-                if state["settings"] != self.settings:
-                    changed = ", ".join(differences(state["settings"], self.settings))
-                    raise AvatarMavError(
-                        f"{self.out} was made with other settings (changed: {changed}); pass --overwrite to start "
-                        "again, or repeat the first command to continue it"
-                    )
-                print(f"continuing in {self.out}: finished stages are skipped")
-                return state
-        check_output_folder(self.out, PIPELINE_FOLDER, overwrite=None)
-        self.out.mkdir(parents=True, exist_ok=True)
-        mark_folder(self.out, PIPELINE_FOLDER)
+            elif path.exists():
+                return self._continue(path)
+        # else a pipeline's folder that stopped before its first record: start it there
+        if self.out.is_symlink() or not self.out.is_dir() or not any(self.out.iterdir()):
+            check_output_folder(self.out, PIPELINE_FOLDER, overwrite=None)
+            self.out.mkdir(parents=True, exist_ok=True)
+            mark_folder(self.out, PIPELINE_FOLDER)
         state = {"settings": self.settings, "stages": {}}
         write_json(path, state)
+        return state
+
+    def _continue(self, path: Path) -> dict:
+        state = read_state(path)
+        if state["settings"] != self.settings:
+            changed = ", ".join(differences(state["settings"], self.settings))
+            raise AvatarMavError(
+                f"{self.out} was made with other settings (changed: {changed}); pass --overwrite to start again, "
+                "or repeat the first command to continue it"
+            )
+        print(f"continuing in {self.out}: finished stages are skipped")
         return state
 
     def stage(self, name: str, work: Callable[[], dict]) -> dict:

@@ -19,7 +19,7 @@ from helpers import MODEL, SYNTH, TRAIN, assert_refused, cli, make_run, snapshot
 
 from avatarmav import resources
 from avatarmav.cli import main
-from avatarmav.errors import RunError
+from avatarmav.errors import OutputError, RunError
 from avatarmav.fileio import MARKER_FILE
 from avatarmav.pipeline import Pipeline
 from avatarmav.report import write_report
@@ -379,3 +379,16 @@ def test_damaged_parts_of_a_run_are_shown_as_such_in_the_report(tiny_run, capsys
     for problem in ("summary.json is not valid: psnr = &#x27;high&#x27;", "frames.csv is damaged", "report.json is not"):
         assert problem in page
     assert "not evaluated yet" in page  # the section the damaged summary would have filled
+
+
+def test_a_pipeline_folder_killed_before_its_first_record_continues(tmp_path):
+    out = tmp_path / "out"
+    Pipeline(out, {"video": "v.mp4"})
+    (out / "pipeline.json").unlink()  # as a kill between the marker and the first record leaves it
+    assert Pipeline(out, {"video": "v.mp4"}).state == {"settings": {"video": "v.mp4"}, "stages": {}}
+    (tmp_path / "target").mkdir()
+    (tmp_path / "target" / "mine.txt").write_text("mine")
+    (tmp_path / "link").symlink_to(tmp_path / "target")
+    with pytest.raises(OutputError, match="symbolic link"):
+        Pipeline(tmp_path / "link", {"video": "v.mp4"})
+    assert sorted(p.name for p in (tmp_path / "target").iterdir()) == ["mine.txt"]
