@@ -14,6 +14,8 @@ from .errors import AvatarMavError
 from .fileio import check_output_file
 
 EXIT_USER_ERROR = 2
+OVERWRITE_HELP = ("replace OUT if avatarmav made it as a dataset; a folder holding anything else (the input video "
+                  "too) is kept and the command refused (docs/safety.md)")
 OUT_OF_MEMORY = "out of memory: lower --samples, --rays or --resolution, or use a machine with more memory"
 
 
@@ -132,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=positive_int, default=100, help="number of frames (default: 100)")
     p.add_argument("--size", type=positive_int, default=128, help="image side in pixels (default: 128)")
     p.add_argument("--seed", type=int, default=0, help="motion seed (default: 0)")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser(
@@ -154,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-fraction", type=float, default=0.15, help="share of frames at the end held out for "
                    "evaluation (default: 0.15)")
     p.add_argument("--no-overlay-video", action="store_true", help="skip writing overlay.mp4")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     p.set_defaults(func=cmd_preprocess)
 
     p = sub.add_parser(

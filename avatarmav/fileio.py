@@ -327,7 +327,9 @@ def check_output_folder(path: Path, kind: FolderKind, overwrite: bool | None = F
             remedy = "pass --overwrite to replace it" if overwrite is not None else "choose a new or an empty folder"
             raise OutputError(f"{path} already exists ({remedy})")
         check_replaceable(path, kind, inputs)
-    require_writable(path.parent if not path.exists() else path)
+    require_writable(path.parent)  # where an atomic folder's temporary is made
+    if path.exists():
+        require_writable(path)
 
 
 def remove_owned_folder(folder: Path, kind: FolderKind, inputs: Iterable[Path] = ()) -> None:

@@ -341,7 +341,8 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser, defaults: PipelineCo
                         help=f"frames of the driving video to use (default: {defaults.drive_frames})")
     add_device_option(parser)
     parser.add_argument("--overwrite", action="store_true", help="start again in OUT, deleting what a previous "
-                        "run or demo left there (without it, the same command continues an unfinished OUT)")
+                        "run or demo left there (without it, the same command continues an unfinished OUT); an OUT "
+                        "holding anything else, or the video, is kept and the command refused (docs/safety.md)")
 
 
 def pipeline_config(args: argparse.Namespace, drive_video: str | None = None) -> PipelineConfig:
