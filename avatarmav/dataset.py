@@ -127,7 +127,8 @@ class TrackedDataset:
 
     def save(self, path: Path, overwrite: bool = False, inputs: Iterable[Path] = ()) -> None:
         """Write the dataset folder atomically: it appears under ``path`` only once complete. ``overwrite``
-        replaces only a dataset folder avatarmav made, without ``inputs`` in it (fileio.check_output_folder)."""
+        replaces only a dataset folder avatarmav made, without ``inputs`` in it (fileio.check_output_folder,
+        which callers with long work before the save call first)."""
         with atomic_folder(Path(path), DATASET_FOLDER, overwrite=overwrite, inputs=inputs) as tmp:
             self.write_into(tmp)
 

@@ -341,10 +341,9 @@ def remove_owned_folder(folder: Path, kind: FolderKind, inputs: Iterable[Path] =
 @contextmanager
 def atomic_folder(path: Path, kind: FolderKind, overwrite: bool = False, inputs: Iterable[Path] = ()) -> Iterator[Path]:
     """Yield a temporary folder beside ``path``; it becomes ``path`` (with ``kind``'s marker) only once the
-    block succeeds. An existing ``path`` is checked by :func:`check_output_folder` before any work and
-    replaced at the very end: renamed aside, the new folder renamed in, then the old one deleted."""
+    block succeeds. Then ``path`` is checked by :func:`check_output_folder` (callers check it before their work
+    too, to fail early) and an existing folder replaced: renamed aside, the new one renamed in, the old deleted."""
     path, inputs = Path(path), list(inputs)
-    check_output_folder(path, kind, overwrite, inputs)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path.parent)
     tmp = Path(tempfile.mkdtemp(prefix=_temporary_prefix(path), suffix=".partial", dir=path.parent))
@@ -352,8 +351,8 @@ def atomic_folder(path: Path, kind: FolderKind, overwrite: bool = False, inputs:
         yield tmp
         mark_folder(tmp, kind)
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes owner-only folders; give the usual permissions
+        check_output_folder(path, kind, overwrite, inputs)  # again now: files may have come since
         if path.is_dir() and any(path.iterdir()):
-            check_replaceable(path, kind, inputs)
             old = Path(tempfile.mkdtemp(prefix=_temporary_prefix(path), suffix=".partial", dir=path.parent))
             os.replace(path, old)  # onto the empty temporary folder: a rename
             os.replace(tmp, path)

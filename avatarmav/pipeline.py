@@ -1,15 +1,7 @@
 """``avatarmav run VIDEO OUT`` and ``avatarmav demo OUT``: every stage in one command (docs/pipeline.md).
 
 The stages are the same functions as the single commands (preprocess, train, eval, render, report) and talk
-through the same files. OUT holds::
-
-    input.mp4      demo only: the built-in talking-astronaut clip (talking.py)
-    driver.mp4     demo only, when no video of ../shared/data/videos is found: a second synthetic motion
-    data/          the tracked dataset of the video
-    driver/        the tracked dataset of the driving video (when there is one)
-    run/           the training run, with eval/ and renders/ (self.mp4, orbit.mp4, driven.mp4, index.json)
-    pipeline.json  the settings, and per finished stage its seconds and result
-    report.html    the report (report.py), with the stage timings from pipeline.json
+through the same files. OUT's layout is written in pipelinefolder.py.
 
 A stage is recorded in ``pipeline.json`` only once it has finished, so the same command run again after a crash
 or Ctrl-C skips the finished stages and continues training from the last checkpoint.
@@ -25,31 +17,23 @@ from dataclasses import asdict, field
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, with_config
-from typing_extensions import TypedDict
+from pydantic import Field
 
 from .argtypes import add_device_option, positive_float, positive_int
-from .dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION
+from .dataset import DEFAULT_EVAL_FRACTION
 from .errors import AvatarMavError, OutputError
-from .fileio import (
-    FolderKind, check_output_folder, folder_kind, mark_folder, read_file, read_json, remove_owned_folder, write_json,
-)
+from .fileio import check_output_folder, folder_kind, mark_folder, read_json, remove_owned_folder, write_json
 from .model.field import MotionKind
+from .pipelinefolder import (
+    DATA_DIR, DRIVER_DIR, DRIVER_VIDEO, INPUT_VIDEO, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state,
+)
 from .prepare import PrepareConfig, prepare_dataset
 from .preprocess import PreprocessConfig
-from .runfolder import CONFIG_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE, RUN_FOLDER
+from .runfolder import CONFIG_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE
 from .train import Preset, RunConfig, Trainer, resolve_device
-from .validation import STRICT, ImageSide, NonNegativeFloat, PositiveFloat, PositiveInt, Seed, config, differences
-from .validation import parse_json
+from .validation import ImageSide, PositiveFloat, PositiveInt, Seed, config, differences
 from .video import check_video_file
 
-STATE_FILE = "pipeline.json"
-INPUT_VIDEO, DRIVER_VIDEO = "input.mp4", "driver.mp4"  # the demo's clips
-RUN_DIR, DATA_DIR, DRIVER_DIR = "run", "data", "driver"
-PIPELINE_FOLDER = (
-    FolderKind("pipeline", (STATE_FILE, INPUT_VIDEO, DRIVER_VIDEO, REPORT_FILE))
-    .with_folder(DATA_DIR, DATASET_FOLDER).with_folder(DRIVER_DIR, DATASET_FOLDER).with_folder(RUN_DIR, RUN_FOLDER)
-)
 CPU_RENDER_WIDTH = 128  # default width of the rendered videos on a CPU: a frame costs seconds there
 SHARED_VIDEOS = Path("shared") / "data" / "videos"
 PREFERRED_DRIVER = "styletalk_Obama_clip1.mp4"  # a talking head, when the shared videos are there
@@ -89,24 +73,6 @@ class DemoConfig:
     seed: Seed = 0
     seconds: Annotated[float, Field(gt=0, le=600)] = 8.0
     pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(size=256, max_minutes=8.0))
-
-
-class StageRecord(TypedDict):
-    seconds: NonNegativeFloat
-    result: dict
-
-
-@with_config(STRICT)
-class PipelineState(TypedDict):
-    """``pipeline.json``: the settings, and per finished stage its seconds and result."""
-
-    settings: dict
-    stages: dict[str, StageRecord]
-
-
-def read_state(path: Path) -> dict:
-    """The checked content of a ``pipeline.json``; AvatarMavError with one line when it is damaged."""
-    return dict(parse_json(PipelineState, read_file(path, AvatarMavError), str(path), AvatarMavError))
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -167,14 +133,6 @@ class Pipeline:
     @property
     def run_dir(self) -> Path:
         return self.out / RUN_DIR
-
-
-def stage_timings(run_dir: Path) -> dict[str, float] | None:
-    """Seconds per stage of the pipeline that made ``run_dir``, or None when no pipeline did."""
-    path = Path(run_dir).resolve().parent / STATE_FILE
-    if Path(run_dir).name != RUN_DIR or not path.exists():
-        return None
-    return {name: record["seconds"] for name, record in read_state(path)["stages"].items()}
 
 
 def _preprocess(video: Path, out: Path, size: int, max_frames: int | None,

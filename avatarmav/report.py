@@ -27,9 +27,10 @@ from typing_extensions import NotRequired, TypedDict
 from .dataset import CONTACT_SHEET_FILE, OVERLAY_FILE, PREPROCESS_REPORT_FILE, TrackedDataset, load_dataset
 from .errors import AvatarMavError, DatasetError, RunError, VideoError
 from .fileio import atomic_path, check_output_file, read_file
+from .pipelinefolder import stage_timings
 from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE, SUMMARY_FILE
 from .train import load_run_config, read_metrics
-from .validation import parse_json
+from .validation import STRICT, parse_json
 
 STILLS = 6
 STILL_HEIGHT = 192
@@ -50,7 +51,7 @@ figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { 
 
 # What the report reads of the stages' files (more fields may be there). A file that does not fit is shown
 # as damaged, in place of its section.
-READS = ConfigDict(strict=True, allow_inf_nan=False, extra="ignore")
+READS = ConfigDict({**STRICT, "extra": "ignore"})
 
 
 @with_config(READS)
@@ -139,8 +140,6 @@ def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray
 def gather(run_dir: Path) -> dict:
     """Everything the report shows, as plain data (paths as strings). Raises RunError for a non-run folder or
     a damaged config or metrics file; other damaged files are listed under ``problems``."""
-    from .pipeline import stage_timings
-
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
     data_dir = Path(config.dataset)

@@ -247,11 +247,7 @@ class Trainer:
     def __init__(self, run_dir: Path, config: RunConfig, dataset: TrackedDataset, device: torch.device):
         self.run_dir, self.config, self.dataset, self.device = Path(run_dir), config, dataset, device
         cfg = config.train
-        if dataset.expression_dim != config.model.expression_dim:
-            raise RunError(
-                f"the dataset has {dataset.expression_dim} expression coefficients, the model expects "
-                f"{config.model.expression_dim}"
-            )
+        check_expression_dim(dataset, config)
         self._check_costs()
         torch.manual_seed(cfg.seed)
         self.model = AvatarField(config.model, dataset.bbox_min, dataset.bbox_max).to(device)
@@ -654,15 +650,19 @@ def _check_checkpoint(state, path: Path) -> None:
         raise RunError(f"{path}: 'pending_log' is not a step's statistics")
 
 
-def _comparable(saved: dict, what: str) -> dict:
-    """A saved config in its checked JSON form, without the iterations (``--resume`` may change them)."""
+def _settings(config: RunConfig) -> dict:
+    """What binds a checkpoint to its run: the config without the iterations (``--resume`` may change them)."""
+    data = config.to_json()
+    data["train"].pop("iterations")
+    return data
+
+
+def _saved_config(saved: dict, what: str) -> RunConfig:
     try:
         text = json.dumps(saved)
     except (TypeError, ValueError):
         raise RunError(f"{what} is not a run configuration") from None
-    data = json.loads(json.dumps(RunConfig.from_json(text, what).to_json()))
-    data["train"].pop("iterations")
-    return data
+    return RunConfig.from_json(text, what)
 
 
 def load_checkpoint(run_dir: Path, device: torch.device, config: RunConfig) -> dict:
@@ -673,8 +673,7 @@ def load_checkpoint(run_dir: Path, device: torch.device, config: RunConfig) -> d
         raise RunError(f"{run_dir} has no checkpoint yet ({CHECKPOINT_FILE} is missing)")
     state = load_tensors(path, device, RunError)
     _check_checkpoint(state, path)
-    changed = differences(_comparable(state["config"], f"the config inside {path}"),
-                          _comparable(config.to_json(), CONFIG_FILE))
+    changed = differences(_settings(_saved_config(state["config"], f"the config inside {path}")), _settings(config))
     if changed:
         raise RunError(f"{path} belongs to another run: it was saved with other settings than {CONFIG_FILE} "
                        f"({', '.join(changed[:4])}); a checkpoint cannot be moved between runs")
@@ -711,10 +710,14 @@ def load_run_dataset(run_dir: Path, config: RunConfig, progress: bool = True) ->
     if config.dataset_fingerprint is not None and dataset.fingerprint != config.dataset_fingerprint:
         raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it (its {path.name}/"
                        "dataset.json differs): train a new run on it")
+    check_expression_dim(dataset, config)
+    return dataset
+
+
+def check_expression_dim(dataset: TrackedDataset, config: RunConfig) -> None:
     if dataset.expression_dim != config.model.expression_dim:
         raise RunError(f"the dataset has {dataset.expression_dim} expression coefficients, the model expects "
                        f"{config.model.expression_dim}")
-    return dataset
 
 
 def load_avatar(run_dir: Path, device: torch.device) -> tuple[RunConfig, AvatarField, int]:

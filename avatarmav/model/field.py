@@ -65,11 +65,8 @@ class ModelConfig:
     mlp_precision: Precision = "auto"  # the MLPs' matrix products (matmul_dtype)
 
     def __post_init__(self) -> None:
-        step = 2 ** (self.interp_levels - 1)
-        for name in ("appearance_resolution", "motion_resolution"):
-            if getattr(self, name) % step:
-                raise ValueError(f"{name} ({getattr(self, name)}) must be a multiple of {step} for "
-                                 f"{self.interp_levels} interpolation levels")
+        for cells in (self.appearance_resolution, self.motion_resolution):
+            grid_vertices(cells, self.interp_levels)  # a ValueError when the levels do not divide the grid
 
 
 # Values per sample besides the features and activations: points, offsets, warped points, colour, density,

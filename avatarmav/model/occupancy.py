@@ -21,7 +21,7 @@ skipped too, before the appearance grid and MLP (``AvatarField.forward``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated, Protocol
 
 import torch
 import torch.nn as nn
@@ -29,9 +29,6 @@ import torch.nn.functional as F
 from pydantic import Field
 
 from ..validation import NonNegativeInt, PositiveInt, Probability, config
-
-if TYPE_CHECKING:
-    from .field import AvatarField
 
 CHUNK = 65536  # points per pass when the grid is refreshed
 
@@ -198,8 +195,21 @@ def _local_maximum(values: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(local, size=(size, size, size), mode="nearest")[0, 0]
 
 
+class FieldFunctions(Protocol):
+    """What a refresh needs of the field (``AvatarField`` has it): its grid and box, and two functions."""
+
+    occupancy: OccupancyGrid
+    bbox_min: torch.Tensor
+    bbox_max: torch.Tensor
+
+    def appearance_density(self, points_can: torch.Tensor, dirs_can: torch.Tensor,
+                           expression: torch.Tensor) -> torch.Tensor: ...
+
+    def motion_offsets(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor: ...
+
+
 @torch.no_grad()
-def refresh_occupancy(field: "AvatarField", expressions: torch.Tensor, cfg: OccupancyConfig,
+def refresh_occupancy(field: FieldFunctions, expressions: torch.Tensor, cfg: OccupancyConfig,
                       generator: torch.Generator) -> None:
     """Update ``field.occupancy`` for ``(F, E)`` training expressions (see the module docstring).
 

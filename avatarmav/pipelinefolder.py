@@ -1,0 +1,60 @@
+"""The layout of a pipeline's OUT folder (``avatarmav run`` and ``demo``, docs/pipeline.md) and its stage records.
+
+    .avatarmav     marker: avatarmav made this folder (fileio.py, ownership)
+    input.mp4      demo only: the built-in talking-astronaut clip (talking.py)
+    driver.mp4     demo only, when no video of ../shared/data/videos is found: a second synthetic motion
+    data/          the tracked dataset of the video
+    driver/        the tracked dataset of the driving video (when there is one)
+    run/           the training run, with eval/ and renders/ (self.mp4, orbit.mp4, driven.mp4, index.json)
+    pipeline.json  the settings, and per finished stage its seconds and result (:func:`read_state`)
+    report.html    the report (report.py), with the stage timings from pipeline.json
+
+Both the pipeline (which writes the records) and the report (which shows the stage timings) read it here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import with_config
+from typing_extensions import TypedDict
+
+from .dataset import DATASET_FOLDER
+from .errors import AvatarMavError
+from .fileio import FolderKind, read_file
+from .runfolder import REPORT_FILE, RUN_FOLDER
+from .validation import STRICT, NonNegativeFloat, parse_json
+
+STATE_FILE = "pipeline.json"
+INPUT_VIDEO, DRIVER_VIDEO = "input.mp4", "driver.mp4"  # the demo's clips
+RUN_DIR, DATA_DIR, DRIVER_DIR = "run", "data", "driver"
+PIPELINE_FOLDER = (
+    FolderKind("pipeline", (STATE_FILE, INPUT_VIDEO, DRIVER_VIDEO, REPORT_FILE))
+    .with_folder(DATA_DIR, DATASET_FOLDER).with_folder(DRIVER_DIR, DATASET_FOLDER).with_folder(RUN_DIR, RUN_FOLDER)
+)
+
+
+class StageRecord(TypedDict):
+    seconds: NonNegativeFloat
+    result: dict
+
+
+@with_config(STRICT)
+class PipelineState(TypedDict):
+    """``pipeline.json``: the settings, and per finished stage its seconds and result."""
+
+    settings: dict
+    stages: dict[str, StageRecord]
+
+
+def read_state(path: Path) -> dict:
+    """The checked content of a ``pipeline.json``; AvatarMavError with one line when it is damaged."""
+    return dict(parse_json(PipelineState, read_file(path, AvatarMavError), str(path), AvatarMavError))
+
+
+def stage_timings(run_dir: Path) -> dict[str, float] | None:
+    """Seconds per stage of the pipeline that made ``run_dir``, or None when no pipeline did."""
+    path = Path(run_dir).resolve().parent / STATE_FILE
+    if Path(run_dir).name != RUN_DIR or not path.exists():
+        return None
+    return {name: record["seconds"] for name, record in read_state(path)["stages"].items()}
