@@ -22,6 +22,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from .errors import DatasetError
+from .facemesh import EYES, LOWER_OUTER_LIP, UPPER_OUTER_LIP
 from .fileio import FolderKind, atomic_folder, read_file, write_json
 from .geometry import HeadPose, Intrinsics
 from .resources import require_memory
@@ -43,6 +44,10 @@ DATASET_FOLDER = FolderKind("dataset", (
 ))
 
 
+EYE_POINTS = tuple(upper + lower + (468 + 5 * eye,) for eye, (upper, lower) in enumerate(EYES))  # lids, iris
+LIP_POINTS = UPPER_OUTER_LIP + LOWER_OUTER_LIP
+
+
 def num_eval_frames(eval_fraction: float, num_frames: int) -> int:
     """``ceil(eval_fraction * num_frames)``, immune to float round-off (0.14 * 100 is 14.000000000000002)."""
     return math.ceil(round(eval_fraction * num_frames, 6))
@@ -62,6 +67,9 @@ class TrackedDataset:
         fps: frame rate of the source video (informative).
         extra: further JSON fields written by the producer (tracker settings, etc.), kept as they are.
         fingerprint: of the ``dataset.json`` it was loaded from (:func:`fingerprint`); None when made in memory.
+        focus_boxes: ``(N, K, 4)`` float32 boxes ``u0, v0, u1, v1`` in native pixels around the parts of each
+            frame where training draws more rays (the eyes and the mouth, :func:`focus_boxes`); None: no such
+            parts, rays drawn uniformly.
     """
 
     intrinsics: Intrinsics
@@ -76,6 +84,7 @@ class TrackedDataset:
     fps: float = 25.0
     extra: dict = field(default_factory=dict)
     fingerprint: str | None = None
+    focus_boxes: torch.Tensor | None = None
     _resized: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -144,6 +153,7 @@ class TrackedDataset:
                 "translation": self.translations[i].tolist(),
                 "scale": float(self.scales[i]),
                 "expression": self.expressions[i].tolist(),
+                **({} if self.focus_boxes is None else {"focus": self.focus_boxes[i].round(decimals=2).tolist()}),
             }
             for i, name in enumerate(names)
         ]
@@ -258,7 +268,8 @@ def _check_image_name(name, where: str) -> None:
 def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
     frames = meta["frames"]
     _require(isinstance(frames, list) and len(frames) > 0, "'frames' must be a non-empty list")
-    rot, trans, scale, expr = [], [], [], []
+    rot, trans, scale, expr, focus = [], [], [], [], []
+    with_focus = isinstance(frames[0], dict) and "focus" in frames[0]
     for i, fr in enumerate(frames):
         where = f"frame {i}"
         _require(isinstance(fr, dict), f"{where}: must be an object")
@@ -283,12 +294,35 @@ def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
             f"{where}: expression has {n_expr} coefficients but expression_dim is {expression_dim}",
         )
         expr.append(_number_array(fr["expression"], (expression_dim,), f"{where}: expression", EXPRESSION_LIMIT))
-    return {
+        _require(("focus" in fr) == with_focus, f"{where}: 'focus' must be given for every frame or for none")
+        if with_focus:
+            focus.append(_parse_focus(fr["focus"], where, focus[0].shape[0] if focus else None, meta))
+    arrays = {
         "rotations": np.stack(rot),
         "translations": np.stack(trans),
         "scales": np.stack(scale),
         "expressions": np.stack(expr),
     }
+    if with_focus:
+        arrays["focus"] = np.stack(focus)
+    return arrays
+
+
+MAX_FOCUS_BOXES = 8
+
+
+def _parse_focus(value, where: str, count: int | None, meta: dict) -> np.ndarray:
+    """A frame's ``focus``: ``K`` boxes ``[u0, v0, u1, v1]`` (1 to 8, as many as the first frame's) within the
+    frame, each with ``u0 <= u1`` and ``v0 <= v1``."""
+    k = len(value) if isinstance(value, list) else 0
+    _require(0 < k <= MAX_FOCUS_BOXES and (count is None or k == count),
+             f"{where}: focus must hold {count or f'1 to {MAX_FOCUS_BOXES}'} boxes [u0, v0, u1, v1]")
+    boxes = _number_array(value, (k, 4), f"{where}: focus")
+    inside = ((boxes[:, 0::2] >= 0) & (boxes[:, 0::2] <= meta["width"])).all() and \
+        ((boxes[:, 1::2] >= 0) & (boxes[:, 1::2] <= meta["height"])).all()
+    _require(bool(inside) and bool((boxes[:, 2:] >= boxes[:, :2]).all()),
+             f"{where}: a focus box is not [u0, v0, u1, v1] within the {meta['width']}x{meta['height']} frame")
+    return boxes
 
 
 @dataclass
@@ -383,4 +417,31 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
         fps=parsed.fps,
         extra={k: v for k, v in meta.items() if k not in known},
         fingerprint=fingerprint(meta_bytes),
+        focus_boxes=torch.from_numpy(arrays["focus"]).float() if "focus" in arrays else None,
     )
+
+
+# Margins of the focus boxes around the eyes' lids and irises (of the eye's width) and around the lips (of the
+# mouth's width), in every direction: the lids' and lips' travel, the brows' lower edge, the teeth.
+EYE_MARGIN, MOUTH_MARGIN = 0.35, 0.25
+
+
+def focus_boxes(landmarks_px: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``(N, 478, 2+)`` face-mesh landmarks in pixels of ``width x height`` frames -> ``(N, 3, 4)`` boxes ``u0, v0,
+    u1, v1`` around the right eye, the left eye and the mouth, within the frame."""
+    boxes = []
+    for points, margin in ((EYE_POINTS[0], EYE_MARGIN), (EYE_POINTS[1], EYE_MARGIN), (LIP_POINTS, MOUTH_MARGIN)):
+        part = landmarks_px[:, list(points), :2]
+        lo, hi = part.min(1), part.max(1)
+        pad = margin * (hi[:, :1] - lo[:, :1])
+        boxes.append(np.concatenate([lo - pad, hi + pad], 1))
+    return clip_boxes(np.stack(boxes, 1), width, height)
+
+
+def clip_boxes(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``(..., 4)`` boxes ``u0, v0, u1, v1`` clipped to a ``width x height`` frame, float32."""
+    out = np.array(boxes, dtype=np.float32)
+    out[..., 0::2] = out[..., 0::2].clip(0, width)
+    out[..., 1::2] = out[..., 1::2].clip(0, height)
+    return out
+

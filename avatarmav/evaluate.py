@@ -1,8 +1,10 @@
 """``avatarmav eval RUN``: score a trained run on its dataset's held-out frames (paper section 4.2).
 
-The metrics are the paper's: MSE, PSNR, SSIM and LPIPS. Results go to ``RUN/eval/``:
-    frames.csv       frame, mse, psnr, ssim of every held-out frame
-    summary.json     their means, LPIPS (or why it is unavailable), resolution, render time, checkpoint step
+The metrics are the paper's (MSE, PSNR, SSIM and LPIPS) and the expression fidelity of fidelity.py (eyes, mouth,
+landmarks). Results go to ``RUN/eval/``:
+    frames.csv       frame, mse, psnr, ssim and the fidelity measures of every held-out frame
+    summary.json     their means and sequence measures, LPIPS (or why it is unavailable), resolution, render time,
+                     checkpoint step
     comparison.png   ground truth | render | error map of a few held-out frames
 """
 
@@ -25,8 +27,10 @@ from tqdm import tqdm
 from .argtypes import add_rendering_options
 from .dataset import TrackedDataset
 from .errors import AvatarMavError, RunError
+from .fidelity import FIELDS as FIDELITY_FIELDS
+from .fidelity import FidelityMeter, summarise
 from .fileio import atomic_path, require_writable, write_json
-from .render import CHUNK, render_image, require_render_memory
+from .render import CHUNK, render_image, require_render_memory, to_uint8
 from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE
 from .train import RunConfig, load_run, psnr, resolve_device
 from .validation import PositiveInt, config
@@ -46,6 +50,7 @@ class EvalConfig:
     device: str = "auto"
     grid_frames: PositiveInt = 4  # rows of comparison.png
     chunk: PositiveInt = CHUNK  # rays per rendering pass
+    fidelity: bool = True  # measure eyes, mouth and landmarks with mediapipe's face mesh (fidelity.py)
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -141,16 +146,20 @@ def write_comparison(path: Path, pairs: list[tuple[torch.Tensor, torch.Tensor]])
     """One row per ``(target, render)`` pair of ``(H, W, 3)`` images: ground truth | render | error map."""
     rows = []
     for target, render in pairs:
-        images = [(x.clamp(0, 1) * 255).round().byte().numpy() for x in (target, render)]
+        images = [to_uint8(x) for x in (target, render)]
         rows.append(np.concatenate([*images, error_map(render, target)], axis=1))
     with atomic_path(path) as tmp:
         Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, format="PNG")
 
 
+FRAME_FIELDS = ("frame", "mse", "psnr", "ssim", *FIDELITY_FIELDS)
+
+
 def write_frames_csv(path: Path, rows: list[dict]) -> None:
+    """One row per frame; a measure a frame lacks (no face found, fidelity not measured) is left empty."""
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["frame", "mse", "psnr", "ssim"])
+            writer = csv.DictWriter(f, fieldnames=FRAME_FIELDS, restval="")
             writer.writeheader()
             writer.writerows(rows)
 
@@ -173,7 +182,8 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     lpips_fn = lpips_metric(device)
     shown = {frames[i] for i in grid_rows(len(frames), cfg.grid_frames)}
 
-    rows, lpips_values, render_ms, pairs = [], [], [], []
+    rows, lpips_values, render_ms, pairs, fidelity = [], [], [], [], []
+    meter = FidelityMeter() if cfg.fidelity else None
     # load_avatar returns the model in eval mode and render_image runs under no_grad
     for frame in tqdm(frames, desc="evaluating", unit="frame", disable=not progress):
         t0 = time.perf_counter()
@@ -184,6 +194,9 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         target = targets[frame, ..., :3].float() / 255.0
         error = mse(render, target)
         rows.append({"frame": frame, "mse": error, "psnr": psnr_from_mse(error), "ssim": ssim(render, target)})
+        if meter is not None and (measured := meter(to_uint8(render), to_uint8(target))) is not None:
+            fidelity.append(measured)
+            rows[-1].update({k: v for k, v in measured.as_row().items() if v is not None})
         if lpips_fn is not None:
             lpips_values.append(lpips_fn(render, target))
         if frame in shown:
@@ -203,6 +216,9 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     }
     if lpips_fn is None:
         summary["lpips_unavailable"] = lpips_unavailable()
+    if meter is not None:
+        meter.close()
+        summary.update(summarise(fidelity), reference_face_missed=len(rows) - len(fidelity))
     out = run_dir / EVAL_DIR
     write_frames_csv(out / FRAMES_FILE, rows)
     write_comparison(out / COMPARISON_FILE, pairs)
@@ -217,10 +233,13 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``avatarmav eval`` (values are checked by :func:`evaluate_run`)."""
     parser.add_argument("run", metavar="RUN", help="trained run folder (its config.json names the dataset)")
     add_rendering_options(parser)
+    parser.add_argument("--no-fidelity", action="store_true", help="skip the expression fidelity measures (eyes, "
+                        "mouth, landmarks by mediapipe's face mesh on each render and its ground truth)")
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    cfg = EvalConfig(resolution=args.resolution, samples=args.samples, device=args.device)
+    cfg = EvalConfig(resolution=args.resolution, samples=args.samples, device=args.device,
+                     fidelity=not args.no_fidelity)
     s = evaluate_run(Path(args.run), cfg)
     lpips_text = f"{s['lpips']:.4f}" if s["lpips"] is not None else f"unavailable ({s['lpips_unavailable']})"
     print(
@@ -228,4 +247,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"held-out frames at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
         f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE})"
     )
+    if "eye_corr" in s:
+        print(fidelity_line(s))
     return 0
+
+
+def fidelity_line(s: dict) -> str:
+    """The expression fidelity of an eval summary in one line."""
+    def num(key: str, fmt: str = ".2f") -> str:
+        return "n/a" if s.get(key) is None else format(s[key], fmt)
+
+    return (f"Eyes: correlation {num('eye_corr')}, amplitude {num('eye_amplitude')}, blinks caught "
+            f"{num('blink_recall', '.0%')} of {s['closed_frames']} closed frames; mouth: correlation "
+            f"{num('mouth_corr')}, amplitude {num('mouth_amplitude')}; landmark error "
+            f"{num('landmark_error_pct')} % of the face width; no face found in {s['face_missed']} of "
+            f"{s['fidelity_frames']} renders")

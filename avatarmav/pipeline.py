@@ -169,12 +169,13 @@ def _render_width(cfg: PipelineConfig) -> int | None:
 
 
 def _record_render(run_dir: Path, name: str, caption: str, report: dict) -> dict:
-    """Add a rendered video to ``RUN/renders/index.json`` (read by the report)."""
+    """Add a rendered video to ``RUN/renders/index.json`` (read by the report), with its fidelity if measured."""
     path = run_dir / RENDERS_DIR / RENDER_INDEX
     index = read_json(path) if path.exists() else {}
     if not isinstance(index, dict):
         raise AvatarMavError(f"{path} is not an index of rendered videos (a JSON object)")
-    entry = {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"]}
+    entry = {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"],
+             **({"fidelity": report["fidelity"]} if "fidelity" in report else {})}
     index[name] = {"caption": caption, **entry}
     write_json(path, index)
     return entry
@@ -211,7 +212,7 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
         pipe.stage("render driven", lambda: _record_render(
             run_dir, "driven.mp4", f"Driven by {driver_name or driver_video.name}: driver | avatar",
             render_driven(run_dir, pipe.out / DRIVER_DIR, renders / "driven.mp4",
-                          DriveConfig(**common, side_by_side=True))))
+                          DriveConfig(**common, side_by_side=True, fidelity=True))))
     write_report(run_dir, pipe.out / REPORT_FILE)
     return summary
 

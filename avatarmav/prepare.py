@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from .dataset import (
     CONTACT_SHEET_FILE, DATASET_FOLDER, DEFAULT_EVAL_FRACTION, FACE_MODEL_FILE, LANDMARKS_FILE, OVERLAY_FILE,
-    PREPROCESS_REPORT_FILE, TrackedDataset,
+    PREPROCESS_REPORT_FILE, TrackedDataset, focus_boxes,
 )
 from .errors import PreprocessError
 from .fileio import atomic_folder, check_output_folder, write_json
@@ -144,6 +144,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         fps=info.fps / image_cfg.stride,
         extra={"source": {"kind": "video", "video": str(video.resolve()), "frames": kept_index,
                           "crop": crop.as_dict()}},
+        focus_boxes=torch.from_numpy(focus_boxes(np.stack(landmarks), image_cfg.size, image_cfg.size)),
     )
     errors = tracked.reprojection_px
     report = {

@@ -17,10 +17,7 @@ Image axes follow docs/conventions.md: arrays are ``H x W x C``, pixel ``(u, v)`
 from __future__ import annotations
 
 import math
-import os
-import sys
 from collections.abc import Iterable
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -29,11 +26,9 @@ import numpy as np
 from pydantic import Field
 
 from .errors import PreprocessError
+from .facemesh import CHIN, FOREHEAD, JAW_ANGLES, quiet_native_logs
 from .validation import ImageSide, NonNegativeInt, PositiveInt, Probability, config
 
-FOREHEAD = 10  # top of the face oval
-CHIN = 152
-JAW_ANGLES = (58, 288)  # face-oval points at the angles of the jaw, about mouth height
 
 
 Growth = Annotated[float, Field(ge=0, le=10)]  # of a face's height or width
@@ -179,23 +174,6 @@ def _padded_region(rgb: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.nd
 
 
 # ---------------------------------------------------------------------------------------------- pass 1
-
-
-@contextmanager
-def quiet_native_logs():
-    """Silence stderr at the file-descriptor level while mediapipe's C++ side loads its models.
-
-    Mediapipe prints start-up INFO/W0000 lines that no setting turns off; they would garble the progress bars.
-    """
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 2)
-            yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
 
 
 def _warmed_up(model):
@@ -392,7 +370,9 @@ def neck_cut(landmarks: np.ndarray, size: int, cfg: PreprocessConfig) -> np.ndar
     The hull's part is lowered by ``neck_margin`` face heights. Beyond the hull the line continues
     horizontally to the image sides at the height of the jaw angle on that side: the hull's outermost points
     are at eye height and would cut the ear lobes and the hair beside them, and any lower (a margin more)
-    keeps collars and shoulders in wide shots.
+    keeps collars and shoulders in wide shots. Between the jaw angle and the hull's side the line is never
+    above the jaw angle's height either: the hull rises there towards eye height, and followed alone it cut a
+    notch, a thin seam of background, where the face oval meets the hair beside it.
     """
     face_height = float(np.linalg.norm(landmarks[FOREHEAD] - landmarks[CHIN]))  # 3D: stable when nodding
     margin = cfg.neck_margin * face_height
@@ -400,16 +380,17 @@ def neck_cut(landmarks: np.ndarray, size: int, cfg: PreprocessConfig) -> np.ndar
     outline = np.vstack([hull, hull[:1]])
     jaw = landmarks[list(JAW_ANGLES), :2]
     left, right = jaw[np.argmin(jaw[:, 0])], jaw[np.argmax(jaw[:, 0])]  # by image side, so roll is fine
-    cut = _lower_envelope(outline + [0.0, margin], np.arange(size) + 0.5, left[1], right[1])
+    cut = _lower_envelope(outline + [0.0, margin], np.arange(size) + 0.5, left, right)
     ramp = max(cfg.cut_ramp * size, 1.0)
     v = np.arange(size, dtype=np.float32)[:, None] + 0.5
     return np.clip((cut.astype(np.float32)[None, :] - v) * (1.0 / ramp) + 0.5, 0.0, 1.0)
 
 
-def _lower_envelope(outline: np.ndarray, u: np.ndarray, left_y: float, right_y: float) -> np.ndarray:
-    """``(K, 2)`` polyline -> ``(len(u),)`` its largest ``y`` over each ``x`` in ``u``.
+def _lower_envelope(outline: np.ndarray, u: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """``(K, 2)`` polyline -> ``(len(u),)`` its largest ``y`` over each ``x`` in ``u``, and at least ``left``'s
+    ``y`` left of ``left`` (an ``(x, y)`` point), ``right``'s right of ``right``.
 
-    Left of the polyline it is ``max(left_y, y of the leftmost point)``, right of it likewise.
+    Left of the polyline it is ``max(left y, y of the leftmost point)``, right of it likewise.
     """
     a, b = outline[:-1], outline[1:]
     lo, hi = np.minimum(a[:, 0], b[:, 0]), np.maximum(a[:, 0], b[:, 0])
@@ -419,8 +400,8 @@ def _lower_envelope(outline: np.ndarray, u: np.ndarray, left_y: float, right_y: 
     covered = (u[None, :] >= lo[:, None]) & (u[None, :] <= hi[:, None])
     cut = np.where(covered, y, -np.inf).max(axis=0)
     first, last = outline[np.argmin(outline[:, 0])], outline[np.argmax(outline[:, 0])]
-    cut = np.where(u < first[0], max(left_y, first[1]), cut)
-    return np.where(u > last[0], max(right_y, last[1]), cut)
+    cut = np.where(u < first[0], max(left[1], first[1]), np.where(u <= left[0], np.maximum(cut, left[1]), cut))
+    return np.where(u > last[0], max(right[1], last[1]), np.where(u >= right[0], np.maximum(cut, right[1]), cut))
 
 
 def composite_over_white(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:

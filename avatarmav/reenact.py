@@ -36,10 +36,11 @@ from tqdm import tqdm
 from .argtypes import add_rendering_options, finite_float, positive_int
 from .dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
 from .errors import AvatarMavError, OutputError, RunError
+from .fidelity import FidelityMeter, summarise
 from .fileio import atomic_path, check_output_file, require_writable
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
-from .render import render_image, require_render_memory
+from .render import render_image, require_render_memory, to_uint8
 from .tracking import FaceModel
 from .train import RunConfig, load_run, resolve_device
 from .validation import PositiveInt, config
@@ -70,6 +71,8 @@ class DriveConfig(RenderConfig):
     head_motion: bool | None = None  # None: True for self reenactment (own poses), False for another driver
     side_by_side: bool = False  # the driver's ground-truth frame on the left, resized to the render's size
     max_frames: PositiveInt | None = None  # render only the first this many of the selected frames
+    # measure how the render's eyes and mouth follow the driver's (fidelity.py), after the video is written
+    fidelity: bool = False
 
 
 # ---------------------------------------------------------------------------------------------- poses
@@ -231,10 +234,6 @@ class Avatar:
         return out["rgb"].clamp(0, 1).cpu()
 
 
-def _to_uint8(rgb: torch.Tensor) -> np.ndarray:
-    return (rgb * 255).round().byte().numpy()
-
-
 def _write_frames(
     frames: Iterable[tuple[int, np.ndarray]], count: int, out_path: Path, fps: float, cfg: RenderConfig
 ) -> dict:
@@ -310,7 +309,9 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     """Render the avatar driven by a tracked sequence into an mp4 at the driver's fps (module docstring).
 
     Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``, ``expressions`` (``own``, ``face models`` or
-    ``passed through``) and ``head_motion``.
+    ``passed through``) and ``head_motion``; with ``cfg.fidelity`` also ``fidelity``, the sequence measures
+    of :func:`~avatarmav.fidelity.summarise` of every render against its driving frame (another person's
+    landmarks are not the avatar's: the landmark error is left out then).
     """
     out_path = check_output_file(out_path, ".mp4")
     avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
@@ -327,17 +328,33 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     else:
         poses = driven_poses(avatar.mean_pose, driver, indices)
 
+    pairs = []  # (render, driving frame) for the fidelity measure
+
     def frames() -> Iterator[tuple[int, np.ndarray]]:
         for i, pose in zip(indices, poses):
-            rgb = _to_uint8(avatar.render(intr, pose, expressions[i]))
-            if cfg.side_by_side:
-                truth = cv2.resize(driver.images[i, ..., :3].numpy(), (intr.width, intr.height),
-                                   interpolation=cv2.INTER_AREA)
-                rgb = np.concatenate([truth, rgb], axis=1)
-            yield i, rgb
+            rgb = to_uint8(avatar.render(intr, pose, expressions[i]))
+            truth = cv2.resize(driver.images[i, ..., :3].numpy(), (intr.width, intr.height),
+                               interpolation=cv2.INTER_AREA)
+            if cfg.fidelity:
+                pairs.append((rgb, truth))
+            yield i, np.concatenate([truth, rgb], axis=1) if cfg.side_by_side else rgb
 
-    report = _write_frames(frames(), len(indices), out_path, driver.fps, cfg)
-    return {**report, "expressions": mode, "head_motion": head_motion}
+    report = {**_write_frames(frames(), len(indices), out_path, driver.fps, cfg), "expressions": mode,
+              "head_motion": head_motion}
+    if cfg.fidelity:
+        report["fidelity"] = measure_sequence(pairs, landmarks=same)
+    return report
+
+
+def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool = True) -> dict:
+    """:func:`~avatarmav.fidelity.summarise` of ``(render, reference)`` uint8 image pairs; without
+    ``landmarks`` the landmark error is left out (a reference of another person)."""
+    with FidelityMeter() as meter:
+        measured = [meter(render, reference) for render, reference in pairs]
+    summary = summarise(m for m in measured if m is not None)
+    if not landmarks:
+        summary.pop("landmark_error_pct")
+    return {**summary, "reference_face_missed": sum(m is None for m in measured)}
 
 
 # ---------------------------------------------------------------------------------------------- novel views
@@ -369,7 +386,7 @@ def render_orbit(
     intr = avatar.intrinsics(cfg.resolution)
     theta = avatar.expression(expression)
     views = (
-        (k, _to_uint8(avatar.render(intr, view_pose(avatar.mean_pose, yaw, pitch), theta)))
+        (k, to_uint8(avatar.render(intr, view_pose(avatar.mean_pose, yaw, pitch), theta)))
         for k, (yaw, pitch) in enumerate(orbit_angles(frames, yaw_degrees, pitch_degrees))
     )
     return _write_frames(views, frames, out_path, avatar.dataset.fps, cfg)
@@ -442,7 +459,7 @@ def _cmd_view(args: argparse.Namespace) -> int:
     image = render_view(Path(args.run), args.yaw or 0.0, args.pitch or 0.0, _orbit_expression(args.expression),
                         args.resolution, args.device, args.samples)
     with atomic_path(out) as tmp:
-        Image.fromarray(_to_uint8(image)).save(tmp, format="PNG")
+        Image.fromarray(to_uint8(image)).save(tmp, format="PNG")
     print(f"wrote {out} ({image.shape[1]}x{image.shape[0]} px, yaw {args.yaw or 0.0:g}, pitch {args.pitch or 0.0:g})")
     return 0
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
@@ -189,6 +190,40 @@ def render_rays_early_stop(
 
 
 @torch.no_grad()
+def render_pixels(
+    field: AvatarField,
+    intr: Intrinsics,
+    pose: HeadPose,
+    expression: torch.Tensor,
+    pixels_uv: torch.Tensor,
+    n_samples: int = 64,
+    chunk: int = CHUNK,
+    fast: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Render the pixels at ``(P, 2)`` continuous positions ``pixels_uv`` in chunks of rays (bounded memory).
+
+    ``fast``: empty-space skipping and early ray termination (:func:`render_rays_early_stop`); without it,
+    every sample is evaluated (:func:`render_rays`, the reference).
+    Returns ``rgb`` ``(P, 3)``, ``alpha`` ``(P,)`` and ``depth`` ``(P,)`` on the field's device; pixels whose
+    ray misses the canonical box are white with zero alpha and depth.
+    """
+    device = field.bbox_min.device
+    rays, hit = frame_rays(intr, pose, pixels_uv.to(device), field.bbox_min, field.bbox_max)
+    hit_idx = hit.nonzero().squeeze(-1)
+    count = pixels_uv.shape[0]
+    rgb = torch.ones(count, 3, device=device)
+    alpha = torch.zeros(count, device=device)
+    depth = torch.zeros(count, device=device)
+    for start in range(0, hit_idx.numel(), chunk):
+        idx = hit_idx[start : start + chunk]
+        if fast:
+            out = render_rays_early_stop(field, rays[idx], expression, n_samples)
+        else:
+            out = render_rays(field, rays[idx], expression, n_samples, skip_empty=False)
+        rgb[idx], alpha[idx], depth[idx] = out.rgb, out.alpha, out.depth
+    return {"rgb": rgb, "alpha": alpha, "depth": depth}
+
+
 def render_image(
     field: AvatarField,
     intr: Intrinsics,
@@ -198,28 +233,17 @@ def render_image(
     chunk: int = CHUNK,
     fast: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """Render a full ``intr.height x intr.width`` image in chunks of rays (bounded memory).
-
-    ``fast``: empty-space skipping and early ray termination (:func:`render_rays_early_stop`); without it,
-    every sample is evaluated (:func:`render_rays`, the reference).
-    Returns ``rgb`` ``(H, W, 3)``, ``alpha`` ``(H, W)`` and ``depth`` ``(H, W)`` on the field's device; pixels
-    whose ray misses the canonical box are white with zero alpha and depth.
-    """
-    device = field.bbox_min.device
+    """Render a full ``intr.height x intr.width`` image (:func:`render_pixels` of every pixel): ``rgb``
+    ``(H, W, 3)``, ``alpha`` ``(H, W)`` and ``depth`` ``(H, W)``."""
     h, w = intr.height, intr.width
-    rays, hit = frame_rays(intr, pose, pixel_grid(h, w, device), field.bbox_min, field.bbox_max)
-    hit_idx = hit.nonzero().squeeze(-1)
-    rgb = torch.ones(h * w, 3, device=device)
-    alpha = torch.zeros(h * w, device=device)
-    depth = torch.zeros(h * w, device=device)
-    for start in range(0, hit_idx.numel(), chunk):
-        idx = hit_idx[start : start + chunk]
-        if fast:
-            out = render_rays_early_stop(field, rays[idx], expression, n_samples)
-        else:
-            out = render_rays(field, rays[idx], expression, n_samples, skip_empty=False)
-        rgb[idx], alpha[idx], depth[idx] = out.rgb, out.alpha, out.depth
-    return {"rgb": rgb.view(h, w, 3), "alpha": alpha.view(h, w), "depth": depth.view(h, w)}
+    out = render_pixels(field, intr, pose, expression, pixel_grid(h, w, field.bbox_min.device), n_samples, chunk,
+                        fast)
+    return {"rgb": out["rgb"].view(h, w, 3), "alpha": out["alpha"].view(h, w), "depth": out["depth"].view(h, w)}
+
+
+def to_uint8(image: torch.Tensor) -> np.ndarray:
+    """A ``(..., 3)`` float image in [0, 1] (on any device) -> a uint8 array."""
+    return (image.detach().clamp(0, 1) * 255).round().byte().cpu().numpy()
 
 
 def render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = CHUNK) -> int:

@@ -26,6 +26,7 @@ from typing_extensions import NotRequired, TypedDict
 
 from .dataset import CONTACT_SHEET_FILE, OVERLAY_FILE, PREPROCESS_REPORT_FILE, TrackedDataset, load_dataset
 from .errors import AvatarMavError, DatasetError, RunError, VideoError
+from .fidelity import FIELDS as FIDELITY_FIELDS
 from .fileio import atomic_path, check_output_file, read_file
 from .pipelinefolder import stage_timings
 from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE, SUMMARY_FILE
@@ -65,6 +66,15 @@ class EvalSummary(TypedDict):
     resolution: int
     render_ms_per_frame: float
     step: int
+    eye_corr: NotRequired[float | None]  # the expression fidelity (fidelity.summarise), when measured
+    eye_amplitude: NotRequired[float | None]
+    blink_recall: NotRequired[float | None]
+    closed_frames: NotRequired[int]
+    mouth_corr: NotRequired[float | None]
+    mouth_amplitude: NotRequired[float | None]
+    landmark_error_pct: NotRequired[float | None]
+    face_missed: NotRequired[int]
+    fidelity_frames: NotRequired[int]
 
 
 @with_config(READS)
@@ -82,9 +92,20 @@ class PreprocessReport(TypedDict):
 
 
 @with_config(READS)
+class DrivenFidelity(TypedDict):
+    eye_corr: float | None
+    eye_amplitude: float | None
+    mouth_corr: float | None
+    mouth_amplitude: float | None
+    face_missed: int
+    fidelity_frames: int
+
+
+@with_config(READS)
 class RenderEntry(TypedDict):
     caption: str
     ms_per_frame: float | None
+    fidelity: NotRequired[DrivenFidelity]  # how the render's eyes and mouth follow the driver's
 
 
 def _read_part(path: Path, kind, problems: list[str]):
@@ -105,19 +126,24 @@ def _existing(path: Path) -> str | None:
     return str(path) if path.exists() else None
 
 
-def _frame_psnr(path: Path, problems: list[str]) -> list[float]:
+def _frame_columns(path: Path, problems: list[str]) -> dict[str, list[float | None]]:
+    """The numeric columns of ``eval/frames.csv``: ``psnr`` (every frame) and the fidelity measures (None
+    where a frame lacks one); {} when the file is absent or damaged (then named in ``problems``)."""
     if not path.exists():
-        return []
+        return {}
     try:
         with open(path, newline="") as f:
-            values = [float(row["psnr"]) for row in csv.DictReader(f)]
+            rows = list(csv.DictReader(f))
+        columns = {"psnr": [float(row["psnr"]) for row in rows]}
+        for name in FIDELITY_FIELDS:
+            columns[name] = [float(row[name]) if row.get(name) else None for row in rows]
     except (OSError, KeyError, TypeError, ValueError, UnicodeDecodeError, csv.Error):
-        problems.append(f"{path} is damaged: its psnr column cannot be read")
-        return []
-    if not all(np.isfinite(values)):
-        problems.append(f"{path} holds a PSNR that is not a finite number")
-        return []
-    return values
+        problems.append(f"{path} is damaged: its columns cannot be read as numbers")
+        return {}
+    if not all(np.isfinite([v for values in columns.values() for v in values if v is not None])):
+        problems.append(f"{path} holds a value that is not a finite number")
+        return {}
+    return columns
 
 
 def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray]:
@@ -149,7 +175,8 @@ def gather(run_dir: Path) -> dict:
     problems: list[str] = []
     index = _read_part(renders / RENDER_INDEX, dict[str, RenderEntry], problems) or {}
     videos = [{"file": str(p), "caption": index.get(p.name, {}).get("caption", p.stem),
-               "ms_per_frame": index.get(p.name, {}).get("ms_per_frame")} for p in sorted(renders.glob("*.mp4"))]
+               "ms_per_frame": index.get(p.name, {}).get("ms_per_frame"),
+               "fidelity": index.get(p.name, {}).get("fidelity")} for p in sorted(renders.glob("*.mp4"))]
     try:
         stages = stage_timings(run_dir)
     except AvatarMavError as exc:
@@ -167,7 +194,7 @@ def gather(run_dir: Path) -> dict:
                          for m in metrics if "eval_psnr" in m],
         },
         "eval": _read_part(eval_dir / SUMMARY_FILE, EvalSummary, problems),
-        "eval_frame_psnr": _frame_psnr(eval_dir / FRAMES_FILE, problems),
+        "eval_frames": _frame_columns(eval_dir / FRAMES_FILE, problems),
         "comparison": _existing(eval_dir / COMPARISON_FILE),
         "preprocess": _read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
         "contact_sheet": _existing(data_dir / CONTACT_SHEET_FILE),
@@ -227,6 +254,34 @@ def training_curve_svg(training: dict) -> str:
     ax.set_ylabel("PSNR (dB)")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
+    return _svg(fig)
+
+
+def openness_curves_svg(columns: dict) -> str:
+    """Eye and mouth openness of the ground truth and the render over the held-out frames, as inline SVG; a
+    render without a face leaves a gap in its curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 2.8), dpi=100)
+    frames = np.arange(len(columns["eye_gt"]))
+    for ax, part in zip(axes, ("eye", "mouth")):
+        for source, colour in (("gt", "#333"), ("render", "#c40")):
+            values = [np.nan if v is None else v for v in columns[f"{part}_{source}"]]
+            ax.plot(frames, values, "-", lw=1.2, color=colour, label="ground truth" if source == "gt" else "render")
+        ax.set_title(f"{part} openness", fontsize=10)
+        ax.set_xlabel("held-out frame")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="lower left", fontsize=8)
+    return _svg(fig)
+
+
+def _svg(fig) -> str:
+    """A matplotlib figure as inline SVG (closed afterwards)."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     buffer = io.StringIO()
     fig.savefig(buffer, format="svg")
@@ -284,7 +339,7 @@ def _eval_section(data: dict) -> str:
             ("held-out frames", str(summary["frames"])), ("resolution", f"{summary['resolution']} px"),
             ("checkpoint step", str(summary["step"])),
             ("render time", f"{summary['render_ms_per_frame']:.0f} ms per frame")]
-    per_frame = data["eval_frame_psnr"]
+    per_frame = data["eval_frames"].get("psnr")
     if per_frame:
         rows.append(("PSNR per frame: min / median / max",
                      f"{min(per_frame):.2f} / {float(np.median(per_frame)):.2f} / {max(per_frame):.2f} dB"))
@@ -292,7 +347,27 @@ def _eval_section(data: dict) -> str:
     if data["comparison"]:
         grid = ("<p>Held-out frames: ground truth | render | error map</p>"
                 + _file_img(data["comparison"], "comparison grid"))
-    return _table(rows) + grid
+    return _table(rows) + _fidelity_part(summary, data["eval_frames"]) + grid
+
+
+def _fidelity_part(summary: dict, columns: dict) -> str:
+    """The expression fidelity table and the openness curves, when eval measured them."""
+    if summary.get("eye_corr", "absent") == "absent":
+        return ('<p class="lead">Expression fidelity was not measured: run <code>avatarmav eval</code> without '
+                "<code>--no-fidelity</code>.</p>")
+
+    def num(key: str, fmt: str = ".2f") -> str:
+        value = summary.get(key)
+        return "n/a" if value is None else format(value, fmt)
+
+    rows = [("eyes: correlation with the ground truth", num("eye_corr")),
+            ("eyes: amplitude (render's range / ground truth's)", num("eye_amplitude")),
+            (f"blinks caught (of {summary.get('closed_frames', 0)} closed-eye frames)", num("blink_recall", ".0%")),
+            ("mouth: correlation", num("mouth_corr")), ("mouth: amplitude", num("mouth_amplitude")),
+            ("landmark error, % of the face width", num("landmark_error_pct")),
+            ("renders where no face was found", f"{summary.get('face_missed', 0)} of {summary.get('fidelity_frames', 0)}")]
+    curves = openness_curves_svg(columns) if columns.get("eye_gt") else ""
+    return "<p>Expression fidelity (mediapipe's face mesh on each render and its ground truth)</p>" + _table(rows) + curves
 
 
 def _training_section(data: dict) -> str:
@@ -321,7 +396,20 @@ def _stages_section(data: dict) -> str:
 def _videos_section(data: dict) -> str:
     if not data["videos"]:
         return MISSING.format("no rendered videos in renders/ yet: see <code>avatarmav render --help</code>")
-    return "".join(_video(v["file"], v["caption"]) for v in data["videos"])
+    return "".join(_video(v["file"], v["caption"] + _follows(v.get("fidelity"))) for v in data["videos"])
+
+
+def _follows(fidelity: dict | None) -> str:
+    """How a driven render's eyes and mouth follow its driver, for a caption; '' when not measured."""
+    if not fidelity:
+        return ""
+
+    def num(key: str) -> str:
+        return "n/a" if fidelity.get(key) is None else f"{fidelity[key]:.2f}"
+
+    return (f" (following the driver: eyes correlation {num('eye_corr')}, amplitude {num('eye_amplitude')}; "
+            f"mouth {num('mouth_corr')}, {num('mouth_amplitude')}; no face found in {fidelity['face_missed']} of "
+            f"{fidelity['fidelity_frames']} renders)")
 
 
 def render_html(data: dict) -> str:

@@ -22,9 +22,9 @@ import torch
 from pydantic import Field
 from tqdm import tqdm
 
-from .dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION, TrackedDataset
+from .dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION, TrackedDataset, clip_boxes
 from .fileio import check_output_folder
-from .geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid
+from .geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid, project
 from .render import composite, frame_rays, sample_along_rays
 from .resources import require_memory, require_space
 from .validation import FieldOfView, Fraction, ImageSide, Seed, config
@@ -102,6 +102,23 @@ def scene_density_colour(points: torch.Tensor, theta: torch.Tensor) -> tuple[tor
     mouth = _blob(warped, (0.0, -0.38, 0.68), (0.24, 0.03 + 0.12 * jaw_open, 0.25))[:, None]
     colour = torch.lerp(colour, torch.tensor([0.45, 0.08, 0.1]), mouth)
     return density, colour.clamp(0, 1)
+
+
+# Canonical boxes (min corner, max corner) around the parts that move with theta: the eyes (lids) and the mouth
+# with the jaw's travel; where training draws more rays (TrackedDataset.focus_boxes).
+FOCUS_PARTS = (((-0.42, 0.18, 0.5), (-0.14, 0.38, 0.9)), ((0.14, 0.18, 0.5), (0.42, 0.38, 0.9)),
+               ((-0.28, -0.62, 0.45), (0.28, -0.3, 0.9)))
+
+
+def focus_boxes(intr: Intrinsics, rotations: torch.Tensor, translations: torch.Tensor) -> torch.Tensor:
+    """``(N, 3, 4)`` pixel boxes ``u0, v0, u1, v1`` around the projections of :data:`FOCUS_PARTS` in each frame."""
+    corners = torch.tensor([[[lo[0] if i & 1 else hi[0], lo[1] if i & 2 else hi[1], lo[2] if i & 4 else hi[2]]
+                             for i in range(8)] for lo, hi in FOCUS_PARTS])  # (3, 8, 3)
+    boxes = []
+    for rot, trans in zip(rotations, translations):
+        pixels = project(intr, HeadPose(rot, trans, 1.0).to_camera(corners.view(-1, 3))).view(3, 8, 2)
+        boxes.append(torch.cat([pixels.min(1).values, pixels.max(1).values], -1))
+    return torch.from_numpy(clip_boxes(torch.stack(boxes).numpy(), intr.width, intr.height))
 
 
 def synth_motion(cfg: SynthConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -183,6 +200,7 @@ def make_synthetic_dataset(cfg: SynthConfig, progress: bool = True) -> TrackedDa
         eval_fraction=cfg.eval_fraction,
         fps=cfg.fps,
         extra={"source": {"kind": "synthetic", "config": asdict(cfg)}},
+        focus_boxes=focus_boxes(intr, rotations, translations),
     )
 
 

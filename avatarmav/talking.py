@@ -30,22 +30,13 @@ from scipy.interpolate import RBFInterpolator
 from tqdm import tqdm
 
 from .errors import AvatarMavError
+from .facemesh import (
+    BROWS, CHIN, EYES, FOREHEAD, IRIS_START, LOWER_INNER_LIP, LOWER_OUTER_LIP, MOUTH_CORNERS, UPPER_INNER_LIP,
+    UPPER_OUTER_LIP, Landmarker,
+)
 from .validation import PositiveInt, Seed, config
 from .video import write_video
 
-# mediapipe FaceMesh contours (the topology is fixed), each listed from one corner to the other.
-UPPER_INNER_LIP = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308)
-LOWER_INNER_LIP = (78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308)
-UPPER_OUTER_LIP = (61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291)
-LOWER_OUTER_LIP = (61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291)
-EYES = (  # (upper lid, lower lid) of each eye
-    ((33, 246, 161, 160, 159, 158, 157, 173, 133), (33, 7, 163, 144, 145, 153, 154, 155, 133)),
-    ((263, 466, 388, 387, 386, 385, 384, 398, 362), (263, 249, 390, 373, 374, 380, 381, 382, 362)),
-)
-BROWS = (46, 52, 53, 55, 63, 65, 66, 70, 105, 107, 276, 282, 283, 285, 293, 295, 296, 300, 334, 336)
-MOUTH_CORNERS = (61, 291)
-FOREHEAD, CHIN = 10, 152
-IRIS_START = 468  # 468..477: iris points, left to the warp (they sit under the lids)
 
 
 FaceShare = Annotated[float, Field(ge=0, le=0.5)]  # of the face's height
@@ -160,18 +151,10 @@ def astronaut() -> np.ndarray:
 @lru_cache(maxsize=1)
 def still_landmarks() -> np.ndarray:
     """``(478, 3)`` FaceMesh landmarks of :func:`astronaut` in pixels, rounded to 1/100 px (deterministic)."""
-    import mediapipe as mp
-
-    from .preprocess import quiet_native_logs
-
-    image = astronaut()
-    with quiet_native_logs(), mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1,
-                                                             refine_landmarks=True) as mesh:
-        result = mesh.process(image)
-    if not result.multi_face_landmarks:
+    with Landmarker() as landmarker:
+        points = landmarker(astronaut())
+    if points is None:
         raise AvatarMavError("mediapipe found no face in the astronaut photograph (is mediapipe 0.10.21 installed?)")
-    size = np.array([image.shape[1], image.shape[0], image.shape[1]])
-    points = np.array([(p.x, p.y, p.z) for p in result.multi_face_landmarks[0].landmark]) * size
     points = points.round(2)
     points.setflags(write=False)
     return points

@@ -14,9 +14,12 @@ transferred onto this avatar.
 3. Expression basis: PCA of the aligned deformations from the neutral (mean) shape.
 4. Joint refinement by perspective reprojection: poses, coefficients, basis and neutral fitted to the 2D
    landmarks with a fixed pinhole camera, a robust loss and temporal smoothness.
-5. Coefficients re-ordered by importance (PCA of the fitted deformations) and scaled by it: the first has unit
-   variance, each other one a standard deviation as large as the motion it explains relative to the first's
-   (so the components of landmark jitter in the tail stay small inputs to the avatar).
+5. Coefficients re-decomposed (:func:`targeted_basis`): the first five are the openness of each eye, the
+   mouth's openness and the gaze, measured on the fitted shapes, at unit variance; the rest is a PCA of what
+   they leave, its first coefficient of unit variance and the others scaled by importance, a standard
+   deviation as large as the motion they explain relative to the first's (so the components of landmark
+   jitter in the tail stay small inputs to the avatar, while a blink, a motion of a few pixels, gets a
+   coefficient of its own at full scale).
 """
 
 from __future__ import annotations
@@ -24,26 +27,24 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
 from pydantic import Field
 
 from .errors import DatasetError
+from .facemesh import CHIN, FOREHEAD, LEFT_SIDE, N_LANDMARKS, RIGHT_SIDE, eye_openness, gaze, mouth_openness
 from .fileio import load_arrays
 from .geometry import Intrinsics, axis_angle_to_matrix
 from .validation import FieldOfView, NonNegativeFloat, NonNegativeInt, PositiveFloat, config
 
-N_LANDMARKS = 478
 # Landmarks of mediapipe's face mesh that hardly move with expression: forehead, nose bridge and tip, temples,
 # outer face sides, outer eye corners.
 STABLE_LANDMARKS = (
     10, 151, 9, 8, 168, 6, 197, 195, 5, 4, 1, 234, 454, 127, 356, 162, 389, 21, 251, 54, 284, 103, 332, 67, 297,
     109, 338, 33, 263, 133, 362, 98, 327, 93, 323,
 )
-RIGHT_SIDE, LEFT_SIDE = 234, 454  # the subject's right and left face sides (image left / right when frontal)
-CHIN, FOREHEAD = 152, 10
 FACE_HALF_WIDTH = 0.75  # head units from the face centre to a face side: the head then spans about [-1, 1]
 
 
@@ -58,6 +59,8 @@ class TrackingConfig:
     smoothness: NonNegativeFloat = 1.0  # scales the temporal second-difference penalties below
     basis_regulariser: NonNegativeFloat = 10.0  # keeps the refined basis and neutral close to their PCA start
     huber_px: PositiveFloat = 2.0  # robust loss: errors beyond this many pixels count linearly
+    # the final decomposition: eyes, mouth and gaze first (targeted_basis), or one PCA of the face (pca_basis)
+    basis: Literal["targeted", "pca"] = "targeted"
 
 
 @dataclass
@@ -66,7 +69,7 @@ class FaceModel:
 
     ``neutral`` ``(478, 3)``, ``basis`` ``(E, 478, 3)``; coefficients are ordered by importance, the first of
     unit variance over the video the model was built from, the others scaled like the motion they explain
-    (:func:`pca_basis` with ``relative=True``).
+    (:func:`targeted_basis`).
     """
 
     neutral: np.ndarray
@@ -181,7 +184,40 @@ def pca_basis(deformations: np.ndarray, dim: int, relative: bool = False) -> tup
     scores = u[:, :k] * sing[:k]  # the deformations' projections onto the components
     coeffs[:, :k][:, keep] = (scores / np.where(keep, norm, 1.0))[:, keep]
     basis[:k][keep] = (vt[:k] * norm[:, None])[keep]
-    return coeffs, basis.reshape(dim, N_LANDMARKS, 3)
+    return coeffs, basis.reshape(dim, -1, 3)
+
+
+def expression_signals(shapes: np.ndarray) -> np.ndarray:
+    """``(N, 478, 3)`` canonical shapes -> ``(N, 5)``: the openness of the right and the left eye, the mouth's
+    openness and the gaze in x and y (facemesh.py), measured in the canonical x-y plane."""
+    return np.concatenate([np.stack([eye_openness(shapes, 0), eye_openness(shapes, 1), mouth_openness(shapes)], -1),
+                           gaze(shapes)], -1)
+
+
+def targeted_basis(deformations: np.ndarray, neutral: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Coefficients ``(N, dim)`` and basis ``(dim, 478, 3)`` of ``(N, 478, 3)`` deformations from ``neutral``
+    whose first ones are the eyes' and the mouth's openness and the gaze (:func:`expression_signals`).
+
+    In one PCA of the whole face the jaw's motion dominates and an eyelid's, a few pixels, is spread over
+    small coefficients mixed with other motion (on lp_d10 the two that carry most of the eye openness had
+    standard deviations 0.08 and 0.07, the first 1). Here the signals, each scaled to unit variance, are the
+    first coefficients and their basis vectors the least-squares deformation per unit of each; what they do
+    not explain is decomposed by :func:`pca_basis` (``relative``: its first unit variance, the others scaled by
+    importance). A signal that hardly varies (under ``1e-6``) gets a zero coefficient. With fewer coefficients
+    than signals, or too few frames, it is :func:`pca_basis` alone.
+    """
+    n = len(deformations)
+    signals = expression_signals(neutral + deformations)
+    k = signals.shape[1]
+    if dim <= k or n <= k + 1:
+        return pca_basis(deformations, dim, relative=True)
+    spread = signals.std(0)
+    coeffs = np.where(spread > 1e-6, (signals - signals.mean(0)) / np.maximum(spread, 1e-12), 0.0)
+    flat = deformations.reshape(n, -1)
+    flat = flat - flat.mean(0)
+    basis, *_ = np.linalg.lstsq(coeffs, flat, rcond=None)
+    rest_coeffs, rest_basis = pca_basis((flat - coeffs @ basis).reshape(deformations.shape), dim - k, relative=True)
+    return np.concatenate([coeffs, rest_coeffs], 1), np.concatenate([basis.reshape(k, N_LANDMARKS, 3), rest_basis])
 
 
 def _project(intr: Intrinsics, points_cam: torch.Tensor) -> torch.Tensor:
@@ -252,11 +288,15 @@ def track(landmarks_px: np.ndarray, size: int, cfg: TrackingConfig = TrackingCon
         trans = params["translation"].numpy().copy()
         fitted = np.einsum("ne,evc->nvc", params["coeffs"].numpy(), params["basis"].numpy())
         neutral_fit = params["neutral"].numpy().copy()
-    # Unit variance for every coefficient would make the tail's landmark jitter as loud an input as the jaw:
-    # scaled by importance, the cpu preset learnt 2 dB better held-out frames (docs/preprocessing.md).
-    final_coeffs, final_basis = pca_basis(fitted, cfg.expression_dim, relative=True)
     # PCA centres the deformations: fold their mean into the neutral shape so shapes are unchanged.
     neutral_fit = neutral_fit + fitted.mean(0)
+    # Unit variance for every coefficient would make the tail's landmark jitter as loud an input as the jaw:
+    # scaled by importance, the cpu preset learnt 2 dB better held-out frames (docs/preprocessing.md); by
+    # signal, the eyes and the mouth keep coefficients at full scale.
+    if cfg.basis == "targeted":
+        final_coeffs, final_basis = targeted_basis(fitted, neutral_fit, cfg.expression_dim)
+    else:
+        final_coeffs, final_basis = pca_basis(fitted, cfg.expression_dim, relative=True)
     errors = np.linalg.norm(projected - landmarks_px[..., :2], axis=-1).mean(-1)
     return TrackingResult(
         rotations=rot, translations=trans, expressions=final_coeffs.astype(np.float32),

@@ -39,11 +39,11 @@ from .model import AvatarField, ModelConfig
 from .model.field import sample_bytes, state_bytes
 from .model.occupancy import CHUNK as REFRESH_CHUNK
 from .model.occupancy import OccupancyConfig, refresh_occupancy
-from .render import Rays, frame_rays, render_image, render_rays
+from .render import Rays, frame_rays, render_pixels, render_rays, to_uint8
 from .resources import require_memory, require_space
 from .runfolder import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE, PREVIEWS_DIR, RUN_FOLDER
 from .validation import (
-    STRICT, NonNegativeFloat, NonNegativeInt, PositiveInt, Seed, config, differences, parse_json,
+    STRICT, Fraction, NonNegativeFloat, NonNegativeInt, PositiveInt, Seed, config, differences, parse_json,
 )
 
 LearningRate = Annotated[float, Field(gt=0, le=10)]
@@ -66,8 +66,11 @@ class TrainConfig:
     # (first step, image width) pairs: 256 px, then 512 px from step 6000
     resolution_schedule: tuple[tuple[NonNegativeInt, TrainWidth], ...] = ((0, 256), (6000, 512))
     log_every: PositiveInt = 10
-    eval_every: PositiveInt = 1000  # held-out PSNR on a few eval frames
-    eval_frames: PositiveInt = 3
+    eval_every: PositiveInt = 1000  # held-out PSNR, estimated (Trainer.evaluate)
+    eval_frames: PositiveInt = 8  # held-out frames it is estimated on, spread over all of them
+    eval_pixels: PositiveInt | None = 4096  # pixels of each, drawn once; None: whole frames
+    # of each batch's rays drawn in the dataset's focus boxes, the eyes and the mouth (Trainer._focus_rays)
+    focus_share: Fraction = 0.25
     preview_every: PositiveInt = 1000
     checkpoint_every: PositiveInt = 500
     checkpoint_minutes: Annotated[float, Field(gt=0, le=1e6)] = 2.0  # also checkpoint at least this often
@@ -94,7 +97,7 @@ PRESETS: dict[str, TrainConfig] = {
     # Two CPU cores: a quarter of the rays, all at 256 px; under 2 minutes of training here (docs/pipeline.md).
     "cpu": TrainConfig(
         iterations=1500, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
-        log_every=10, eval_every=500, eval_frames=1, preview_every=500, checkpoint_every=250,
+        log_every=10, eval_every=500, preview_every=500, checkpoint_every=250,
     ),
 }
 Preset = Literal[tuple(PRESETS)]
@@ -391,15 +394,43 @@ class Trainer:
         return self._pixels[width]
 
     def sample_batch(self, width: int):
-        """One training frame's rays (only rays that cross the canonical box) and their target colours."""
+        """One training frame's rays (only rays that cross the canonical box) and their target colours: a share
+        ``focus_share`` drawn in the frame's eyes and mouth (:meth:`_focus_rays`), the rest uniformly."""
         cfg, ds = self.config.train, self.dataset
         train = ds.train_indices
         frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
         intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self._pixel_grid(width)
-        idx, rays = self._rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch)
+        focus_idx, focus_rays = self._focus_rays(frame, width, pose, round(cfg.focus_share * cfg.rays_per_batch))
+        idx, rays = self._rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
+        if len(focus_idx):
+            idx = torch.cat([idx, focus_idx])
+            rays = Rays(*(torch.cat([a, b]) for a, b in zip((rays.origins, rays.dirs, rays.near, rays.far),
+                                                             (focus_rays.origins, focus_rays.dirs, focus_rays.near,
+                                                              focus_rays.far))), rays.scale)
         image = ds.images_at(width)[frame].view(-1, 4)
         target = image[idx.cpu(), :3].to(self.device).float() / 255.0
         return rays, target, ds.expressions[frame].to(self.device)
+
+    def _focus_rays(self, frame: int, width: int, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
+        """Up to ``count`` pixel indices drawn uniformly in one of the frame's focus boxes (eyes, mouth; chosen
+        uniformly), and their rays; those that miss the canonical box are dropped. None without boxes.
+
+        A blink or a lip's edge is a few hundred pixels of a frame: drawn uniformly, a batch holds a handful of
+        them, and the loss hardly sees an eye close (docs/training.md, "Where the rays go").
+        """
+        boxes = self.dataset.focus_boxes
+        if boxes is None or count == 0:
+            return torch.zeros(0, dtype=torch.long, device=self.device), None
+        intr = self.dataset.intrinsics_at(width)
+        box = (boxes[frame] * (width / self.dataset.resolution))[
+            torch.randint(len(boxes[frame]), (count,), generator=self.generator)]
+        u = box[:, 0] + torch.rand(count, generator=self.generator) * (box[:, 2] - box[:, 0])
+        v = box[:, 1] + torch.rand(count, generator=self.generator) * (box[:, 3] - box[:, 1])
+        cols, rows = u.floor().clamp(0, intr.width - 1).long(), v.floor().clamp(0, intr.height - 1).long()
+        draw = (rows * intr.width + cols).to(self.device)
+        rays, hit = frame_rays(intr, pose, self._pixel_grid(width)[draw], self.model.bbox_min, self.model.bbox_max)
+        kept = hit.nonzero().squeeze(-1)
+        return draw[kept], rays[kept]
 
     def _rays_crossing_box(self, intr, pose, pixels: torch.Tensor, count: int) -> tuple[torch.Tensor, Rays]:
         """``(count,)`` indices into ``(P, 2)`` pixels, drawn uniformly (with replacement) among those whose
@@ -475,26 +506,39 @@ class Trainer:
 
     # ------------------------------------------------------------------ evaluation and previews
     def eval_indices(self) -> list[int]:
+        """``eval_frames`` held-out frames evenly spaced over all of them (first and last included): the held-out
+        frames right after the training part look like it, so the first alone overestimates."""
         ev = self.dataset.eval_indices or self.dataset.train_indices[-1:]
         picks = np.linspace(0, len(ev) - 1, min(self.config.train.eval_frames, len(ev))).round().astype(int)
         return [ev[i] for i in sorted(set(picks.tolist()))]
 
     def render_frame(self, frame: int, width: int) -> torch.Tensor:
         """``(H, W, 3)`` render of a dataset frame at ``width``."""
+        return self._render(frame, width, self._pixel_grid(width)).view(-1, width, 3)
+
+    def _render(self, frame: int, width: int, pixels_uv: torch.Tensor) -> torch.Tensor:
+        """``(P, 3)`` colours of a dataset frame at ``(P, 2)`` pixel positions of a ``width`` image, on the CPU."""
         self.model.eval()
-        out = render_image(
+        out = render_pixels(
             self.model, self.dataset.intrinsics_at(width), self.dataset.pose(frame, self.device),
-            self.dataset.expressions[frame].to(self.device), self.config.train.samples_per_ray,
+            self.dataset.expressions[frame].to(self.device), pixels_uv, self.config.train.samples_per_ray,
         )
         self.model.train()
         return out["rgb"].cpu()
 
     def evaluate(self, width: int, frames: list[int] | None = None) -> float:
-        """Mean PSNR at ``width`` of ``frames`` (default: a few held-out frames, :meth:`eval_indices`)."""
-        values = []
+        """Mean PSNR at ``width`` of ``frames`` (default: :meth:`eval_indices`), an estimate of ``avatarmav
+        eval``'s: each frame's error is measured on ``eval_pixels`` pixels drawn uniformly once per frame and
+        width (the same ones at every evaluation, so the curve is not noise), or on all of them."""
+        cfg, values = self.config.train, []
         for frame in frames if frames is not None else self.eval_indices():
-            target = self.dataset.images_at(width)[frame, ..., :3].float() / 255.0
-            values.append(psnr(float((self.render_frame(frame, width) - target).square().mean())))
+            target = self.dataset.images_at(width)[frame, ..., :3].reshape(-1, 3).float() / 255.0
+            pixels = torch.arange(len(target))
+            if cfg.eval_pixels is not None and cfg.eval_pixels < len(target):
+                draw = torch.Generator().manual_seed(cfg.seed * 1_000_003 + frame * 8191 + width)
+                pixels = torch.randperm(len(target), generator=draw)[: cfg.eval_pixels]
+            render = self._render(frame, width, self._pixel_grid(width)[pixels.to(self.device)])
+            values.append(psnr(float((render - target[pixels]).square().mean())))
         return float(np.mean(values))
 
     def write_preview(self, width: int) -> Path:
@@ -504,7 +548,7 @@ class Trainer:
         path = self.run_dir / PREVIEWS_DIR / f"step_{self.step:06d}.png"
         path.parent.mkdir(exist_ok=True)
         with atomic_path(path) as tmp:
-            Image.fromarray((side_by_side.clamp(0, 1) * 255).round().byte().numpy()).save(tmp, format="PNG")
+            Image.fromarray(to_uint8(side_by_side)).save(tmp, format="PNG")
         return path
 
     # ------------------------------------------------------------------ the loop

@@ -410,3 +410,40 @@ def test_failed_overwrite_keeps_the_old_dataset(tmp_path, monkeypatch):
     assert hidden_entries(tmp_path) == []
     back = load_dataset(tmp_path / "ds", progress=False)
     assert torch.equal(back.images, old.images)
+
+
+def test_focus_boxes_round_trip_and_are_checked(tmp_path):
+    boxes = torch.tensor([[[1.0, 1.0, 3.0, 2.5], [4.0, 1.0, 6.5, 2.0]]]).expand(4, 2, 4).clone()
+    make_dataset(n=4, focus_boxes=boxes).save(tmp_path / "d")
+    loaded = load_dataset(tmp_path / "d", progress=False)
+    assert torch.equal(loaded.focus_boxes, boxes)
+    make_dataset(n=4).save(tmp_path / "plain")
+    assert load_dataset(tmp_path / "plain", progress=False).focus_boxes is None  # drawn uniformly then
+    meta = json.loads((tmp_path / "d" / DATASET_FILE).read_text())
+    for change, message in (
+        (lambda m: m["frames"][1].pop("focus"), "for every frame or for none"),
+        (lambda m: m["frames"][2]["focus"].pop(), "must hold 2 boxes"),
+        (lambda m: m["frames"][0]["focus"][0].__setitem__(2, WIDTH + 1), "within the 8x6 frame"),
+        (lambda m: m["frames"][0]["focus"][1].__setitem__(0, 7.0), "within the 8x6 frame"),  # u0 > u1
+        (lambda m: m["frames"][3].__setitem__("focus", "eyes"), "must hold 2 boxes"),
+    ):
+        broken = json.loads(json.dumps(meta))
+        change(broken)
+        (tmp_path / "d" / DATASET_FILE).write_text(json.dumps(broken))
+        with pytest.raises(DatasetError, match=message):
+            load_dataset(tmp_path / "d", progress=False)
+
+
+def test_focus_boxes_surround_the_eyes_and_mouth_landmarks():
+    from avatarmav.dataset import EYE_MARGIN, EYE_POINTS, LIP_POINTS, MOUTH_MARGIN, focus_boxes
+
+    landmarks = np.full((2, 478, 3), 50.0)
+    landmarks[:, list(EYE_POINTS[0]), :2] = np.linspace([10.0, 20.0], [30.0, 30.0], len(EYE_POINTS[0]))
+    landmarks[:, list(LIP_POINTS), :2] = np.linspace([20.0, 80.0], [60.0, 99.0], len(LIP_POINTS))
+    boxes = focus_boxes(landmarks, 100, 100)
+    assert boxes.shape == (2, 3, 4)
+    for part, points, margin in ((0, EYE_POINTS[0], EYE_MARGIN), (2, LIP_POINTS, MOUTH_MARGIN)):
+        lo, hi = landmarks[1, list(points), :2].min(0), landmarks[1, list(points), :2].max(0)
+        pad = margin * (hi[0] - lo[0])  # a share of the part's width, on every side, within the image
+        expected = [max(lo[0] - pad, 0), max(lo[1] - pad, 0), min(hi[0] + pad, 100), min(hi[1] + pad, 100)]
+        assert boxes[1, part].tolist() == pytest.approx(expected)

@@ -28,7 +28,9 @@ TINY_TRAIN = TrainConfig(
     iterations=60, rays_per_batch=128, samples_per_ray=16, resolution_schedule=((0, 24),), log_every=1000,
     eval_every=1000, preview_every=1000, checkpoint_every=1000,
 )
-SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset"}
+SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset",
+                "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
+                "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed"}
 CPU = {"device": "cpu"}
 
 
@@ -132,7 +134,13 @@ def test_eval_writes_csv_summary_and_comparison(run, dataset, evaluated):
     assert eval_frames == [17, 18, 19]
     rows = read_rows(run)
     assert [int(r["frame"]) for r in rows] == eval_frames
-    assert list(rows[0]) == ["frame", "mse", "psnr", "ssim"]
+    assert list(rows[0]) == ["frame", "mse", "psnr", "ssim", "eye_gt", "eye_render", "mouth_gt", "mouth_render",
+                             "landmark_error_pct"]
+    # the fidelity columns hold what mediapipe found: a ground truth without a face is not measured, a render
+    # without one is a miss (the 24 px synthetic head is hardly a face: some frames are found, most not)
+    measured = [r for r in rows if r["eye_gt"]]
+    assert evaluated["fidelity_frames"] == len(measured) == 3 - evaluated["reference_face_missed"]
+    assert evaluated["face_missed"] == sum(not r["eye_render"] for r in measured)
 
     expected = SUMMARY_KEYS | ({"lpips_unavailable"} if evaluated["lpips"] is None else set())
     assert set(evaluated) == expected
@@ -173,16 +181,21 @@ def test_eval_at_another_resolution_and_sample_count(run, evaluated, tmp_path):
     assert np.array(Image.open(copy / "eval" / "comparison.png")).shape == (2 * 16, 3 * 16, 3)
 
 
-def test_cmd_eval_prints_a_one_line_summary(run, evaluated, tmp_path, capsys):
+def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, tmp_path, capsys):
     copy = shutil.copytree(run, tmp_path / "run")
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
     assert cmd_eval(parser.parse_args([str(copy), "--device", "cpu"])) == 0
-    out = capsys.readouterr().out.strip()
-    assert len(out.splitlines()) == 1
+    metrics, fidelity = capsys.readouterr().out.strip().splitlines()
     for fragment in ("PSNR", "SSIM", "MSE", "LPIPS", "3 held-out frames", "24 px", "ms/frame", str(copy / "eval")):
-        assert fragment in out
-    assert ("unavailable (" in out) == (evaluated["lpips"] is None)
+        assert fragment in metrics
+    assert ("unavailable (" in metrics) == (evaluated["lpips"] is None)
+    for fragment in ("Eyes: correlation", "blinks caught", "mouth: correlation", "landmark error", "no face found"):
+        assert fragment in fidelity
+    assert cmd_eval(parser.parse_args([str(copy), "--device", "cpu", "--no-fidelity"])) == 0
+    assert len(capsys.readouterr().out.strip().splitlines()) == 1
+    summary = json.loads((copy / "eval" / "summary.json").read_text())
+    assert "eye_corr" not in summary and all(not r["eye_gt"] for r in read_rows(copy))
 
 
 # ---------------------------------------------------------------------------------------------- errors

@@ -60,7 +60,10 @@ def test_wojtek_gives_a_valid_dataset_and_report(wojtek):
     assert probe_video(out / "overlay.mp4").frame_count == 80
     # Expressions ordered and scaled by importance: the first of unit variance, then smaller.
     std = ds.expressions.std(0)
-    assert std[0] == pytest.approx(1.0, abs=0.02) and (std[1:8] < 1.0).all() and (std[1:8].diff() <= 1e-3).all()
+    # eyes, mouth and gaze at unit variance, then the rest ordered and scaled by importance (docs/preprocessing.md)
+    assert torch.allclose(std[:6], torch.ones(6), atol=0.02)
+    assert (std[6:12] < 1.0).all() and (std[6:12].diff() <= 1e-3).all()
+    assert len(ds.focus_boxes) == 80 and ds.focus_boxes.shape[1:] == (3, 4)
 
 
 @needs_videos

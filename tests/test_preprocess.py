@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from avatarmav.errors import PreprocessError
-from avatarmav.preprocess import (CHIN, FOREHEAD, CropBox, FrameProcessor, FrameResult, PreprocessConfig,
+from avatarmav.facemesh import CHIN, FOREHEAD
+from avatarmav.preprocess import (CropBox, FrameProcessor, FrameResult, PreprocessConfig,
                                   detect_face, draw_overlay, find_head_crop, make_face_detector, neck_cut,
                                   robust_union, square_around)
 from avatarmav.video import read_frames
@@ -124,6 +125,9 @@ def test_neck_cut_follows_the_lower_outline_and_the_jaw_angles_beyond():
     assert keep[77, 50] == 1 and keep[82, 50] == 0 and 0 < keep[79, 50] < 1
     assert keep[72, 40] == 1 and keep[78, 40] == 0  # on the U: y(40) = 75
     assert keep[66, 5] == 1 and keep[71, 5] == 0  # left of the face: at the left jaw angle's height
+    # between the outline's side (x 30, y 60) and the jaw angle (x 35) the U rises above the jaw angle's height:
+    # the cut stays at that height there, with no notch (a seam of background) beside the face
+    assert keep[66, 31] == 1 and keep[66, 34] == 1 and keep[71, 31] == 0
     assert keep[61, 95] == 1 and keep[67, 95] == 0  # right: at the right one's
     # A margin lowers the outline by margin x face height (forehead to chin: 80 px), not the sides.
     lowered = neck_cut(landmarks, 100, PreprocessConfig(neck_margin=0.1, cut_ramp=4 / 100))

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from avatarmav.errors import AvatarMavError
+from avatarmav.facemesh import CHIN, EYES, IRIS_START, LOWER_INNER_LIP, UPPER_INNER_LIP
 from avatarmav.talking import (
-    CHIN, EYES, IRIS_START, LOWER_INNER_LIP, UPPER_INNER_LIP, FaceFrame, TalkingConfig, TalkingMotion,
-    animate_landmarks, astronaut, paint_mouth, still_landmarks, talking_frames, talking_motion, warp_frame,
-    write_talking_video,
+    FaceFrame, TalkingConfig, TalkingMotion, animate_landmarks, astronaut, paint_mouth, still_landmarks, talking_frames,
+    talking_motion, warp_frame, write_talking_video,
 )
 from avatarmav.video import probe_video, read_frames
 

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from avatarmav.geometry import FRONTAL_ROTATION
+from avatarmav.facemesh import (
+    CHIN, EYES, FOREHEAD, LEFT_SIDE, LOWER_INNER_LIP, N_LANDMARKS, RIGHT_SIDE, UPPER_INNER_LIP,
+)
 from avatarmav.tracking import (
-    CHIN, FOREHEAD, LEFT_SIDE, N_LANDMARKS, RIGHT_SIDE, STABLE_LANDMARKS, FaceModel, TrackingConfig,
-    crop_intrinsics, pca_basis, track, umeyama,
+    STABLE_LANDMARKS, FaceModel, TrackingConfig, crop_intrinsics, expression_signals, targeted_basis, pca_basis, track, umeyama,
 )
 
 SIZE = 256
@@ -94,17 +96,53 @@ def test_expression_coefficients_span_the_true_motion(noisy_fit):
     _, coeffs, _, result = noisy_fit
     fitted = result.expressions
     assert fitted.shape == (60, 32)
-    spread = fitted[:, :6].std(0, ddof=1)
+    signals = len(expression_signals(result.face_model.neutral[None])[0])
+    assert np.allclose(fitted[:, :signals].std(0), 1.0, atol=1e-3)  # eyes, mouth and gaze at full scale
+    spread = fitted[:, signals:signals + 6].std(0, ddof=1)
     assert spread[0] == pytest.approx(1.0, abs=1e-3) and np.all(np.diff(spread) <= 1e-9)  # scaled by importance
     # Each true coefficient is (almost) a linear function of the leading fitted ones; the weakest mode moves
     # landmarks by about 1 px against 0.3 px of noise, so it is recovered less exactly.
-    design = np.concatenate([fitted[:, :6], np.ones((60, 1))], 1)
+    design = np.concatenate([fitted[:, :signals + 6], np.ones((60, 1))], 1)
     for k, min_r2 in enumerate((0.95, 0.95, 0.9)):
         solution, *_ = np.linalg.lstsq(design, coeffs[:, k], rcond=None)
         r2 = 1 - np.var(coeffs[:, k] - design @ solution) / np.var(coeffs[:, k])
         assert r2 > min_r2, (k, r2)
-    norms = np.linalg.norm(result.face_model.basis.reshape(32, -1), axis=1)
+    norms = np.linalg.norm(result.face_model.basis[signals:].reshape(32 - signals, -1), axis=1)
     assert np.allclose(norms[:6], norms[0])  # the importance is in the coefficients
+
+
+def test_targeted_coefficients_are_the_eyes_mouth_and_gaze_and_rebuild_the_motion():
+    """On a face whose motion is a blink, a mouth opening and a glance (plus a small mode of other motion), the
+    first coefficients are those signals at unit variance, and the model rebuilds every frame's shape."""
+    rng = np.random.default_rng(2)
+    neutral = rng.normal(size=(N_LANDMARKS, 3))
+    for eye, (upper, lower) in enumerate(EYES):  # eyes 0.4 wide, lids 0.12 apart, irises in the middle
+        x0 = -0.6 + 0.8 * eye
+        neutral[list(upper), :2] = np.stack([np.linspace(x0, x0 + 0.4, 9), np.full(9, 0.36)], 1)
+        neutral[list(lower), :2] = np.stack([np.linspace(x0, x0 + 0.4, 9), np.full(9, 0.24)], 1)
+        neutral[468 + 5 * eye, :2] = (x0 + 0.2, 0.3)
+    neutral[list(UPPER_INNER_LIP), 1], neutral[list(LOWER_INNER_LIP), 1] = -0.5, -0.52
+    neutral[61, :2], neutral[291, :2] = (-0.3, -0.51), (0.3, -0.51)
+    frames = 50
+    blink, jaw, glance, other = (rng.uniform(0, 1, frames) for _ in range(4))
+    deformations = np.zeros((frames, N_LANDMARKS, 3))
+    for upper, _ in EYES:
+        deformations[:, list(upper[1:-1]), 1] -= 0.1 * blink[:, None]
+    deformations[:, list(LOWER_INNER_LIP[1:-1]), 1] -= 0.2 * jaw[:, None]
+    deformations[:, [468, 473], 0] += 0.05 * glance[:, None]
+    mode = rng.normal(size=(N_LANDMARKS, 3)) * 0.01
+    deformations += other[:, None, None] * mode
+    coeffs, basis = targeted_basis(deformations, neutral, 12)
+    signals = expression_signals(neutral + deformations)
+    for k in range(signals.shape[1]):
+        if signals[:, k].std() > 1e-6:
+            assert np.corrcoef(coeffs[:, k], signals[:, k])[0, 1] == pytest.approx(1.0)
+            assert coeffs[:, k].std() == pytest.approx(1.0)
+    assert np.corrcoef(coeffs[:, 0], -blink)[0, 1] > 0.99 and np.corrcoef(coeffs[:, 2], jaw)[0, 1] > 0.97
+    assert np.corrcoef(coeffs[:, 3], glance)[0, 1] > 0.99
+    rebuilt = np.einsum("nk,kvc->nvc", coeffs, basis)
+    assert np.abs(rebuilt - (deformations - deformations.mean(0))).max() < 1e-6
+    assert np.allclose(coeffs, pca_basis(deformations, 12, relative=True)[0]) is False  # not the plain PCA
 
 
 def test_face_model_round_trip(tmp_path, noisy_fit):

@@ -159,3 +159,39 @@ def test_only_vanishing_moments_are_zeroed():
     expected = torch.tensor([0.0, 0.0, 1e-30, -1e-5, 0.3])
     assert torch.equal(optimizer.state[weight]["exp_avg"], expected)
     assert torch.equal(optimizer.state[weight]["exp_avg_sq"], expected.abs())
+
+
+def test_the_held_out_estimate_spreads_over_the_held_out_frames_and_is_close_to_whole_frames(synth_dataset, tmp_path):
+    trainer = make_trainer(synth_dataset, tmp_path / "run", replace(SMALL_TRAIN, iterations=60, eval_frames=3,
+                                                                     eval_pixels=256))
+    trainer.train(progress=False)
+    held_out = trainer.dataset.eval_indices
+    picks = trainer.eval_indices()
+    assert picks[0] == held_out[0] and picks[-1] == held_out[-1] and len(picks) == 3
+    estimate = trainer.evaluate(32)
+    assert estimate == trainer.evaluate(32)  # the same pixels every time
+    whole = replace(trainer.config.train, eval_pixels=None)
+    trainer.config = replace(trainer.config, train=whole)
+    assert abs(estimate - trainer.evaluate(32)) < 1.0  # 256 of 1024 pixels per frame
+
+
+def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
+    trainer = make_trainer(synth_dataset, tmp_path / "run", replace(SMALL_TRAIN, focus_share=0.5))
+    n = trainer.dataset.num_frames
+    boxes = torch.tensor([[4.0, 10.0, 12.0, 14.0], [20.0, 10.0, 28.0, 14.0], [12.0, 20.0, 20.0, 26.0]])
+    trainer.dataset.focus_boxes = boxes.expand(n, 3, 4).clone()  # in native (32 px) pixels
+    frame, width = trainer.dataset.train_indices[0], 16  # at half the native width the boxes halve
+    idx, rays = trainer._focus_rays(frame, width, trainer.dataset.pose(frame), 300)
+    assert 250 < len(idx) <= 300 and len(rays) == len(idx)  # nearly all of them cross the canonical box
+    u, v = idx % width, idx // width
+    half = boxes / 2
+    inside = torch.zeros(len(idx), dtype=torch.bool)
+    for b in half:
+        inside |= (u >= b[0].floor()) & (u < b[2]) & (v >= b[1].floor()) & (v < b[3])
+    assert inside.all()
+    assert {int(i) for i in torch.bucketize(u.float(), torch.tensor([8.0]))} == {0, 1}  # both eyes and more
+    rays, target, _ = trainer.sample_batch(width)
+    assert len(rays) == len(target) == SMALL_TRAIN.rays_per_batch
+    trainer.dataset.focus_boxes = None  # a dataset without landmarks: every ray is drawn uniformly
+    assert len(trainer._focus_rays(frame, width, trainer.dataset.pose(frame), 300)[0]) == 0
+    assert len(trainer.sample_batch(width)[0]) == SMALL_TRAIN.rays_per_batch

@@ -1,0 +1,148 @@
+"""Expression fidelity: does a render blink, open its mouth and place the face's features where its reference does.
+
+PSNR hides a blink (a few hundred pixels of a frame); these measures do not. mediapipe's face mesh
+(:class:`~avatarmav.facemesh.Landmarker`, each image on its own) runs on every rendered frame and on its
+reference (the ground truth, or the driving frame), both at the same size. Per frame:
+
+- eye openness: the lid gap over the eye's width (corner to corner), three gaps per eye, both eyes averaged;
+  about 0.25-0.35 open, under 0.1 closed;
+- mouth openness: the inner lips' gap over the mouth's width (outer corners);
+- landmark error: the mean distance of the render's 478 landmarks from the reference's, after removing their
+  mean offset, in % of the reference's face width (face side to face side).
+
+Over a sequence (:func:`summarise`): the correlation of the render's openness with the reference's, its
+amplitude (the render's range over the reference's) and, for the eyes, the blink recall: the share of the
+reference's closed-eye frames (openness under :data:`CLOSED_SHARE` of its median) that are closed in the render
+by the same threshold. A render where no face is found is a miss: it counts as not closed, and its openness
+as the render's least faithful value (see :func:`summarise`); a reference without a face is left out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .facemesh import LEFT_SIDE, RIGHT_SIDE, Landmarker, eye_openness, mouth_openness
+
+CLOSED_SHARE = 0.5  # an eye is closed below this share of the reference's median openness
+
+FIELDS = ("eye_gt", "eye_render", "mouth_gt", "mouth_render", "landmark_error_pct")
+
+
+def landmark_error_pct(render: np.ndarray, reference: np.ndarray) -> float:
+    """Mean distance of ``(478, 2+)`` render landmarks from the reference's after removing the mean offset, in %
+    of the reference's face width."""
+    offsets = render[:, :2] - reference[:, :2]
+    offsets = offsets - offsets.mean(0)
+    width = float(np.linalg.norm(reference[LEFT_SIDE, :2] - reference[RIGHT_SIDE, :2]))
+    return 100.0 * float(np.linalg.norm(offsets, axis=-1).mean()) / max(width, 1e-9)
+
+
+@dataclass
+class FrameFidelity:
+    """One frame's measures; the render's are None where no face was found in it (a miss)."""
+
+    eye_gt: float
+    mouth_gt: float
+    eye_render: float | None
+    mouth_render: float | None
+    landmark_error_pct: float | None
+
+    def as_row(self) -> dict:
+        return asdict(self)
+
+
+def compare(render: np.ndarray | None, reference: np.ndarray) -> FrameFidelity:
+    """The measures of ``(478, 2+)`` render landmarks (None: no face found) against a reference's."""
+    eye_gt, mouth_gt = float(eye_openness(reference)), float(mouth_openness(reference))
+    if render is None:
+        return FrameFidelity(eye_gt, mouth_gt, None, None, None)
+    return FrameFidelity(eye_gt, mouth_gt, float(eye_openness(render)), float(mouth_openness(render)),
+                         landmark_error_pct(render, reference))
+
+
+class FidelityMeter:
+    """Measures render/reference image pairs one at a time (one landmarker for all). A context manager."""
+
+    def __init__(self):
+        self._landmarker = Landmarker()
+
+    def __call__(self, render_rgb: np.ndarray, reference_rgb: np.ndarray) -> FrameFidelity | None:
+        """Two ``(H, W, 3)`` uint8 images -> their measures, or None when the reference shows no face."""
+        reference = self._landmarker(reference_rgb)
+        if reference is None:
+            return None
+        return compare(self._landmarker(render_rgb), reference)
+
+    def close(self) -> None:
+        self._landmarker.close()
+
+    def __enter__(self) -> FidelityMeter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _correlation(render: np.ndarray, reference: np.ndarray) -> float | None:
+    """Pearson correlation; None when the reference does not vary, 0 when only the render does not."""
+    if len(reference) < 2 or np.ptp(reference) < 1e-9:
+        return None
+    if np.ptp(render) < 1e-9:
+        return 0.0
+    return float(np.corrcoef(render, reference)[0, 1])
+
+
+def _amplitude(render: np.ndarray, reference: np.ndarray) -> float | None:
+    return float(np.ptp(render) / np.ptp(reference)) if len(reference) and np.ptp(reference) >= 1e-9 else None
+
+
+def _with_misses(values: list[float | None], reference: np.ndarray) -> np.ndarray:
+    """A missed render's openness: the value farthest from the reference's at that frame, among the render's
+    found values (the least faithful one it shows), so a miss always costs correlation and never adds range."""
+    found = np.array([v for v in values if v is not None])
+    out = np.empty(len(values))
+    for i, (value, ref) in enumerate(zip(values, reference)):
+        if value is not None:
+            out[i] = value
+        elif len(found):
+            out[i] = found[np.argmax(np.abs(found - ref))]
+        else:
+            out[i] = 0.0
+    return out
+
+
+def summarise(frames: Iterable[FrameFidelity]) -> dict:
+    """Sequence measures of per-frame :class:`FrameFidelity` (reference-less frames already left out).
+
+    Returns ``eye_corr``, ``eye_amplitude``, ``blink_recall`` (None when the reference never closes its eyes),
+    ``closed_frames`` (the reference's), ``mouth_corr``, ``mouth_amplitude``, ``landmark_error_pct`` (mean over
+    the frames with a face in the render), ``face_missed`` (renders without a face) and ``fidelity_frames``.
+    Correlations and amplitudes are None where the reference does not vary.
+    """
+    frames = list(frames)
+    if not frames:
+        return {"eye_corr": None, "eye_amplitude": None, "blink_recall": None, "closed_frames": 0, "mouth_corr": None,
+                "mouth_amplitude": None, "landmark_error_pct": None, "face_missed": 0, "fidelity_frames": 0}
+    eye_gt = np.array([f.eye_gt for f in frames])
+    mouth_gt = np.array([f.mouth_gt for f in frames])
+    eye = _with_misses([f.eye_render for f in frames], eye_gt)
+    mouth = _with_misses([f.mouth_render for f in frames], mouth_gt)
+    found = [f.eye_render is not None for f in frames]
+    threshold = CLOSED_SHARE * float(np.median(eye_gt))
+    closed = eye_gt < threshold
+    recalled = closed & (eye < threshold) & np.array(found, dtype=bool)
+    errors = [f.landmark_error_pct for f in frames if f.landmark_error_pct is not None]
+    return {
+        "eye_corr": _correlation(eye, eye_gt),
+        "eye_amplitude": _amplitude(eye, eye_gt),
+        "blink_recall": float(recalled.sum() / closed.sum()) if closed.any() else None,
+        "closed_frames": int(closed.sum()),
+        "mouth_corr": _correlation(mouth, mouth_gt),
+        "mouth_amplitude": _amplitude(mouth, mouth_gt),
+        "landmark_error_pct": float(np.mean(errors)) if errors else None,
+        "face_missed": int(len(frames) - sum(found)),
+        "fidelity_frames": len(frames),
+    }
