@@ -15,6 +15,7 @@ import csv
 import importlib
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 
 import cv2
@@ -28,7 +29,7 @@ from .argtypes import add_rendering_options
 from .dataset import TrackedDataset
 from .errors import AvatarMavError, RunError
 from .fidelity import FIELDS as FIDELITY_FIELDS
-from .fidelity import FidelityMeter, summarise
+from .fidelity import fidelity_meter, summarise
 from .fileio import atomic_path, require_writable, write_json
 from .render import CHUNK, render_image, require_render_memory, to_uint8
 from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE
@@ -183,24 +184,24 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     shown = {frames[i] for i in grid_rows(len(frames), cfg.grid_frames)}
 
     rows, lpips_values, render_ms, pairs, fidelity = [], [], [], [], []
-    meter = FidelityMeter() if cfg.fidelity else None
     # load_avatar returns the model in eval mode and render_image runs under no_grad
-    for frame in tqdm(frames, desc="evaluating", unit="frame", disable=not progress):
-        t0 = time.perf_counter()
-        render = render_image(
-            model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk
-        )["rgb"].cpu()  # the copy to the CPU waits for the GPU, so the time is the whole render's
-        render_ms.append((time.perf_counter() - t0) * 1000.0)
-        target = targets[frame, ..., :3].float() / 255.0
-        error = mse(render, target)
-        rows.append({"frame": frame, "mse": error, "psnr": psnr_from_mse(error), "ssim": ssim(render, target)})
-        if meter is not None and (measured := meter(to_uint8(render), to_uint8(target))) is not None:
-            fidelity.append(measured)
-            rows[-1].update({k: v for k, v in measured.as_row().items() if v is not None})
-        if lpips_fn is not None:
-            lpips_values.append(lpips_fn(render, target))
-        if frame in shown:
-            pairs.append((target, render))
+    with fidelity_meter() if cfg.fidelity else nullcontext() as measure:
+        for frame in tqdm(frames, desc="evaluating", unit="frame", disable=not progress):
+            t0 = time.perf_counter()
+            render = render_image(
+                model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk
+            )["rgb"].cpu()  # the copy to the CPU waits for the GPU, so the time is the whole render's
+            render_ms.append((time.perf_counter() - t0) * 1000.0)
+            target = targets[frame, ..., :3].float() / 255.0
+            error = mse(render, target)
+            rows.append({"frame": frame, "mse": error, "psnr": psnr_from_mse(error), "ssim": ssim(render, target)})
+            if measure is not None and (measured := measure(to_uint8(render), to_uint8(target))) is not None:
+                fidelity.append(measured)
+                rows[-1].update({k: v for k, v in measured.as_row().items() if v is not None})
+            if lpips_fn is not None:
+                lpips_values.append(lpips_fn(render, target))
+            if frame in shown:
+                pairs.append((target, render))
 
     timed = render_ms[1:] if len(render_ms) > 1 else render_ms  # the first render warms up caches and kernels
     summary = {
@@ -216,8 +217,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     }
     if lpips_fn is None:
         summary["lpips_unavailable"] = lpips_unavailable()
-    if meter is not None:
-        meter.close()
+    if cfg.fidelity:
         summary.update(summarise(fidelity), reference_face_missed=len(rows) - len(fidelity))
     out = run_dir / EVAL_DIR
     write_frames_csv(out / FRAMES_FILE, rows)

@@ -1,7 +1,7 @@
 """Expression fidelity: does a render blink, open its mouth and place the face's features where its reference does.
 
 PSNR hides a blink (a few hundred pixels of a frame); these measures do not. mediapipe's face mesh
-(:class:`~avatarmav.facemesh.Landmarker`, each image on its own) runs on every rendered frame and on its
+(:class:`~avatarmav.facemesh.Landmarker`, each image on its own, :func:`fidelity_meter`) runs on every rendered frame and on its
 reference (the ground truth, or the driving frame), both at the same size. Per frame:
 
 - eye openness: the lid gap over the eye's width (corner to corner), three gaps per eye, both eyes averaged;
@@ -19,7 +19,8 @@ as the render's least faithful value (see :func:`summarise`); a reference withou
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -63,27 +64,16 @@ def compare(render: np.ndarray | None, reference: np.ndarray) -> FrameFidelity:
                          landmark_error_pct(render, reference))
 
 
-class FidelityMeter:
-    """Measures render/reference image pairs one at a time (one landmarker for all). A context manager."""
+@contextmanager
+def fidelity_meter() -> Iterator[Callable[[np.ndarray, np.ndarray], FrameFidelity | None]]:
+    """A function of two ``(H, W, 3)`` uint8 images, a render and its reference, that returns their
+    :class:`FrameFidelity` (None when the reference shows no face); one landmarker serves every call."""
+    with Landmarker() as landmarker:
+        def measure(render_rgb: np.ndarray, reference_rgb: np.ndarray) -> FrameFidelity | None:
+            reference = landmarker(reference_rgb)
+            return None if reference is None else compare(landmarker(render_rgb), reference)
 
-    def __init__(self):
-        self._landmarker = Landmarker()
-
-    def __call__(self, render_rgb: np.ndarray, reference_rgb: np.ndarray) -> FrameFidelity | None:
-        """Two ``(H, W, 3)`` uint8 images -> their measures, or None when the reference shows no face."""
-        reference = self._landmarker(reference_rgb)
-        if reference is None:
-            return None
-        return compare(self._landmarker(render_rgb), reference)
-
-    def close(self) -> None:
-        self._landmarker.close()
-
-    def __enter__(self) -> FidelityMeter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        yield measure
 
 
 def _correlation(render: np.ndarray, reference: np.ndarray) -> float | None:

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from .argtypes import add_rendering_options, finite_float, positive_int
 from .dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
 from .errors import AvatarMavError, OutputError, RunError
-from .fidelity import FidelityMeter, summarise
+from .fidelity import fidelity_meter, summarise
 from .fileio import atomic_path, check_output_file, require_writable
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
@@ -349,8 +349,8 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
 def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool = True) -> dict:
     """:func:`~avatarmav.fidelity.summarise` of ``(render, reference)`` uint8 image pairs; without
     ``landmarks`` the landmark error is left out (a reference of another person)."""
-    with FidelityMeter() as meter:
-        measured = [meter(render, reference) for render, reference in pairs]
+    with fidelity_meter() as measure:
+        measured = [measure(render, reference) for render, reference in pairs]
     summary = summarise(m for m in measured if m is not None)
     if not landmarks:
         summary.pop("landmark_error_pct")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from avatarmav.facemesh import EYE_CORNERS, INNER_LIP_PAIRS, LEFT_SIDE, LID_PAIRS, MOUTH_CORNERS, RIGHT_SIDE
-from avatarmav.fidelity import FidelityMeter, FrameFidelity, compare, landmark_error_pct, summarise
+from avatarmav.fidelity import FrameFidelity, fidelity_meter, compare, landmark_error_pct, summarise
 from avatarmav.facemesh import eye_openness, gaze, mouth_openness
 from avatarmav.talking import TalkingConfig, talking_frames, talking_motion
 
@@ -110,8 +110,8 @@ def clip_frames() -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 
 def measure(renders, references) -> list[FrameFidelity]:
-    with FidelityMeter() as meter:
-        return [meter(r, g) for r, g in zip(renders, references)]
+    with fidelity_meter() as measure_pair:
+        return [measure_pair(r, g) for r, g in zip(renders, references)]
 
 
 def test_the_measure_follows_the_clips_known_blinks_and_mouth(clip_frames):
