@@ -274,7 +274,7 @@ def openness_curves_svg(columns: dict) -> str:
         ax.set_title(f"{part} openness", fontsize=10)
         ax.set_xlabel("held-out frame")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="lower left", fontsize=8)
+    axes[0].legend(loc="lower right", fontsize=8)
     return _svg(fig)
 
 

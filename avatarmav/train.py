@@ -71,6 +71,9 @@ class TrainConfig:
     eval_pixels: PositiveInt | None = 4096  # pixels of each, drawn once; None: whole frames
     # of each batch's rays drawn in the dataset's focus boxes, the eyes and the mouth (Trainer._focus_rays)
     focus_share: Fraction = 0.25
+    # frames drawn with weight 1 + rare_frames * |theta|^2 / mean |theta|^2 (Trainer._frame_weights): the rare
+    # expressions (a blink, a wide-open mouth) more often; 0: every training frame equally often
+    rare_frames: NonNegativeFloat = 0.0
     preview_every: PositiveInt = 1000
     checkpoint_every: PositiveInt = 500
     checkpoint_minutes: Annotated[float, Field(gt=0, le=1e6)] = 2.0  # also checkpoint at least this often
@@ -262,6 +265,7 @@ class Trainer:
         self._pending: dict | None = None  # a finished step whose metrics line is not written yet
         self._last_logged = 0  # the step of the last metrics line
         self._pixels: dict[int, torch.Tensor] = {}
+        self._weights: torch.Tensor | None = None  # of the training frames, when rare_frames > 0
 
     def _check_costs(self) -> None:
         """Refuse settings this machine cannot hold, before anything is allocated (docs/safety.md)."""
@@ -398,7 +402,10 @@ class Trainer:
         ``focus_share`` drawn in the frame's eyes and mouth (:meth:`_focus_rays`), the rest uniformly."""
         cfg, ds = self.config.train, self.dataset
         train = ds.train_indices
-        frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
+        if cfg.rare_frames > 0:
+            frame = train[int(torch.multinomial(self._frame_weights(), 1, generator=self.generator))]
+        else:
+            frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
         intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self._pixel_grid(width)
         focus_idx, focus_rays = self._focus_rays(frame, width, pose, round(cfg.focus_share * cfg.rays_per_batch))
         idx, rays = self._rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
@@ -410,6 +417,18 @@ class Trainer:
         image = ds.images_at(width)[frame].view(-1, 4)
         target = image[idx.cpu(), :3].to(self.device).float() / 255.0
         return rays, target, ds.expressions[frame].to(self.device)
+
+    def _frame_weights(self) -> torch.Tensor:
+        """``(T,)`` sampling weights of the training frames: ``1 + rare_frames * |theta|^2 / mean |theta|^2``.
+
+        Coefficients are centred on the video's mean face, so a frame's squared norm says how far its
+        expression is from the usual one: a blink (eye coefficients near -4) is 4 % of a clip's frames and
+        otherwise gets 4 % of the steps.
+        """
+        if self._weights is None:
+            norms = self.dataset.expressions[self.dataset.train_indices].square().sum(-1)
+            self._weights = 1.0 + self.config.train.rare_frames * norms / norms.mean().clamp_min(1e-12)
+        return self._weights
 
     def _focus_rays(self, frame: int, width: int, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
         """Up to ``count`` pixel indices drawn uniformly in one of the frame's focus boxes (eyes, mouth; chosen

@@ -195,3 +195,18 @@ def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
     trainer.dataset.focus_boxes = None  # a dataset without landmarks: every ray is drawn uniformly
     assert len(trainer._focus_rays(frame, width, trainer.dataset.pose(frame), 300)[0]) == 0
     assert len(trainer.sample_batch(width)[0]) == SMALL_TRAIN.rays_per_batch
+
+
+def test_rare_expressions_are_drawn_more_often(synth_dataset, tmp_path):
+    trainer = make_trainer(synth_dataset, tmp_path / "run", replace(SMALL_TRAIN, rare_frames=1.0))
+    train = trainer.dataset.train_indices
+    trainer.dataset.expressions[train[3]] *= 4.0  # one frame with a rare expression, far from the usual ones
+    norms = trainer.dataset.expressions[train].square().sum(-1)
+    weights = trainer._frame_weights()
+    assert torch.allclose(weights, 1 + norms / norms.mean())
+    counts = torch.bincount(torch.multinomial(weights, 20_000, replacement=True, generator=trainer.generator),
+                            minlength=len(train)).float()
+    expected = 20_000 * weights / weights.sum()
+    assert ((counts - expected).abs() < 5 * expected.sqrt()).all()
+    assert counts[3] > 3 * counts.median()  # drawn several times as often as a usual frame
+    assert len(trainer.sample_batch(32)[0]) == SMALL_TRAIN.rays_per_batch
