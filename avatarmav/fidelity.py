@@ -1,8 +1,8 @@
 """Expression fidelity: does a render blink, open its mouth and place the face's features where its reference does.
 
 PSNR hides a blink (a few hundred pixels of a frame); these measures do not. mediapipe's face mesh
-(:class:`~avatarmav.facemesh.Landmarker`, each image on its own, :func:`fidelity_meter`) runs on every rendered frame and on its
-reference (the ground truth, or the driving frame), both at the same size. Per frame:
+(:class:`~avatarmav.facemesh.Landmarker`, each image on its own; :func:`fidelity_meter`) runs on every rendered
+frame and on its reference (the ground truth, or the driving frame), both at the same size. Per frame:
 
 - eye openness: the lid gap over the eye's width (corner to corner), three gaps per eye, both eyes averaged;
   about 0.25-0.35 open, under 0.1 closed;

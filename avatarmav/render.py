@@ -40,6 +40,11 @@ class Rays:
     def __len__(self) -> int:
         return self.dirs.shape[0]
 
+    def __add__(self, other: "Rays") -> "Rays":
+        """The rays of both, in order (rays of one frame: the same ``scale``)."""
+        return Rays(torch.cat([self.origins, other.origins]), torch.cat([self.dirs, other.dirs]),
+                    torch.cat([self.near, other.near]), torch.cat([self.far, other.far]), self.scale)
+
 
 @dataclass
 class RenderOutput:

@@ -365,9 +365,11 @@ def _fidelity_part(summary: dict, columns: dict) -> str:
             (f"blinks caught (of {summary.get('closed_frames', 0)} closed-eye frames)", num("blink_recall", ".0%")),
             ("mouth: correlation", num("mouth_corr")), ("mouth: amplitude", num("mouth_amplitude")),
             ("landmark error, % of the face width", num("landmark_error_pct")),
-            ("renders where no face was found", f"{summary.get('face_missed', 0)} of {summary.get('fidelity_frames', 0)}")]
+            ("renders where no face was found",
+             f"{summary.get('face_missed', 0)} of {summary.get('fidelity_frames', 0)}")]
     curves = openness_curves_svg(columns) if columns.get("eye_gt") else ""
-    return "<p>Expression fidelity (mediapipe's face mesh on each render and its ground truth)</p>" + _table(rows) + curves
+    lead = "<p>Expression fidelity (mediapipe's face mesh on each render and its ground truth)</p>"
+    return lead + _table(rows) + curves
 
 
 def _training_section(data: dict) -> str:

@@ -410,10 +410,7 @@ class Trainer:
         focus_idx, focus_rays = self._focus_rays(frame, width, pose, round(cfg.focus_share * cfg.rays_per_batch))
         idx, rays = self._rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
         if len(focus_idx):
-            idx = torch.cat([idx, focus_idx])
-            rays = Rays(*(torch.cat([a, b]) for a, b in zip((rays.origins, rays.dirs, rays.near, rays.far),
-                                                             (focus_rays.origins, focus_rays.dirs, focus_rays.near,
-                                                              focus_rays.far))), rays.scale)
+            idx, rays = torch.cat([idx, focus_idx]), rays + focus_rays
         image = ds.images_at(width)[frame].view(-1, 4)
         target = image[idx.cpu(), :3].to(self.device).float() / 255.0
         return rays, target, ds.expressions[frame].to(self.device)

@@ -39,7 +39,8 @@ def test_the_eyes_close_on_held_out_frames_as_far_as_the_ground_truth(tmp_path):
         # The eyes in this frame: where the scene changes between open and closed eyes, the rest as it is.
         open_, closed = theta.clone(), theta.clone()
         open_[BLINK], closed[BLINK] = -3.0, 3.0
-        change = (grey(render_scene(intr, pose, open_, SYNTH.samples)) - grey(render_scene(intr, pose, closed, SYNTH.samples)))
+        change = grey(render_scene(intr, pose, open_, SYNTH.samples)) - grey(render_scene(intr, pose, closed,
+                                                                                     SYNTH.samples))
         eyes = change.abs() > 0.3 * change.abs().max()
         truth.append(float(grey(ds.images[frame])[eyes].mean()) / 255.0)
         image = render_image(model, intr, pose, theta, TRAIN.samples_per_ray)["rgb"]

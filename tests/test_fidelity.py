@@ -26,7 +26,8 @@ def face(eye_gap: float, mouth_gap: float) -> np.ndarray:
         points[468 + 5 * eye, :2] = (x0 + 5.0, 50.0)
     points[MOUTH_CORNERS[0], :2], points[MOUTH_CORNERS[1], :2] = (30.0, 90.0), (70.0, 90.0)
     for i, (upper, lower) in enumerate(INNER_LIP_PAIRS):
-        points[upper, :2], points[lower, :2] = (45.0 + 5 * i, 90.0 - mouth_gap / 2), (45.0 + 5 * i, 90.0 + mouth_gap / 2)
+        x = 45.0 + 5 * i
+        points[upper, :2], points[lower, :2] = (x, 90.0 - mouth_gap / 2), (x, 90.0 + mouth_gap / 2)
     points[RIGHT_SIDE, :2], points[LEFT_SIDE, :2] = (0.0, 50.0), (100.0, 50.0)
     return points
 

@@ -10,7 +10,8 @@ from avatarmav.facemesh import (
     CHIN, EYES, FOREHEAD, LEFT_SIDE, LOWER_INNER_LIP, N_LANDMARKS, RIGHT_SIDE, UPPER_INNER_LIP,
 )
 from avatarmav.tracking import (
-    STABLE_LANDMARKS, FaceModel, TrackingConfig, crop_intrinsics, expression_signals, targeted_basis, pca_basis, track, umeyama,
+    STABLE_LANDMARKS, FaceModel, TrackingConfig, crop_intrinsics, expression_signals, pca_basis, targeted_basis, track,
+    umeyama,
 )
 
 SIZE = 256
