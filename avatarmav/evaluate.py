@@ -195,7 +195,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
             target = targets[frame, ..., :3].float() / 255.0
             error = mse(render, target)
             rows.append({"frame": frame, "mse": error, "psnr": psnr_from_mse(error), "ssim": ssim(render, target)})
-            if measure is not None and (measured := measure(to_uint8(render), to_uint8(target))) is not None:
+            if measure is not None and (measured := measure(to_uint8(render), targets[frame, ..., :3].numpy())) is not None:
                 fidelity.append(measured)
                 rows[-1].update({k: v for k, v in measured.as_row().items() if v is not None})
             if lpips_fn is not None:

@@ -333,6 +333,9 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     def frames() -> Iterator[tuple[int, np.ndarray]]:
         for i, pose in zip(indices, poses):
             rgb = to_uint8(avatar.render(intr, pose, expressions[i]))
+            if not (cfg.side_by_side or cfg.fidelity):
+                yield i, rgb
+                continue
             truth = cv2.resize(driver.images[i, ..., :3].numpy(), (intr.width, intr.height),
                                interpolation=cv2.INTER_AREA)
             if cfg.fidelity:

@@ -407,7 +407,7 @@ class Trainer:
         else:
             frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
         intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self._pixel_grid(width)
-        focus_idx, focus_rays = self._focus_rays(frame, width, pose, round(cfg.focus_share * cfg.rays_per_batch))
+        focus_idx, focus_rays = self._focus_rays(frame, intr, pose, round(cfg.focus_share * cfg.rays_per_batch))
         idx, rays = self._rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
         if len(focus_idx):
             idx, rays = torch.cat([idx, focus_idx]), rays + focus_rays
@@ -427,7 +427,7 @@ class Trainer:
             self._weights = 1.0 + self.config.train.rare_frames * norms / norms.mean().clamp_min(1e-12)
         return self._weights
 
-    def _focus_rays(self, frame: int, width: int, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
+    def _focus_rays(self, frame: int, intr, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
         """Up to ``count`` pixel indices drawn uniformly in one of the frame's focus boxes (eyes, mouth; chosen
         uniformly), and their rays; those that miss the canonical box are dropped. None without boxes.
 
@@ -437,7 +437,7 @@ class Trainer:
         boxes = self.dataset.focus_boxes
         if boxes is None or count == 0:
             return torch.zeros(0, dtype=torch.long, device=self.device), None
-        intr = self.dataset.intrinsics_at(width)
+        width = intr.width
         box = (boxes[frame] * (width / self.dataset.resolution))[
             torch.randint(len(boxes[frame]), (count,), generator=self.generator)]
         u = box[:, 0] + torch.rand(count, generator=self.generator) * (box[:, 2] - box[:, 0])

@@ -181,7 +181,8 @@ def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
     boxes = torch.tensor([[4.0, 10.0, 12.0, 14.0], [20.0, 10.0, 28.0, 14.0], [12.0, 20.0, 20.0, 26.0]])
     trainer.dataset.focus_boxes = boxes.expand(n, 3, 4).clone()  # in native (32 px) pixels
     frame, width = trainer.dataset.train_indices[0], 16  # at half the native width the boxes halve
-    idx, rays = trainer._focus_rays(frame, width, trainer.dataset.pose(frame), 300)
+    intr = trainer.dataset.intrinsics_at(width)
+    idx, rays = trainer._focus_rays(frame, intr, trainer.dataset.pose(frame), 300)
     assert 250 < len(idx) <= 300 and len(rays) == len(idx)  # nearly all of them cross the canonical box
     u, v = idx % width, idx // width
     half = boxes / 2
@@ -193,7 +194,7 @@ def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
     rays, target, _ = trainer.sample_batch(width)
     assert len(rays) == len(target) == SMALL_TRAIN.rays_per_batch
     trainer.dataset.focus_boxes = None  # a dataset without landmarks: every ray is drawn uniformly
-    assert len(trainer._focus_rays(frame, width, trainer.dataset.pose(frame), 300)[0]) == 0
+    assert len(trainer._focus_rays(frame, intr, trainer.dataset.pose(frame), 300)[0]) == 0
     assert len(trainer.sample_batch(width)[0]) == SMALL_TRAIN.rays_per_batch
 
 
