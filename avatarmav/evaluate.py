@@ -29,7 +29,7 @@ from .argtypes import add_rendering_options
 from .dataset import TrackedDataset
 from .errors import AvatarMavError, RunError
 from .fidelity import FIELDS as FIDELITY_FIELDS
-from .fidelity import fidelity_meter, summarise
+from .fidelity import fidelity_meter, summarise, summary_line
 from .fileio import atomic_path, require_writable, write_json
 from .render import CHUNK, render_image, require_render_memory, to_uint8
 from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE
@@ -195,7 +195,8 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
             target = targets[frame, ..., :3].float() / 255.0
             error = mse(render, target)
             rows.append({"frame": frame, "mse": error, "psnr": psnr_from_mse(error), "ssim": ssim(render, target)})
-            if measure is not None and (measured := measure(to_uint8(render), targets[frame, ..., :3].numpy())) is not None:
+            measured = None if measure is None else measure(to_uint8(render), targets[frame, ..., :3].numpy())
+            if measured is not None:
                 fidelity.append(measured)
                 rows[-1].update({k: v for k, v in measured.as_row().items() if v is not None})
             if lpips_fn is not None:
@@ -248,17 +249,5 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE})"
     )
     if "eye_corr" in s:
-        print(fidelity_line(s))
+        print(summary_line(s))
     return 0
-
-
-def fidelity_line(s: dict) -> str:
-    """The expression fidelity of an eval summary in one line."""
-    def num(key: str, fmt: str = ".2f") -> str:
-        return "n/a" if s.get(key) is None else format(s[key], fmt)
-
-    return (f"Eyes: correlation {num('eye_corr')}, amplitude {num('eye_amplitude')}, blinks caught "
-            f"{num('blink_recall', '.0%')} of {s['closed_frames']} closed frames; mouth: correlation "
-            f"{num('mouth_corr')}, amplitude {num('mouth_amplitude')}; landmark error "
-            f"{num('landmark_error_pct')} % of the face width; no face found in {s['face_missed']} of "
-            f"{s['fidelity_frames']} renders")

@@ -136,3 +136,16 @@ def summarise(frames: Iterable[FrameFidelity]) -> dict:
         "face_missed": int(len(frames) - sum(found)),
         "fidelity_frames": len(frames),
     }
+
+
+def summary_line(s: dict) -> str:
+    """The measures of :func:`summarise` in one line (a measure that is None reads n/a)."""
+    def num(key: str, fmt: str = ".2f") -> str:
+        return "n/a" if s.get(key) is None else format(s[key], fmt)
+
+    line = (f"Eyes: correlation {num('eye_corr')}, amplitude {num('eye_amplitude')}, blinks caught "
+            f"{num('blink_recall', '.0%')} of {s['closed_frames']} closed frames; mouth: correlation "
+            f"{num('mouth_corr')}, amplitude {num('mouth_amplitude')}")
+    if "landmark_error_pct" in s:  # left out against another person's face
+        line += f"; landmark error {num('landmark_error_pct')} % of the face width"
+    return line + f"; no face found in {s['face_missed']} of {s['fidelity_frames']} renders"

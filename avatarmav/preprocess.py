@@ -7,8 +7,8 @@ Two passes over the frames of a video (tracking of pose and expression is done a
    crop keeps one fixed camera for the whole dataset. It may reach outside the frame; the outside is white.
 2. :class:`FrameProcessor` crops each frame to ``size x size`` (:meth:`FrameProcessor.process_source`) and
    returns its 478 FaceMesh landmarks and an RGBA image: a selfie-segmentation matte, cut below the jaw line
-   (the torso does not move with the head, so the avatar must not learn it), zero on the padding, composited
-   over white.
+   (the torso does not move with the head, so the avatar must not learn it), without the parts not joined to
+   the face, zero on the padding, composited over white.
 
 Image axes follow docs/conventions.md: arrays are ``H x W x C``, pixel ``(u, v)`` covers
 ``[u, u+1) x [v, v+1)``; all point coordinates here are continuous ``(x, y)`` = ``(u, v)`` in that sense.
@@ -33,6 +33,7 @@ from .validation import ImageSide, NonNegativeInt, PositiveInt, Probability, con
 
 Growth = Annotated[float, Field(ge=0, le=10)]  # of a face's height or width
 Share = Annotated[float, Field(ge=0, le=1)]  # of the crop side, or of the matte's range
+OPAQUE = 0.99  # alpha from which a pixel is the head's inside (refine_matte makes the inside exactly 1)
 
 
 @config
@@ -50,6 +51,9 @@ class PreprocessConfig:
     Matte (pass 2). The segmentation mask is smoothed edge-aware (guided filter on the grey image, radius
     ``matte_radius`` times ``size``) and ramped linearly from ``matte_low`` (-> alpha 0) to ``matte_high``
     (-> alpha 1), so the background is exactly 0, the interior exactly 1 and only the edges stay soft.
+
+    Matte parts not joined to the face are dropped: alpha is kept within ``keep_radius`` times ``size`` of the
+    head's opaque part and faded out to twice that (see :func:`keep_head`).
 
     Neck cut. Alpha is zeroed below the jaw line shifted down by ``neck_margin`` face heights (forehead to
     chin), which continues to the image sides at the height of the jaw angles (see :func:`neck_cut`), with
@@ -74,6 +78,7 @@ class PreprocessConfig:
     matte_eps: Annotated[float, Field(gt=0, le=1)] = 1e-3
     matte_low: Share = 0.2
     matte_high: Share = 0.8
+    keep_radius: Share = 1 / 64
     neck_margin: Growth = 0.1
     cut_ramp: Share = 1 / 128
     min_face_frames: PositiveInt = 10
@@ -343,7 +348,7 @@ def process_frame(rgb_crop: np.ndarray, landmarker, segmenter, cfg: PreprocessCo
     landmarks = np.array([(p.x, p.y, p.z) for p in result.multi_face_landmarks[0].landmark],
                          dtype=np.float32) * size
     mask = segmenter.process(rgb_crop).segmentation_mask
-    alpha = refine_matte(mask, rgb_crop, cfg) * neck_cut(landmarks, size, cfg)
+    alpha = keep_head(refine_matte(mask, rgb_crop, cfg) * neck_cut(landmarks, size, cfg), landmarks, cfg)
     if coverage is not None:
         alpha *= coverage
     return FrameResult(composite_over_white(rgb_crop, alpha), landmarks)
@@ -359,6 +364,28 @@ def refine_matte(mask: np.ndarray, rgb: np.ndarray, cfg: PreprocessConfig) -> np
     radius = max(1, round(cfg.matte_radius * rgb.shape[1]))
     smooth = cv2.ximgproc.guidedFilter(grey, mask.astype(np.float32), radius, cfg.matte_eps)
     return np.clip((smooth - cfg.matte_low) / (cfg.matte_high - cfg.matte_low), 0.0, 1.0).astype(np.float32)
+
+
+def keep_head(alpha: np.ndarray, landmarks: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
+    """``(H, W)`` alpha -> the same with the parts not joined to the face, and wide soft bands, faded out.
+
+    The segmenter calls patches of a busy background (a lamp, a poster, a hand) person now and then, or is
+    unsure over a wide band beside the head (alpha about 0.5 over tens of pixels: a grey blob once composited);
+    the neck cut parts the shoulders from the head. The head is the opaque parts (alpha 1) on which a
+    ``(478, 2+)`` landmark lies; alpha is kept within ``keep_radius`` times the width of it and faded out
+    linearly to zero at twice that distance. A hair edge is a few pixels wide and stays.
+    """
+    parts, labels = cv2.connectedComponents((alpha >= OPAQUE).astype(np.uint8), connectivity=8)
+    height, width = alpha.shape
+    cols = np.clip(landmarks[:, 0].astype(np.int64), 0, width - 1)
+    rows = np.clip(landmarks[:, 1].astype(np.int64), 0, height - 1)
+    face_parts = np.unique(labels[rows, cols])
+    if not face_parts.any():  # the face itself is not opaque: no part can be told from the head
+        return alpha
+    outside = (~np.isin(labels, face_parts[face_parts > 0])).astype(np.uint8)
+    distance = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # px from the head
+    radius = max(1.0, cfg.keep_radius * width)
+    return alpha * np.clip(2.0 - distance / radius, 0.0, 1.0)
 
 
 def neck_cut(landmarks: np.ndarray, size: int, cfg: PreprocessConfig) -> np.ndarray:

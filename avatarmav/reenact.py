@@ -36,7 +36,7 @@ from tqdm import tqdm
 from .argtypes import add_rendering_options, finite_float, positive_int
 from .dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
 from .errors import AvatarMavError, OutputError, RunError
-from .fidelity import fidelity_meter, summarise
+from .fidelity import fidelity_meter, summarise, summary_line
 from .fileio import atomic_path, check_output_file, require_writable
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
@@ -417,7 +417,7 @@ def time_render(
 
 # ---------------------------------------------------------------------------------------------- command line
 
-DRIVE_ONLY = ("frames", "head_motion", "side_by_side", "max_frames")
+DRIVE_ONLY = ("frames", "head_motion", "side_by_side", "max_frames", "fidelity")
 ORBIT_ONLY = ("yaw", "pitch", "expression", "views")
 VIEW_ONLY = ("yaw", "pitch", "expression")  # --view: one free-camera image
 
@@ -444,6 +444,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         "frame on the left")
     parser.add_argument("--max-frames", type=positive_int, help="with --drive: render only the first N of "
                         "those frames")
+    parser.add_argument("--fidelity", action="store_true", default=None, help="with --drive: measure how the "
+                        "render's eyes and mouth follow the driver's (docs/evaluation.md, 'Expression fidelity')")
     parser.add_argument("--yaw", type=finite_float, help="with --orbit: yaw amplitude (default: 30), with --view: yaw "
                         "(default: 0), degrees; positive shows the head's left side")
     parser.add_argument("--pitch", type=finite_float, help="with --orbit: pitch amplitude (default: 10), with --view: "
@@ -496,7 +498,10 @@ def cmd_render(args: argparse.Namespace) -> int:
         )
     else:
         cfg = DriveConfig(**common, frames=args.frames, head_motion=args.head_motion,
-                          side_by_side=bool(args.side_by_side), max_frames=args.max_frames)
+                          side_by_side=bool(args.side_by_side), max_frames=args.max_frames,
+                          fidelity=bool(args.fidelity))
         report = render_driven(Path(args.run), Path(args.drive), Path(args.out), cfg)
     print(f"wrote {report['frames']} frames to {report['out']} ({report['ms_per_frame']:.0f} ms per frame)")
+    if "fidelity" in report:
+        print(summary_line(report["fidelity"]))
     return 0

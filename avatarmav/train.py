@@ -98,16 +98,22 @@ class TrainConfig:
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     # Two CPU cores: a quarter of the rays, all at 256 px; under 2 minutes of training here (docs/pipeline.md).
+    # Rare expressions drawn more often: the eyes and the mouth follow better (docs/training.md).
     "cpu": TrainConfig(
         iterations=1500, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
-        log_every=10, eval_every=500, preview_every=500, checkpoint_every=250,
+        log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0,
     ),
 }
 Preset = Literal[tuple(PRESETS)]
 
-# The motion variant each preset uses unless --motion says otherwise. On 2 CPU cores `sum` reached the same
-# held-out PSNR per iteration as `concat` at 1.7x fewer seconds per iteration (docs/training.md).
-PRESET_MOTION: dict[str, str] = {"paper": "concat", "cpu": "sum"}
+# The model each preset uses (--motion may name another variant). `paper`: the paper's. `cpu`: the authors'
+# code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
+# iteration as `concat` at 1.7x fewer seconds per iteration, and with 32^3 grids instead of 16^3 the eyes
+# follow the person's (docs/training.md, "Expression fidelity").
+PRESET_MODELS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(motion="concat"),
+    "cpu": ModelConfig(motion="sum", motion_resolution=32),
+}
 
 
 @config
@@ -130,9 +136,10 @@ class RunConfig:
     def from_preset(dataset: Path, preset: str, motion: str | None = None, mlp_precision: str | None = None,
                     **overrides) -> "RunConfig":
         """A preset's recipe with the given :class:`TrainConfig` fields replaced (None values are ignored), the
-        preset's motion variant unless ``motion`` names one, and ``auto`` MLP precision unless given."""
+        preset's model with ``motion`` and ``mlp_precision`` replaced where given."""
         train_cfg = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
-        model = ModelConfig(motion=motion or PRESET_MOTION[preset], mlp_precision=mlp_precision or "auto")
+        given = {"motion": motion, "mlp_precision": mlp_precision}
+        model = replace(PRESET_MODELS[preset], **{k: v for k, v in given.items() if v is not None})
         return RunConfig(dataset=str(Path(dataset).resolve()), preset=preset, model=model, train=train_cfg)
 
     @staticmethod

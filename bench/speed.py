@@ -46,7 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 VIDEO = ROOT.parent / "shared" / "data" / "videos" / "mt_wojtek.mp4"
 BASELINE = "734dc69"  # the last commit before issue 6: the core issue's renderer and trainer
 NEVER = 10**9
-MOTION = {"cpu": "sum", "paper": "concat"}  # each preset's motion variant (avatarmav.train.PRESET_MOTION)
+# each preset's motion variant (avatarmav.train.PRESET_MODELS), with 16^3 motion grids in both versions
+MOTION = {"cpu": "sum", "paper": "concat"}
 
 
 def prepare(dataset: Path | None, tmp: Path) -> Path:

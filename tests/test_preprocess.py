@@ -14,7 +14,7 @@ import pytest
 from avatarmav.errors import PreprocessError
 from avatarmav.facemesh import CHIN, FOREHEAD
 from avatarmav.preprocess import (CropBox, FrameProcessor, FrameResult, PreprocessConfig,
-                                  detect_face, draw_overlay, find_head_crop, make_face_detector, neck_cut,
+                                  detect_face, draw_overlay, find_head_crop, keep_head, make_face_detector, neck_cut,
                                   robust_union, square_around)
 from avatarmav.video import read_frames
 
@@ -133,6 +133,30 @@ def test_neck_cut_follows_the_lower_outline_and_the_jaw_angles_beyond():
     lowered = neck_cut(landmarks, 100, PreprocessConfig(neck_margin=0.1, cut_ramp=4 / 100))
     assert lowered[85, 50] == 1 and lowered[90, 50] == 0
     assert lowered[66, 5] == 1 and lowered[71, 5] == 0
+
+
+def test_keep_head_drops_the_matte_parts_not_joined_to_the_face_and_wide_soft_bands():
+    v, u = np.mgrid[:100, :100] + 0.5
+    head = (u - 40) ** 2 + (v - 50) ** 2 < 20 ** 2
+    alpha = head.astype(np.float32)
+    strand = np.zeros_like(head)
+    strand[40:44, 57:60] = True
+    strand &= ~head  # a soft strand at the head's edge
+    alpha[strand] = 0.3
+    alpha[10:20, 80:90] = 1.0  # an opaque blob of background, apart from the head
+    alpha[70:80, 85:95] = 0.4  # a soft one
+    alpha[49:52, 60:80] = 0.5  # a wide unsure band from the head's edge (column 59) outwards
+    landmarks = np.stack([40 + 10 * np.cos(np.arange(478)), 50 + 10 * np.sin(np.arange(478)),
+                          np.zeros(478)], axis=1).astype(np.float32)
+    kept = keep_head(alpha, landmarks, PreprocessConfig(keep_radius=3 / 100))
+    np.testing.assert_array_equal(kept[head], 1.0)
+    assert strand.sum() >= 6 and (kept[strand] == 0.3).all()
+    assert kept[10:20, 80:90].max() == 0 and kept[70:80, 85:95].max() == 0
+    band = kept[50, 60:80]  # kept within 3 px of the head, faded out to 0 at 6 px
+    assert (band[:3] == 0.5).all() and 0 < band[3] < 0.5 and (band[6:] == 0).all()
+    assert (np.diff(band) <= 0).all()
+    # With the face nowhere opaque nothing can be told apart: the matte stays as it was.
+    np.testing.assert_array_equal(keep_head(alpha * 0.4, landmarks, PreprocessConfig()), alpha * 0.4)
 
 
 # ---------------------------------------------------------------------------------------------- real videos

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -273,6 +274,7 @@ def parse(*argv) -> argparse.Namespace:
         (["--orbit", "--frames", "all", "--side-by-side"], "--frames, --side-by-side cannot be used with --orbit"),
         (["--drive", "D", "--yaw", "10", "--views", "5"], "--yaw, --views cannot be used with --drive"),
         (["--orbit", "--expression", "smile"], "--expression must be 'neutral' or a frame index"),
+        (["--view", "--fidelity"], "--fidelity cannot be used with --view"),
     ],
 )
 def test_command_rejects_option_combinations(extra, message):
@@ -286,6 +288,19 @@ def test_command_renders_an_orbit(trained, tmp_path, capsys):
     assert cmd_render(args) == 0
     assert probe_video(tmp_path / "o.mp4").frame_count == 2
     assert "wrote 2 frames" in capsys.readouterr().out
+
+
+def test_command_measures_a_driven_render_on_request(trained, tmp_path, capsys):
+    dataset, run = trained
+    assert cmd_render(parse(run, "--drive", dataset, "--out", tmp_path / "d.mp4", "--device", "cpu")) == 0
+    assert "Eyes: correlation" not in capsys.readouterr().out
+    assert cmd_render(parse(run, "--drive", dataset, "--out", tmp_path / "d.mp4", "--device", "cpu",
+                            "--fidelity")) == 0
+    wrote, fidelity = capsys.readouterr().out.strip().splitlines()
+    assert wrote.startswith("wrote 4 frames") and fidelity.startswith("Eyes: correlation ")
+    # self reenactment: the landmark error is measured; the synthetic head is a face to mediapipe only at times
+    found = re.search(r"; landmark error .* % of the face width; no face found in (\d) of (\d) renders$", fidelity)
+    assert found and int(found[1]) <= int(found[2]) <= 4
 
 
 def test_command_renders_one_free_view(trained, tmp_path):

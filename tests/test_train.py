@@ -36,6 +36,17 @@ def make_trainer(dataset: Path, run: Path, train: TrainConfig, motion: str = "su
     return Trainer.create(dataset, run, config, torch.device("cpu"))
 
 
+def test_presets_give_their_models_and_keep_them_under_the_overrides(tmp_path):
+    cpu = RunConfig.from_preset(tmp_path, "cpu", iterations=20, rays_per_batch=None)
+    assert (cpu.model.motion, cpu.model.motion_resolution, cpu.train.iterations) == ("sum", 32, 20)
+    assert cpu.train.rays_per_batch == 1024 and cpu.train.rare_frames == 1.0 and cpu.model.mlp_precision == "auto"
+    concat = RunConfig.from_preset(tmp_path, "cpu", motion="concat", mlp_precision="float32")
+    assert (concat.model.motion, concat.model.motion_resolution, concat.model.mlp_precision) == ("concat", 32,
+                                                                                              "float32")
+    paper = RunConfig.from_preset(tmp_path, "paper")
+    assert paper.model == ModelConfig(motion="concat") and paper.train == TrainConfig()
+
+
 def read_metrics(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / METRICS_FILE).read_text().splitlines()]
 
