@@ -41,15 +41,18 @@ from .fileio import atomic_path, check_output_file, require_writable
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
 from .render import render_image, require_render_memory, to_uint8
-from .tracking import FaceModel
+from .tracking import FaceModel, expression_signals
 from .train import RunConfig, load_run, resolve_device
 from .validation import PositiveInt, config
 from .video import write_video
 
-# Transferred coefficients are clipped to this many standard deviations of the avatar's own coefficients over
-# its video: further out is far from anything the avatar was trained on.
-THETA_LIMIT = 4.0
 TRANSFER_RIDGE = 1e-3  # relative to the mean squared norm of the avatar's basis vectors
+# How much more a unit of eye or mouth openness or gaze weighs than the landmark motion a unit coefficient makes
+# (transfer_expressions): the openness is what a viewer compares, the rest of the face's motion follows it.
+SIGNAL_WEIGHT = 10.0
+SIGNAL_STEP = 1e-3  # coefficient step of the openness's finite differences
+TRANSFER_STEPS = 3  # Gauss-Newton steps from theta = 0
+TRANSFER_CHUNK = 128  # driver frames fitted together: each holds E_a stepped shapes (5 MB at 32 coefficients)
 
 
 @config
@@ -146,25 +149,64 @@ def _face_size(neutral: np.ndarray) -> float:
 
 
 def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.ndarray,
-                         spread: np.ndarray) -> np.ndarray:
+                         own: np.ndarray) -> np.ndarray:
     """Map ``(N, E_d)`` coefficients of the driver's face model to ``(N, E_a)`` of the avatar's, whose own
-    coefficients have standard deviations ``spread`` ``(E_a,)`` over its video.
+    coefficients over its video are ``own`` ``(T, E_a)``.
 
-    Each frame's landmark deformation from the driver's neutral, ``d = driver.shape(theta) - driver.neutral``,
-    is scaled by the ratio of the face sizes (about 1: both models are in head units normalised by the face
-    width) and projected onto the avatar's basis ``B`` ``(E_a, 478 * 3)`` by ridge regression,
-    ``theta_a = argmin ||B^T theta_a - d||^2 + lambda ||theta_a||^2`` with ``lambda = TRANSFER_RIDGE`` times the
-    mean squared norm of the basis vectors (zero basis vectors, from short videos, get zero coefficients),
-    then clipped to ``|theta_a| <= THETA_LIMIT * spread``.
+    Two things are matched by one least-squares fit. (1) Each frame's landmark deformation from the driver's
+    neutral, ``d = driver.shape(theta) - driver.neutral``, scaled by the ratio of the face sizes (about 1: both
+    models are in head units normalised by the face width): ``||B^T theta_a - d||^2`` with the avatar's basis
+    ``B`` ``(E_a, 478 * 3)``. (2) The eyes' and the mouth's openness and the gaze
+    (:func:`~avatarmav.tracking.expression_signals`, ratios that compare across faces): the driver's change
+    from its neutral is added to the avatar's neutral's, kept within the range the avatar's own video shows,
+    and matched with the weight :data:`SIGNAL_WEIGHT` (relative to the landmark motion of a unit coefficient,
+    at the avatar's neutral), by :data:`TRANSFER_STEPS` Gauss-Newton steps (:func:`_fit_frames`). A ridge of
+    ``TRANSFER_RIDGE`` times the mean squared norm of the basis vectors keeps empty components (short videos)
+    at zero. Each coefficient is then clipped to the range of ``own``: further
+    out is far from anything the avatar was trained on (a projection alone left 30 to 65 % of a driver's frames
+    outside it, and the avatar's eyes shut or squinted where the driver's were open).
     """
     scale = _face_size(avatar.neutral) / _face_size(driver.neutral)
     deform = scale * np.einsum("ne,evc->nvc", expressions.astype(np.float64), driver.basis)
     deform = deform.reshape(len(expressions), -1)
     basis = avatar.basis.reshape(avatar.basis.shape[0], -1).astype(np.float64)
+    neutral_signals = expression_signals(avatar.neutral[None].astype(np.float64))[0]
+    own_signals = expression_signals(avatar.shape(own.astype(np.float64)))
+    driven = expression_signals(driver.shape(expressions.astype(np.float64)))
+    driven = driven - expression_signals(driver.neutral[None].astype(np.float64))[0]
+    wanted = np.clip(neutral_signals + driven, own_signals.min(0), own_signals.max(0))  # (N, 5)
     gram = basis @ basis.T
-    ridge = TRANSFER_RIDGE * max(np.trace(gram) / len(gram), 1e-12)
-    theta = np.linalg.solve(gram + ridge * np.eye(len(gram)), basis @ deform.T).T
-    return np.clip(theta, -THETA_LIMIT * spread, THETA_LIMIT * spread)
+    ridge = TRANSFER_RIDGE * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
+    _, jac = _signals_and_jacobian(avatar, np.zeros((1, len(gram))))
+    weight = SIGNAL_WEIGHT * np.trace(gram) / max(float(np.square(jac).sum()), 1e-12)
+    theta = np.concatenate([
+        _fit_frames(avatar, basis, gram, ridge, weight, deform[part], wanted[part])
+        for part in np.array_split(np.arange(len(expressions)), max(1, -(-len(expressions) // TRANSFER_CHUNK)))
+    ])
+    return np.clip(theta, own.min(0), own.max(0))
+
+
+def _fit_frames(avatar: FaceModel, basis: np.ndarray, gram: np.ndarray, ridge: np.ndarray, weight: float,
+                deform: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Gauss-Newton steps of :func:`transfer_expressions`' fit for ``(N, 478 * 3)`` deformations and ``(N, 5)``
+    wanted signals: the openness is a ratio, linear only near a shape."""
+    theta = np.zeros((len(deform), len(basis)))
+    for _ in range(TRANSFER_STEPS):
+        signals, jac = _signals_and_jacobian(avatar, theta)  # (N, 5), (N, E_a, 5)
+        normal = gram + ridge + weight * jac @ jac.transpose(0, 2, 1)
+        rhs = (deform - theta @ basis) @ basis.T + weight * np.einsum("nes,ns->ne", jac, wanted - signals)
+        theta = theta + np.linalg.solve(normal, (rhs - theta @ ridge)[..., None])[..., 0]
+    return theta
+
+
+def _signals_and_jacobian(model: FaceModel, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~avatarmav.tracking.expression_signals` of ``model.shape(theta)`` for ``(N, E)`` coefficients,
+    ``(N, S)``, and their derivatives by each coefficient, ``(N, E, S)`` (forward differences)."""
+    shapes = model.shape(theta)  # (N, 478, 3)
+    signals = expression_signals(shapes)
+    stepped = shapes[:, None] + SIGNAL_STEP * model.basis.astype(np.float64)[None]  # (N, E, 478, 3)
+    moved = expression_signals(stepped.reshape(-1, *shapes.shape[1:])).reshape(*stepped.shape[:2], -1)
+    return signals, (moved - signals[:, None]) / SIGNAL_STEP
 
 
 def _face_model(dataset_dir: Path) -> FaceModel | None:
@@ -293,8 +335,8 @@ def driving_expressions(
                 f"{avatar.dataset_dir / FACE_MODEL_FILE} has {av_model.basis.shape[0]} coefficients, the avatar "
                 f"{avatar.dataset.expression_dim}"
             )
-        spread = avatar.dataset.expressions.std(dim=0).numpy()
-        theta = transfer_expressions(drv_model, av_model, driver.expressions.numpy(), spread)
+        own = avatar.dataset.expressions[avatar.dataset.train_indices].numpy()
+        theta = transfer_expressions(drv_model, av_model, driver.expressions.numpy(), own)
         return torch.from_numpy(theta).float(), "face models"
     if driver.expression_dim != avatar.dataset.expression_dim:
         missing = driver_dir if drv_model is None else avatar.dataset_dir

@@ -12,17 +12,18 @@ import pytest
 import torch
 from PIL import Image
 
+from avatarmav import reenact
 from avatarmav.dataset import TrackedDataset
 from avatarmav.errors import AvatarMavError
 from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
 from avatarmav.model import ModelConfig
 from avatarmav.reenact import (
-    FACE_MODEL_FILE, THETA_LIMIT, Avatar, DriveConfig, RenderConfig, add_render_arguments, cmd_render, driven_poses,
+    FACE_MODEL_FILE, Avatar, DriveConfig, RenderConfig, add_render_arguments, cmd_render, driven_poses,
     mean_pose, orbit_angles, render_driven, render_orbit, render_view, transfer_expressions, view_pose,
 )
 from avatarmav.render import render_image
 from avatarmav.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
-from avatarmav.tracking import FaceModel
+from avatarmav.tracking import FaceModel, expression_signals
 from avatarmav.train import RunConfig, Trainer, TrainConfig
 from avatarmav.video import probe_video
 
@@ -209,12 +210,31 @@ def test_expression_transfer_recovers_a_rotated_basis():
     # The driver's face is twice as large and its coefficient k moves the face like row k of the mix.
     driver = FaceModel(2.0 * avatar.neutral + 1.0, 2.0 * np.einsum("de,evc->dvc", mix, avatar.basis))
     theta = torch.randn(5, 6, generator=gen, dtype=torch.float64).numpy()
-    wide = np.full(6, 10.0)
-    assert np.allclose(transfer_expressions(driver, avatar, theta, wide), theta @ mix, atol=1e-2)
-    # Far outside the training range: clipped to THETA_LIMIT standard deviations of each coefficient.
-    spread = np.linspace(0.1, 1.0, 6)
-    clipped = transfer_expressions(driver, avatar, 100.0 * theta, spread)
-    assert np.allclose(np.abs(clipped).max(0), THETA_LIMIT * spread)
+    own = np.concatenate([theta @ mix, 3.0 * theta @ mix, -3.0 * theta @ mix])  # the avatar's own video
+    assert np.allclose(transfer_expressions(driver, avatar, theta, own), theta @ mix, atol=1e-2)
+    # Far outside the avatar's own range: clipped to it, coefficient by coefficient.
+    clipped = transfer_expressions(driver, avatar, 100.0 * theta, own)
+    assert (clipped <= own.max(0) + 1e-12).all() and (clipped >= own.min(0) - 1e-12).all()
+    assert np.isclose(clipped, own.max(0)).any() and np.isclose(clipped, own.min(0)).any()
+
+
+def test_expression_transfer_carries_the_openness_over_where_the_bases_differ(monkeypatch):
+    gen = torch.Generator().manual_seed(3)
+    avatar = random_face_model(gen, 8)
+    driver = FaceModel(avatar.neutral.copy(), random_face_model(gen, 8).basis)  # other motions, same face
+    theta = torch.randn(40, 8, generator=gen, dtype=torch.float64).numpy()
+    own = 3.0 * torch.randn(60, 8, generator=gen, dtype=torch.float64).numpy()
+    wanted = expression_signals(driver.shape(theta))  # eyes' and mouth's openness, gaze
+
+    def followed() -> np.ndarray:
+        got = expression_signals(avatar.shape(transfer_expressions(driver, avatar, theta, own)))
+        return np.array([np.corrcoef(wanted[:, k], got[:, k])[0, 1] for k in range(wanted.shape[1])])
+
+    with_signals = followed()
+    # eyes and gaze (a random face's inner lips hardly move with its basis: its mouth is left out here)
+    assert (with_signals[[0, 1, 3, 4]] > 0.9).all()
+    monkeypatch.setattr(reenact, "SIGNAL_WEIGHT", 0.0)  # the landmark projection alone
+    assert with_signals.mean() > followed().mean() + 0.5
 
 
 def test_expression_transfer_handles_other_dims_and_empty_components():
@@ -223,7 +243,8 @@ def test_expression_transfer_handles_other_dims_and_empty_components():
     avatar.basis[3] = 0.0  # a short video leaves components empty
     driver = FaceModel(avatar.neutral, np.concatenate([avatar.basis[:3], avatar.basis[:3] * 0.5]))
     theta = np.array([[1.0, -1.0, 0.5, 0.0, 0.0, 2.0]])
-    assert np.allclose(transfer_expressions(driver, avatar, theta, np.ones(4)), [[1.0, -1.0, 1.5, 0.0]], atol=1e-2)
+    own = np.array([[1.0, -1.0, 1.5, 0.0], [3.0, 3.0, 3.0, 3.0], [-3.0, -3.0, -3.0, -3.0]])
+    assert np.allclose(transfer_expressions(driver, avatar, theta, own), [[1.0, -1.0, 1.5, 0.0]], atol=1e-2)
 
 
 def test_face_models_drive_a_driver_with_other_expression_dims(trained, tmp_path):
