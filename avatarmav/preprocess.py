@@ -375,7 +375,7 @@ def keep_head(alpha: np.ndarray, landmarks: np.ndarray, cfg: PreprocessConfig) -
     ``(478, 2+)`` landmark lies; alpha is kept within ``keep_radius`` times the width of it and faded out
     linearly to zero at twice that distance. A hair edge is a few pixels wide and stays.
     """
-    parts, labels = cv2.connectedComponents((alpha >= OPAQUE).astype(np.uint8), connectivity=8)
+    _, labels = cv2.connectedComponents((alpha >= OPAQUE).astype(np.uint8), connectivity=8)
     height, width = alpha.shape
     cols = np.clip(landmarks[:, 0].astype(np.int64), 0, width - 1)
     rows = np.clip(landmarks[:, 1].astype(np.int64), 0, height - 1)

@@ -170,14 +170,14 @@ def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.n
     deform = scale * np.einsum("ne,evc->nvc", expressions.astype(np.float64), driver.basis)
     deform = deform.reshape(len(expressions), -1)
     basis = avatar.basis.reshape(avatar.basis.shape[0], -1).astype(np.float64)
-    neutral_signals = expression_signals(avatar.neutral[None].astype(np.float64))[0]
+    neutral_signals, jac = _signals_and_jacobian(avatar, np.zeros((1, len(basis))))  # at the neutral
+    neutral_signals = neutral_signals[0]
     own_signals = expression_signals(avatar.shape(own.astype(np.float64)))
     driven = expression_signals(driver.shape(expressions.astype(np.float64)))
     driven = driven - expression_signals(driver.neutral[None].astype(np.float64))[0]
     wanted = np.clip(neutral_signals + driven, own_signals.min(0), own_signals.max(0))  # (N, 5)
     gram = basis @ basis.T
     ridge = TRANSFER_RIDGE * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
-    _, jac = _signals_and_jacobian(avatar, np.zeros((1, len(gram))))
     weight = SIGNAL_WEIGHT * np.trace(gram) / max(float(np.square(jac).sum()), 1e-12)
     theta = np.concatenate([
         _fit_frames(avatar, basis, gram, ridge, weight, deform[part], wanted[part])
