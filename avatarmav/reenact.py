@@ -46,12 +46,15 @@ from .train import RunConfig, load_run, resolve_device
 from .validation import PositiveInt, config
 from .video import write_video
 
-TRANSFER_RIDGE = 1e-3  # relative to the mean squared norm of the avatar's basis vectors
+# Weight of the prior that keeps a transferred expression among the avatar's own (transfer_expressions),
+# relative to the mean squared norm of the avatar's basis vectors.
+TRANSFER_PRIOR = 0.1
+COVARIANCE_FLOOR = 1e-2  # of the mean variance, added to the own coefficients' covariance (components never seen)
 # How much more a unit of eye or mouth openness or gaze weighs than the landmark motion a unit coefficient makes
 # (transfer_expressions): the openness is what a viewer compares, the rest of the face's motion follows it.
 SIGNAL_WEIGHT = 10.0
 SIGNAL_STEP = 1e-3  # coefficient step of the openness's finite differences
-TRANSFER_STEPS = 3  # Gauss-Newton steps from theta = 0
+TRANSFER_STEPS = 3  # Gauss-Newton steps from the avatar's mean expression
 TRANSFER_CHUNK = 128  # driver frames fitted together: each holds E_a stepped shapes (5 MB at 32 coefficients)
 
 
@@ -160,11 +163,13 @@ def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.n
     (:func:`~avatarmav.tracking.expression_signals`, ratios that compare across faces): the driver's change
     from its neutral is added to the avatar's neutral's, kept within the range the avatar's own video shows,
     and matched with the weight :data:`SIGNAL_WEIGHT` (relative to the landmark motion of a unit coefficient,
-    at the avatar's neutral), by :data:`TRANSFER_STEPS` Gauss-Newton steps (:func:`_fit_frames`). A ridge of
-    ``TRANSFER_RIDGE`` times the mean squared norm of the basis vectors keeps empty components (short videos)
-    at zero. Each coefficient is then clipped to the range of ``own``: further
-    out is far from anything the avatar was trained on (a projection alone left 30 to 65 % of a driver's frames
-    outside it, and the avatar's eyes shut or squinted where the driver's were open).
+    at the avatar's neutral), by :data:`TRANSFER_STEPS` Gauss-Newton steps (:func:`_fit_frames`).
+    (3) A Gaussian prior from ``own``, ``TRANSFER_PRIOR`` times the mean squared norm of the basis vectors times
+    the squared Mahalanobis distance to the mean of ``own``: the avatar renders well only the combinations of
+    coefficients its video showed (a least-squares fit alone gave combinations 3x farther out than any training
+    frame, and blurred, squinting renders), and a component the video never moved stays at its mean.
+    Each coefficient is then clipped to the range of ``own``: further out is far from anything the avatar was
+    trained on.
     """
     scale = _face_size(avatar.neutral) / _face_size(driver.neutral)
     deform = scale * np.einsum("ne,evc->nvc", expressions.astype(np.float64), driver.basis)
@@ -177,25 +182,37 @@ def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.n
     driven = driven - expression_signals(driver.neutral[None].astype(np.float64))[0]
     wanted = np.clip(neutral_signals + driven, own_signals.min(0), own_signals.max(0))  # (N, 5)
     gram = basis @ basis.T
-    ridge = TRANSFER_RIDGE * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
+    mean, precision = _own_distribution(own)
+    prior = TRANSFER_PRIOR * max(np.trace(gram) / len(gram), 1e-12) * precision
     weight = SIGNAL_WEIGHT * np.trace(gram) / max(float(np.square(jac).sum()), 1e-12)
     theta = np.concatenate([
-        _fit_frames(avatar, basis, gram, ridge, weight, deform[part], wanted[part])
+        _fit_frames(avatar, basis, gram, (mean, prior), weight, deform[part], wanted[part])
         for part in np.array_split(np.arange(len(expressions)), max(1, -(-len(expressions) // TRANSFER_CHUNK)))
     ])
     return np.clip(theta, own.min(0), own.max(0))
 
 
-def _fit_frames(avatar: FaceModel, basis: np.ndarray, gram: np.ndarray, ridge: np.ndarray, weight: float,
-                deform: np.ndarray, wanted: np.ndarray) -> np.ndarray:
-    """Gauss-Newton steps of :func:`transfer_expressions`' fit for ``(N, 478 * 3)`` deformations and ``(N, 5)``
-    wanted signals: the openness is a ratio, linear only near a shape."""
-    theta = np.zeros((len(deform), len(basis)))
+def _own_distribution(own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean ``(E,)`` and inverse covariance ``(E, E)`` of ``(T, E)`` coefficients, the covariance floored by
+    :data:`COVARIANCE_FLOOR` (a short video has fewer frames than coefficients)."""
+    own = own.astype(np.float64)
+    cov = np.cov(own.T, bias=True).reshape(own.shape[1], own.shape[1])
+    floor = COVARIANCE_FLOOR * max(float(np.trace(cov)) / len(cov), 1e-12)
+    return own.mean(0), np.linalg.inv(cov + floor * np.eye(len(cov)))
+
+
+def _fit_frames(avatar: FaceModel, basis: np.ndarray, gram: np.ndarray, prior: tuple[np.ndarray, np.ndarray],
+                weight: float, deform: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Gauss-Newton steps of :func:`transfer_expressions`' fit for ``(N, 478 * 3)`` deformations, ``(N, 5)``
+    wanted signals and the prior's ``(E,)`` mean and ``(E, E)`` weight: the openness is a ratio, linear only
+    near a shape."""
+    mean, precision = prior
+    theta = np.tile(mean, (len(deform), 1))
     for _ in range(TRANSFER_STEPS):
         signals, jac = _signals_and_jacobian(avatar, theta)  # (N, 5), (N, E_a, 5)
-        normal = gram + ridge + weight * jac @ jac.transpose(0, 2, 1)
+        normal = gram + precision + weight * jac @ jac.transpose(0, 2, 1)
         rhs = (deform - theta @ basis) @ basis.T + weight * np.einsum("nes,ns->ne", jac, wanted - signals)
-        theta = theta + np.linalg.solve(normal, (rhs - theta @ ridge)[..., None])[..., 0]
+        theta = theta + np.linalg.solve(normal, (rhs - (theta - mean) @ precision)[..., None])[..., 0]
     return theta
 
 

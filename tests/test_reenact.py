@@ -210,8 +210,8 @@ def test_expression_transfer_recovers_a_rotated_basis():
     # The driver's face is twice as large and its coefficient k moves the face like row k of the mix.
     driver = FaceModel(2.0 * avatar.neutral + 1.0, 2.0 * np.einsum("de,evc->dvc", mix, avatar.basis))
     theta = torch.randn(5, 6, generator=gen, dtype=torch.float64).numpy()
-    own = np.concatenate([theta @ mix, 3.0 * theta @ mix, -3.0 * theta @ mix])  # the avatar's own video
-    assert np.allclose(transfer_expressions(driver, avatar, theta, own), theta @ mix, atol=1e-2)
+    own = 10.0 * torch.randn(400, 6, generator=gen, dtype=torch.float64).numpy()  # the avatar's own video: broad
+    assert np.allclose(transfer_expressions(driver, avatar, theta, own), theta @ mix, atol=2e-2)
     # Far outside the avatar's own range: clipped to it, coefficient by coefficient.
     clipped = transfer_expressions(driver, avatar, 100.0 * theta, own)
     assert (clipped <= own.max(0) + 1e-12).all() and (clipped >= own.min(0) - 1e-12).all()
@@ -243,8 +243,28 @@ def test_expression_transfer_handles_other_dims_and_empty_components():
     avatar.basis[3] = 0.0  # a short video leaves components empty
     driver = FaceModel(avatar.neutral, np.concatenate([avatar.basis[:3], avatar.basis[:3] * 0.5]))
     theta = np.array([[1.0, -1.0, 0.5, 0.0, 0.0, 2.0]])
-    own = np.array([[1.0, -1.0, 1.5, 0.0], [3.0, 3.0, 3.0, 3.0], [-3.0, -3.0, -3.0, -3.0]])
-    assert np.allclose(transfer_expressions(driver, avatar, theta, own), [[1.0, -1.0, 1.5, 0.0]], atol=1e-2)
+    own = 10.0 * torch.randn(400, 4, generator=gen, dtype=torch.float64).numpy()
+    own[:, 3] = 0.5  # never moved: the empty component stays at its value in the video
+    assert np.allclose(transfer_expressions(driver, avatar, theta, own), [[1.0, -1.0, 1.5, 0.5]], atol=2e-2)
+
+
+def test_expression_transfer_keeps_to_combinations_the_avatar_has_seen(monkeypatch):
+    gen = torch.Generator().manual_seed(4)
+    avatar = random_face_model(gen, 4)
+    avatar.basis[1] = avatar.basis[0] + 0.05 * avatar.basis[1]  # two components that move the face alike
+    driver = FaceModel(avatar.neutral, avatar.basis[[0]])
+    common = torch.randn(300, 1, generator=gen, dtype=torch.float64).numpy()
+    # In the avatar's video the two always moved together: (1, 1) is one of its expressions, (2, 0) is not.
+    own = np.concatenate([common, common, torch.randn(300, 2, generator=gen, dtype=torch.float64).numpy()], 1)
+    theta = np.array([[2.0], [-1.5]])
+
+    def imbalance() -> float:
+        got = transfer_expressions(driver, avatar, theta, own)
+        return float(np.abs(got[:, 0] - got[:, 1]).max())
+
+    assert imbalance() < 0.2  # the pair moves as in the video, about (1, 1) for the driver's 2
+    monkeypatch.setattr(reenact, "TRANSFER_PRIOR", 1e-9)  # least squares alone: (2, 0), never seen together
+    assert imbalance() > 1.0
 
 
 def test_face_models_drive_a_driver_with_other_expression_dims(trained, tmp_path):
