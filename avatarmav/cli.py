@@ -69,7 +69,9 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import RunConfig, Trainer, resolve_device
+    from .resources import resolve_device
+    from .runconfig import RunConfig
+    from .train import Trainer
 
     device = resolve_device(args.device)
     if args.resume:
@@ -105,7 +107,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from .model import MOTION_KINDS, PRECISIONS
-    from .train import PRESETS
+    from .runconfig import PRESETS
 
     parser = argparse.ArgumentParser(
         prog="avatarmav",

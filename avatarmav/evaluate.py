@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib
 import time
-from collections.abc import Callable
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -22,7 +20,6 @@ import cv2
 import numpy as np
 import torch
 from PIL import Image
-from skimage.metrics import structural_similarity
 from tqdm import tqdm
 
 from .argtypes import add_rendering_options
@@ -31,15 +28,14 @@ from .errors import AvatarMavError, RunError
 from .fidelity import FIELDS as FIDELITY_FIELDS
 from .fidelity import fidelity_meter, summarise, summary_line
 from .fileio import atomic_path, require_writable, write_json
+from .metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
 from .render import CHUNK, render_image, require_render_memory, to_uint8
-from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE
-from .train import RunConfig, load_run, psnr, resolve_device
+from .resources import resolve_device
+from .runconfig import RunConfig
+from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE, load_run
 from .validation import PositiveInt, config
 
-SSIM_WINDOW = 11  # the 11-tap Gaussian window of sigma 1.5 (Wang et al. 2004): images need at least 11 px a side
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
-
-LpipsFn = Callable[[torch.Tensor, torch.Tensor], float]
 
 
 @config
@@ -54,73 +50,13 @@ class EvalConfig:
     fidelity: bool = True  # measure eyes, mouth and landmarks with mediapipe's face mesh (fidelity.py)
 
 
-# ---------------------------------------------------------------------------------------------- metrics
-
-
-def mse(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Mean squared error of two ``(H, W, 3)`` images in [0, 1], over pixels and channels (float64)."""
-    return float((a.double() - b.double()).square().mean())
-
-
-def psnr_from_mse(value: float) -> float:
-    """PSNR in dB of images in [0, 1] (peak 1): ``-10 log10(mse)``; identical images score 100 dB."""
-    return psnr(value)
-
-
-def ssim(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Structural similarity of two ``(H, W, 3)`` images in [0, 1], at least 11 px a side.
-
-    The standard setting of Wang et al. (2004): an 11-tap Gaussian window of sigma 1.5, population
-    covariances, K1 = 0.01, K2 = 0.03; channels are scored separately and averaged.
-    """
-    return float(
-        structural_similarity(
-            a.detach().cpu().double().numpy(), b.detach().cpu().double().numpy(), channel_axis=-1,
-            data_range=1.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-        )
-    )
-
-
-def lpips_unavailable() -> str | None:
-    """Why LPIPS cannot be computed here without a download, or ``None`` when it can."""
-    try:
-        importlib.import_module("lpips")
-        models = importlib.import_module("torchvision.models")
-    except Exception as exc:  # missing, or broken against this torch: either way not usable
-        return f"lpips and torchvision are needed, but cannot be imported: {exc}"
-    # LPIPS ships its linear layers but takes AlexNet from torchvision, which would download it if missing.
-    name = Path(models.AlexNet_Weights.IMAGENET1K_V1.url).name
-    weights = Path(torch.hub.get_dir()) / "checkpoints" / name
-    if not weights.exists():
-        return f"the AlexNet weights are not in the torch hub cache ({weights}) and avatarmav never downloads"
-    return None
-
-
-def lpips_metric(device: torch.device | str = "cpu") -> LpipsFn | None:
-    """LPIPS (AlexNet) of two ``(H, W, 3)`` images in [0, 1], or ``None`` when unavailable (see above)."""
-    if lpips_unavailable() is not None:
-        return None
-    import lpips
-
-    net = lpips.LPIPS(net="alex", verbose=False).to(device).eval()
-
-    def metric(a: torch.Tensor, b: torch.Tensor) -> float:
-        def to_net(x: torch.Tensor) -> torch.Tensor:  # (H, W, 3) in [0, 1] -> (1, 3, H, W) in [-1, 1]
-            return x.permute(2, 0, 1)[None].float().to(device) * 2.0 - 1.0
-
-        with torch.no_grad():
-            return float(net(to_net(a), to_net(b)))
-
-    return metric
-
-
 # ---------------------------------------------------------------------------------------------- loading
 
 
 def _eval_width(cfg: EvalConfig, config: RunConfig, dataset: TrackedDataset) -> int:
     """The evaluation image width: asked for, or the run's final training resolution."""
     native = dataset.resolution
-    width = cfg.resolution or config.train.resolution_at(config.train.iterations, native)  # None: the default
+    width = cfg.resolution or config.train.final_width(native)  # None: the default
     if width > native:
         raise RunError(f"cannot evaluate at {width} px: the dataset is {native} px")
     if min(width, dataset.intrinsics_at(width).height) < SSIM_WINDOW:
@@ -129,11 +65,6 @@ def _eval_width(cfg: EvalConfig, config: RunConfig, dataset: TrackedDataset) -> 
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
-
-
-def grid_rows(n_frames: int, rows: int) -> list[int]:
-    """Up to ``rows`` positions in ``range(n_frames)``, evenly spaced, first and last included."""
-    return sorted(set(np.linspace(0, n_frames - 1, min(rows, n_frames)).round().astype(int).tolist()))
 
 
 def error_map(render: torch.Tensor, target: torch.Tensor) -> np.ndarray:
@@ -181,7 +112,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     require_writable(run_dir / EVAL_DIR)
     targets = dataset.images_at(width)
     lpips_fn = lpips_metric(device)
-    shown = {frames[i] for i in grid_rows(len(frames), cfg.grid_frames)}
+    shown = {frames[i] for i in spread(len(frames), cfg.grid_frames)}
 
     rows, lpips_values, render_ms, pairs, fidelity = [], [], [], [], []
     # load_avatar returns the model in eval mode and render_image runs under no_grad
@@ -194,7 +125,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
             render_ms.append((time.perf_counter() - t0) * 1000.0)
             target = targets[frame, ..., :3].float() / 255.0
             error = mse(render, target)
-            rows.append({"frame": frame, "mse": error, "psnr": psnr_from_mse(error), "ssim": ssim(render, target)})
+            rows.append({"frame": frame, "mse": error, "psnr": psnr(error), "ssim": ssim(render, target)})
             measured = None if measure is None else measure(to_uint8(render), targets[frame, ..., :3].numpy())
             if measured is not None:
                 fidelity.append(measured)

@@ -30,7 +30,9 @@ from .pipelinefolder import (
 from .prepare import PrepareConfig, prepare_dataset
 from .preprocess import PreprocessConfig
 from .runfolder import CONFIG_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE
-from .train import Preset, RunConfig, Trainer, resolve_device
+from .resources import resolve_device
+from .runconfig import Preset, RunConfig
+from .train import Trainer
 from .validation import ImageSide, PositiveFloat, PositiveInt, Seed, config, differences
 from .video import check_video_file
 
@@ -276,7 +278,7 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), overwrite: bool = False,
 def add_pipeline_arguments(parser: argparse.ArgumentParser, defaults: PipelineConfig) -> None:
     """The options ``avatarmav run`` and ``avatarmav demo`` share; defaults shown from ``defaults``."""
     from .model import MOTION_KINDS
-    from .train import PRESETS
+    from .runconfig import PRESETS
 
     budget = f"{defaults.max_minutes:g}" if defaults.max_minutes else "none"
     parser.add_argument("--size", type=positive_int, default=defaults.size,

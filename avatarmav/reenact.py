@@ -42,7 +42,9 @@ from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
 from .render import render_image, require_render_memory, to_uint8
 from .tracking import FaceModel, expression_signals
-from .train import RunConfig, load_run, resolve_device
+from .resources import resolve_device
+from .runconfig import RunConfig
+from .runfolder import load_run
 from .validation import PositiveInt, config
 from .video import write_video
 
@@ -261,7 +263,7 @@ class Avatar:
         """The dataset's camera at an output width (default: the run's final training width)."""
         native = self.dataset.resolution
         if resolution is None:
-            resolution = self.config.train.resolution_at(self.config.train.iterations - 1, native)
+            resolution = self.config.train.final_width(native)
         if not 0 < resolution <= native:
             raise AvatarMavError(
                 f"resolution {resolution} is not possible: it must be positive and at most the avatar dataset's "

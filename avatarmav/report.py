@@ -30,7 +30,7 @@ from .fidelity import FIELDS as FIDELITY_FIELDS
 from .fileio import atomic_path, check_output_file, read_file
 from .pipelinefolder import stage_timings
 from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE, SUMMARY_FILE
-from .train import load_run_config, read_metrics
+from .runfolder import load_run_config, read_metrics
 from .validation import STRICT, parse_json
 
 STILLS = 6

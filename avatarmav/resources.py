@@ -1,4 +1,5 @@
-"""What the machine can give a command: memory (RAM or the GPU's) and disk space, checked before the work.
+"""What the machine can give a command: the device it computes on, memory (RAM or the GPU's) and disk space,
+checked before the work.
 
 Each stage works out what its settings cost (the formulas sit beside the code that allocates: train.py,
 render.py, dataset.py, prepare.py, synth.py) and asks here; a setting that does not fit is refused with the
@@ -13,7 +14,24 @@ from pathlib import Path
 
 import torch
 
-from .errors import ResourceError
+from .errors import ConfigError, ResourceError, RunError
+
+
+DEVICES = "cpu, cuda, cuda:N or auto"
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` (a GPU when present), ``cpu``, ``cuda`` or ``cuda:N``; ConfigError for anything else."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    kind, _, index = name.partition(":")
+    if kind not in ("cpu", "cuda") or (index and not (kind == "cuda" and index.isdigit())):
+        raise ConfigError(f"--device must be {DEVICES}, got {name!r}")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise RunError("--device cuda was asked for, but no CUDA GPU is available")
+    if index and int(index) >= torch.cuda.device_count():
+        raise RunError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA GPU(s), numbered from 0")
+    return torch.device(name)
 
 
 def format_bytes(count: float) -> str:

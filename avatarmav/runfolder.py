@@ -1,4 +1,4 @@
-"""The layout of a run folder: every name in it, written once (docs/training.md, "The run folder").
+"""The run folder: every name in it, and reading and writing what it holds (docs/training.md, "The run folder").
 
     .avatarmav          marker: avatarmav made this run folder (fileio.py, ownership)
     config.json         RunConfig (train.py)
@@ -8,11 +8,31 @@
     eval/               frames.csv, summary.json, comparison.png (evaluate.py)
     renders/            *.mp4 and index.json, videos a pipeline rendered (pipeline.py, read by report.py)
     report.html         the report (report.py)
+
+Here, once: the config (runconfig.py) written and read back, the checkpoint saved and read back, the metrics
+appended and read back, and the loading of a trained avatar with its dataset. Everything read back is checked
+first (docs/safety.md): the config's types and ranges, the checkpoint tensors-only and bound to the config (the
+same settings, run id and dataset fingerprint), every metrics line, and the dataset against the fingerprint
+the run was made with. Training writes a run folder through this module; eval, render and the report read it
+through it, without training's code.
 """
 
 from __future__ import annotations
 
-from .fileio import FolderKind
+import json
+import math
+from pathlib import Path
+
+import torch
+from pydantic import with_config
+from typing_extensions import NotRequired, TypedDict
+
+from .dataset import TrackedDataset, load_dataset
+from .errors import DatasetError, RunError
+from .fileio import FolderKind, atomic_path, first_line, load_tensors, mark_folder, read_file, write_json
+from .model import AvatarField
+from .runconfig import RunConfig
+from .validation import STRICT, NonNegativeFloat, PositiveInt, differences, parse_json
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -31,3 +51,199 @@ RUN_FOLDER = FolderKind("run", (
     *(f"{EVAL_DIR}/{name}" for name in (FRAMES_FILE, SUMMARY_FILE, COMPARISON_FILE)),
     f"{RENDERS_DIR}/*.mp4", f"{RENDERS_DIR}/{RENDER_INDEX}", REPORT_FILE,
 ))
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+def create_run_folder(run_dir: Path, config: RunConfig) -> None:
+    """Make the folder of a new run: its config first (a folder with one is a run, to resume), an empty
+    metrics file and the ownership marker."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_run_config(run_dir, config)
+    (run_dir / METRICS_FILE).write_text("")
+    mark_folder(run_dir, RUN_FOLDER)
+
+
+def write_run_config(run_dir: Path, config: RunConfig) -> None:
+    write_json(Path(run_dir) / CONFIG_FILE, config.to_json())
+
+
+def save_checkpoint(run_dir: Path, state: dict) -> None:
+    """Write a training state (the fields of :data:`CHECKPOINT_FIELDS`) atomically: a crash keeps the last."""
+    with atomic_path(Path(run_dir) / CHECKPOINT_FILE) as tmp:
+        torch.save(state, tmp)
+
+
+def append_metrics(run_dir: Path, record: dict) -> None:
+    """Add one :class:`MetricsRecord` line to ``metrics.jsonl``."""
+    with open(Path(run_dir) / METRICS_FILE, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def rewrite_metrics(run_dir: Path, records: list[dict]) -> None:
+    """Replace ``metrics.jsonl`` by ``records`` (atomically)."""
+    with atomic_path(Path(run_dir) / METRICS_FILE) as tmp:
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+@with_config(STRICT)
+class MetricsRecord(TypedDict):
+    """One line of ``metrics.jsonl`` (docs/training.md)."""
+
+    step: PositiveInt
+    time_s: NonNegativeFloat
+    loss: float
+    psnr: float
+    lr_grid: NonNegativeFloat
+    lr_mlp: NonNegativeFloat
+    resolution: PositiveInt
+    eval_psnr: NotRequired[float]
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    """The records of ``metrics.jsonl`` in order, each checked; none when the file is absent.
+
+    Only a last line without its newline (cut short by a crash while it was written) is skipped; any other
+    line that is not a record, or a step that does not follow the one before, is a RunError.
+    """
+    path = Path(run_dir) / METRICS_FILE
+    if not path.exists():
+        return []
+    *lines, _cut_short = read_file(path, RunError).split(b"\n")
+    records = []
+    for number, line in enumerate(lines, 1):
+        record = parse_json(MetricsRecord, line, f"{path} line {number}", RunError)
+        if records and record["step"] <= records[-1]["step"]:
+            raise RunError(f"{path} line {number}: step {record['step']} does not follow step {records[-1]['step']}")
+        records.append(dict(record))
+    return records
+
+
+def load_run_config(run_dir: Path) -> RunConfig:
+    """The checked ``config.json`` of a run folder; RunError when there is none or it is not valid."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        raise RunError(f"run folder {run_dir} does not exist")
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir} is a file, not a run folder")
+    path = run_dir / CONFIG_FILE
+    if not path.exists():
+        raise RunError(f"{run_dir} is not a run folder ({CONFIG_FILE} is missing)")
+    return RunConfig.from_json(read_file(path, RunError, max_bytes=1 << 20), str(path))
+
+
+# What a checkpoint must hold, and of which type (float: any JSON number).
+CHECKPOINT_FIELDS = {"step": int, "train_seconds": float, "model": dict, "optimizer": dict, "scheduler": dict,
+                     "generator": torch.Tensor, "torch_rng": torch.Tensor, "config": dict}
+
+
+def _check_checkpoint(state, path: Path) -> None:
+    """The checkpoint's structure: its fields and their types, a plausible step, finite model tensors."""
+    if not isinstance(state, dict):
+        raise RunError(f"{path} is not an avatarmav checkpoint (it holds a {type(state).__name__})")
+    for key, kind in CHECKPOINT_FIELDS.items():
+        value = state.get(key)
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not (number if kind is float else isinstance(value, kind) and not isinstance(value, bool)):
+            raise RunError(f"{path} is not an avatarmav checkpoint: '{key}' is missing or not a {kind.__name__}")
+    if state["step"] < 0 or not 0 <= state["train_seconds"] < math.inf:
+        raise RunError(f"{path} holds step {state['step']} after {state['train_seconds']} s")
+    for name in ("bbox_min", "bbox_max"):
+        if not (isinstance(state["model"].get(name), torch.Tensor) and state["model"][name].shape == (3,)):
+            raise RunError(f"{path}: the model's {name} is missing or not 3 numbers")
+    for name, tensor in state["model"].items():
+        if not isinstance(tensor, torch.Tensor) or (tensor.is_floating_point() and not torch.isfinite(tensor).all()):
+            raise RunError(f"{path}: the model's {name} is not a tensor of finite numbers")
+    pending = state.get("pending_log")
+    if pending is not None and not (isinstance(pending, dict) and {"loss", "psnr", "resolution"} <= set(pending)):
+        raise RunError(f"{path}: 'pending_log' is not a step's statistics")
+
+
+def _settings(config: RunConfig) -> dict:
+    """What binds a checkpoint to its run: the config without the iterations (``--resume`` may change them)."""
+    data = config.to_json()
+    data["train"].pop("iterations")
+    return data
+
+
+def _saved_config(saved: dict, what: str) -> RunConfig:
+    try:
+        text = json.dumps(saved)
+    except (TypeError, ValueError):
+        raise RunError(f"{what} is not a run configuration") from None
+    return RunConfig.from_json(text, what)
+
+
+def load_checkpoint(run_dir: Path, device: torch.device, config: RunConfig) -> dict:
+    """The run's checkpoint, read tensors-only (nothing in it can run code), checked, and bound to ``config``:
+    saved with the same settings, run id and dataset fingerprint (the iterations aside), within its steps."""
+    path = Path(run_dir) / CHECKPOINT_FILE
+    if not path.exists():
+        raise RunError(f"{run_dir} has no checkpoint yet ({CHECKPOINT_FILE} is missing)")
+    state = load_tensors(path, device, RunError)
+    _check_checkpoint(state, path)
+    changed = differences(_settings(_saved_config(state["config"], f"the config inside {path}")), _settings(config))
+    if changed:
+        raise RunError(f"{path} belongs to another run: it was saved with other settings than {CONFIG_FILE} "
+                       f"({', '.join(changed[:4])}); a checkpoint cannot be moved between runs")
+    if state["step"] > config.train.iterations:
+        raise RunError(f"{path} is at step {state['step']}, beyond the run's {config.train.iterations} iterations")
+    return state
+
+
+def load_model_state(model: AvatarField, state: dict) -> None:
+    """Load a checkpoint's model state. The occupancy grid's buffers may be missing or of an older layout: a
+    grid never written stays inactive, and missing parts keep their conservative defaults (nothing skipped)."""
+    known = model.state_dict().keys()
+    state = {k: v for k, v in state.items() if not k.startswith("occupancy.") or k in known}
+    try:
+        result = model.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # shapes that do not fit: PyTorch names them on the lines after the first
+        detail = next((line.strip() for line in str(exc).splitlines() if "mismatch" in line), first_line(exc))
+        raise RunError(f"the checkpoint does not fit the model: {detail[:200]}") from None
+    missing = [k for k in result.missing_keys if not k.startswith("occupancy.")]
+    if missing or result.unexpected_keys:
+        raise RunError(f"the checkpoint does not fit the model: missing {missing}, unexpected {result.unexpected_keys}")
+
+
+def load_run_dataset(run_dir: Path, config: RunConfig, progress: bool = True) -> TrackedDataset:
+    """The dataset a run was made from, checked against the run: its fingerprint and expression size."""
+    path = Path(config.dataset)
+    if not path.exists():
+        raise RunError(f"the run's dataset {path} is missing (moved or deleted?): {Path(run_dir) / CONFIG_FILE} "
+                       "names it")
+    try:
+        dataset = load_dataset(path, progress=progress)
+    except DatasetError as exc:
+        raise RunError(f"cannot load the dataset of run {run_dir}: {exc}") from None
+    if config.dataset_fingerprint is not None and dataset.fingerprint != config.dataset_fingerprint:
+        raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it (its {path.name}/"
+                       "dataset.json differs): train a new run on it")
+    check_expression_dim(dataset, config)
+    return dataset
+
+
+def check_expression_dim(dataset: TrackedDataset, config: RunConfig) -> None:
+    if dataset.expression_dim != config.model.expression_dim:
+        raise RunError(f"the dataset has {dataset.expression_dim} expression coefficients, the model expects "
+                       f"{config.model.expression_dim}")
+
+
+def load_avatar(run_dir: Path, device: torch.device) -> tuple[RunConfig, AvatarField, int]:
+    """The trained field of a run (in eval mode) with its config and checkpoint step (everything checked)."""
+    config = load_run_config(run_dir)
+    state = load_checkpoint(run_dir, device, config)
+    read_metrics(run_dir)  # a damaged run folder is refused as a whole
+    model = AvatarField(config.model, state["model"]["bbox_min"], state["model"]["bbox_max"]).to(device)
+    load_model_state(model, state["model"])
+    return config, model.eval(), int(state["step"])
+
+
+def load_run(run_dir: Path, device: torch.device, progress: bool = True
+             ) -> tuple[RunConfig, AvatarField, int, TrackedDataset]:
+    """:func:`load_avatar` and the run's dataset (:func:`load_run_dataset`): what eval and render use."""
+    config, model, step = load_avatar(run_dir, device)
+    return config, model, step, load_run_dataset(run_dir, config, progress)

@@ -1,168 +1,39 @@
 """Training an avatar on a tracked dataset (paper section 3.2 and 4.1), resumable and crash-safe.
 
-A run folder (its layout: runfolder.py, docs/training.md) holds:
-    config.json     the dataset path and fingerprint, ModelConfig and TrainConfig: enough to reproduce the run
-    checkpoint.pt   model, optimiser, scheduler and sampler state at the last saved step (atomic writes), and
-                    the config it belongs to
-    metrics.jsonl   one JSON line per logged step
-    previews/       GT | render PNGs of a held-out frame now and then
-
-Everything read back from a run folder is checked first (docs/safety.md): the config's types and ranges, the
-checkpoint tensors-only and bound to the config (the same settings, run id and dataset fingerprint), every
-metrics line, and the dataset against the fingerprint the run was made with.
+What it trains from is a :class:`~avatarmav.runconfig.RunConfig`; what it writes (config, checkpoints, metrics,
+previews) goes into a run folder through runfolder.py, which also reads it back, checked, for a resume.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import uuid
-from dataclasses import asdict, field, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Literal
 
 import numpy as np
 import torch
 from PIL import Image
-from pydantic import Field, with_config
 from tqdm import tqdm
-from typing_extensions import NotRequired, TypedDict
 
 from .dataset import TrackedDataset, load_dataset
-from .errors import ConfigError, DatasetError, RunError
-from .fileio import (
-    atomic_path, check_output_folder, first_line, load_tensors, mark_folder, read_file, write_json,
-)
+from .errors import DatasetError, RunError
+from .fileio import atomic_path, check_output_folder, first_line
 from .geometry import pixel_grid
-from .model import AvatarField, ModelConfig
+from .metrics import mse, psnr, spread
+from .model import AvatarField
 from .model.field import sample_bytes, state_bytes
 from .model.occupancy import CHUNK as REFRESH_CHUNK
-from .model.occupancy import OccupancyConfig, refresh_occupancy
+from .model.occupancy import refresh_occupancy
 from .render import Rays, frame_rays, render_pixels, render_rays, to_uint8
 from .resources import require_memory, require_space
-from .runfolder import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE, PREVIEWS_DIR, RUN_FOLDER
-from .validation import (
-    STRICT, Fraction, NonNegativeFloat, NonNegativeInt, PositiveInt, Seed, config, differences, parse_json,
+from .runconfig import RunConfig, TrainConfig
+from .runfolder import (
+    CHECKPOINT_FILE, CONFIG_FILE, PREVIEWS_DIR, RUN_FOLDER, append_metrics, check_expression_dim,
+    create_run_folder, load_checkpoint, load_model_state, load_run_config, load_run_dataset, read_metrics,
+    rewrite_metrics, save_checkpoint, write_run_config,
 )
-
-LearningRate = Annotated[float, Field(gt=0, le=10)]
-TrainWidth = Annotated[int, Field(ge=1, le=8192)]
-
-
-@config
-class TrainConfig:
-    """Optimisation settings. Defaults are the paper's recipe (section 4.1): the ``paper`` preset."""
-
-    iterations: Annotated[int, Field(ge=1, le=10**8)] = 10_000
-    rays_per_batch: PositiveInt = 4096  # rays of one frame per iteration
-    samples_per_ray: PositiveInt = 64
-    ray_chunk: PositiveInt | None = None  # rays per forward/backward pass; None: 1024 on a CPU, the batch on a GPU
-    lr_grid: LearningRate = 1e-2
-    lr_mlp: LearningRate = 1e-3
-    lr_milestones: tuple[NonNegativeInt, ...] = (500, 2000)
-    lr_factor: Annotated[float, Field(gt=0, le=10)] = 1.0 / 3.0
-    offset_weight: Annotated[float, Field(ge=0, le=1e6)] = 0.01  # lambda of eq. 8
-    # (first step, image width) pairs: 256 px, then 512 px from step 6000
-    resolution_schedule: tuple[tuple[NonNegativeInt, TrainWidth], ...] = ((0, 256), (6000, 512))
-    log_every: PositiveInt = 10
-    eval_every: PositiveInt = 1000  # held-out PSNR, estimated (Trainer.evaluate)
-    eval_frames: PositiveInt = 8  # held-out frames it is estimated on, spread over all of them
-    eval_pixels: PositiveInt | None = 4096  # pixels of each, drawn once; None: whole frames
-    # of each batch's rays drawn in the dataset's focus boxes, the eyes and the mouth (Trainer._focus_rays)
-    focus_share: Fraction = 0.25
-    # frames drawn with weight 1 + rare_frames * |theta|^2 / mean |theta|^2 (Trainer._frame_weights): the rare
-    # expressions (a blink, a wide-open mouth) more often; 0: every training frame equally often
-    rare_frames: NonNegativeFloat = 0.0
-    preview_every: PositiveInt = 1000
-    checkpoint_every: PositiveInt = 500
-    checkpoint_minutes: Annotated[float, Field(gt=0, le=1e6)] = 2.0  # also checkpoint at least this often
-    seed: Seed = 0
-    # empty-space skipping (model/occupancy.py); None: every sample is evaluated (the plain version)
-    occupancy: OccupancyConfig | None = field(default_factory=OccupancyConfig)
-
-    def __post_init__(self) -> None:
-        if not any(start == 0 for start, _ in self.resolution_schedule):
-            raise ValueError("resolution_schedule must give the width of step 0")
-
-    def resolution_at(self, step: int, native_width: int) -> int:
-        """Training image width at ``step``, never above the dataset's own (upsampled targets add nothing)."""
-        scheduled = max((start, width) for start, width in self.resolution_schedule if start <= step)[1]
-        return min(scheduled, native_width)
-
-    def widths(self, native_width: int) -> list[int]:
-        """Every image width the run trains at."""
-        return sorted({self.resolution_at(start, native_width) for start, _ in self.resolution_schedule})
-
-
-PRESETS: dict[str, TrainConfig] = {
-    "paper": TrainConfig(),
-    # Two CPU cores: a quarter of the rays, all at 256 px; under 2 minutes of training here (docs/pipeline.md).
-    # Rare expressions drawn more often: the eyes and the mouth follow better (docs/training.md).
-    "cpu": TrainConfig(
-        iterations=1500, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
-        log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0,
-    ),
-}
-Preset = Literal[tuple(PRESETS)]
-
-# The model each preset uses (--motion may name another variant). `paper`: the paper's. `cpu`: the authors'
-# code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
-# iteration as `concat` at 1.7x fewer seconds per iteration, and with 32^3 grids instead of 16^3 the eyes
-# follow the person's (docs/training.md, "Expression fidelity").
-PRESET_MODELS: dict[str, ModelConfig] = {
-    "paper": ModelConfig(motion="concat"),
-    "cpu": ModelConfig(motion="sum", motion_resolution=32),
-}
-
-
-@config
-class RunConfig:
-    """Everything a run was made from; saved as ``config.json`` in the run folder."""
-
-    dataset: Annotated[str, Field(min_length=1)]
-    preset: Preset
-    model: ModelConfig = field(default_factory=ModelConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    # Set when the run folder is made (Trainer.create): they bind the run's checkpoints to this run and the
-    # run to the dataset it was made from. None in runs made before they existed.
-    run_id: str | None = None
-    dataset_fingerprint: str | None = None  # dataset.fingerprint of its dataset.json
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-    @staticmethod
-    def from_preset(dataset: Path, preset: str, motion: str | None = None, mlp_precision: str | None = None,
-                    **overrides) -> "RunConfig":
-        """A preset's recipe with the given :class:`TrainConfig` fields replaced (None values are ignored), the
-        preset's model with ``motion`` and ``mlp_precision`` replaced where given."""
-        train_cfg = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
-        given = {"motion": motion, "mlp_precision": mlp_precision}
-        model = replace(PRESET_MODELS[preset], **{k: v for k, v in given.items() if v is not None})
-        return RunConfig(dataset=str(Path(dataset).resolve()), preset=preset, model=model, train=train_cfg)
-
-    @staticmethod
-    def from_json(text: str | bytes, what: str = CONFIG_FILE) -> "RunConfig":
-        """Parse and check a saved config (``what`` names it in errors, RunError)."""
-        return parse_json(RunConfig, text, what, RunError)
-
-
-DEVICES = "cpu, cuda, cuda:N or auto"
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` (a GPU when present), ``cpu``, ``cuda`` or ``cuda:N``; ConfigError for anything else."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    kind, _, index = name.partition(":")
-    if kind not in ("cpu", "cuda") or (index and not (kind == "cuda" and index.isdigit())):
-        raise ConfigError(f"--device must be {DEVICES}, got {name!r}")
-    if kind == "cuda" and not torch.cuda.is_available():
-        raise RunError("--device cuda was asked for, but no CUDA GPU is available")
-    if index and int(index) >= torch.cuda.device_count():
-        raise RunError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA GPU(s), numbered from 0")
-    return torch.device(name)
 
 
 def build_optimizer(model: AvatarField, cfg: TrainConfig):
@@ -174,10 +45,6 @@ def build_optimizer(model: AvatarField, cfg: TrainConfig):
     )
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=cfg.lr_factor)
     return optimizer, scheduler
-
-
-def psnr(mse: float) -> float:
-    return -10.0 * math.log10(max(mse, 1e-10))
 
 
 # Adam moments smaller than this are zeroed every CLEAN_MOMENTS_EVERY steps (see zero_vanishing_moments).
@@ -307,10 +174,7 @@ class Trainer:
         config = replace(config, run_id=uuid.uuid4().hex, dataset_fingerprint=dataset.fingerprint)
         trainer = cls(run_dir, config, dataset, device)
         require_space(run_dir, training_disk(config, dataset), "the run folder")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_json(run_dir / CONFIG_FILE, config.to_json())  # first: a folder with it is a run, to resume
-        (run_dir / METRICS_FILE).write_text("")
-        mark_folder(run_dir, RUN_FOLDER)
+        create_run_folder(run_dir, config)
         return trainer
 
     @classmethod
@@ -335,7 +199,7 @@ class Trainer:
             trainer.load_state(state)
         trainer._truncate_metrics(metrics)
         if iterations is not None:
-            write_json(run_dir / CONFIG_FILE, config.to_json())
+            write_run_config(run_dir, config)
         return trainer
 
     def save_checkpoint(self) -> bool:
@@ -354,8 +218,7 @@ class Trainer:
             "config": self.config.to_json(),
             "pending_log": self._pending,
         }
-        with atomic_path(self.run_dir / CHECKPOINT_FILE) as tmp:
-            torch.save(state, tmp)
+        save_checkpoint(self.run_dir, state)
         self.saved_step = self.step
         return True
 
@@ -388,13 +251,11 @@ class Trainer:
     def _truncate_metrics(self, records: list[dict]) -> None:
         """Keep the metric lines up to the checkpoint's step (later ones, and a line cut short, are a crash's)."""
         kept = [r for r in records if r["step"] <= self.step]
-        with atomic_path(self.run_dir / METRICS_FILE) as tmp:
-            tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        rewrite_metrics(self.run_dir, kept)
         self._last_logged = kept[-1]["step"] if kept else 0
 
     def _log(self, record: dict) -> None:
-        with open(self.run_dir / METRICS_FILE, "a") as f:
-            f.write(json.dumps(record) + "\n")
+        append_metrics(self.run_dir, record)
         self._last_logged = record["step"]
 
     # ------------------------------------------------------------------ one iteration
@@ -532,8 +393,7 @@ class Trainer:
         """``eval_frames`` held-out frames evenly spaced over all of them (first and last included): the held-out
         frames right after the training part look like it, so the first alone overestimates."""
         ev = self.dataset.eval_indices or self.dataset.train_indices[-1:]
-        picks = np.linspace(0, len(ev) - 1, min(self.config.train.eval_frames, len(ev))).round().astype(int)
-        return [ev[i] for i in sorted(set(picks.tolist()))]
+        return [ev[i] for i in spread(len(ev), self.config.train.eval_frames)]
 
     def render_frame(self, frame: int, width: int) -> torch.Tensor:
         """``(H, W, 3)`` render of a dataset frame at ``width``."""
@@ -561,7 +421,7 @@ class Trainer:
                 draw = torch.Generator().manual_seed(cfg.seed * 1_000_003 + frame * 8191 + width)
                 pixels = torch.randperm(len(target), generator=draw)[: cfg.eval_pixels]
             render = self._render(frame, width, self._pixel_grid(width)[pixels.to(self.device)])
-            values.append(psnr(float((render - target[pixels]).square().mean())))
+            values.append(psnr(mse(render, target[pixels])))
         return float(np.mean(values))
 
     def write_preview(self, width: int) -> Path:
@@ -639,166 +499,3 @@ class Trainer:
         if self.step % cfg.preview_every == 0 or last_step:
             self.write_preview(stats["resolution"])
         self._log(record)
-
-
-# ---------------------------------------------------------------------------------------------- reading a run
-
-
-@with_config(STRICT)
-class MetricsRecord(TypedDict):
-    """One line of ``metrics.jsonl`` (docs/training.md)."""
-
-    step: PositiveInt
-    time_s: NonNegativeFloat
-    loss: float
-    psnr: float
-    lr_grid: NonNegativeFloat
-    lr_mlp: NonNegativeFloat
-    resolution: PositiveInt
-    eval_psnr: NotRequired[float]
-
-
-def read_metrics(run_dir: Path) -> list[dict]:
-    """The records of ``metrics.jsonl`` in order, each checked; none when the file is absent.
-
-    Only a last line without its newline (cut short by a crash while it was written) is skipped; any other
-    line that is not a record, or a step that does not follow the one before, is a RunError.
-    """
-    path = Path(run_dir) / METRICS_FILE
-    if not path.exists():
-        return []
-    *lines, _cut_short = read_file(path, RunError).split(b"\n")
-    records = []
-    for number, line in enumerate(lines, 1):
-        record = parse_json(MetricsRecord, line, f"{path} line {number}", RunError)
-        if records and record["step"] <= records[-1]["step"]:
-            raise RunError(f"{path} line {number}: step {record['step']} does not follow step {records[-1]['step']}")
-        records.append(dict(record))
-    return records
-
-
-def load_run_config(run_dir: Path) -> RunConfig:
-    """The checked ``config.json`` of a run folder; RunError when there is none or it is not valid."""
-    run_dir = Path(run_dir)
-    if not run_dir.exists():
-        raise RunError(f"run folder {run_dir} does not exist")
-    if not run_dir.is_dir():
-        raise RunError(f"{run_dir} is a file, not a run folder")
-    path = run_dir / CONFIG_FILE
-    if not path.exists():
-        raise RunError(f"{run_dir} is not a run folder ({CONFIG_FILE} is missing)")
-    return RunConfig.from_json(read_file(path, RunError, max_bytes=1 << 20), str(path))
-
-
-# What a checkpoint must hold, and of which type (float: any JSON number).
-CHECKPOINT_FIELDS = {"step": int, "train_seconds": float, "model": dict, "optimizer": dict, "scheduler": dict,
-                     "generator": torch.Tensor, "torch_rng": torch.Tensor, "config": dict}
-
-
-def _check_checkpoint(state, path: Path) -> None:
-    """The checkpoint's structure: its fields and their types, a plausible step, finite model tensors."""
-    if not isinstance(state, dict):
-        raise RunError(f"{path} is not an avatarmav checkpoint (it holds a {type(state).__name__})")
-    for key, kind in CHECKPOINT_FIELDS.items():
-        value = state.get(key)
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if not (number if kind is float else isinstance(value, kind) and not isinstance(value, bool)):
-            raise RunError(f"{path} is not an avatarmav checkpoint: '{key}' is missing or not a {kind.__name__}")
-    if state["step"] < 0 or not 0 <= state["train_seconds"] < math.inf:
-        raise RunError(f"{path} holds step {state['step']} after {state['train_seconds']} s")
-    for name in ("bbox_min", "bbox_max"):
-        if not (isinstance(state["model"].get(name), torch.Tensor) and state["model"][name].shape == (3,)):
-            raise RunError(f"{path}: the model's {name} is missing or not 3 numbers")
-    for name, tensor in state["model"].items():
-        if not isinstance(tensor, torch.Tensor) or (tensor.is_floating_point() and not torch.isfinite(tensor).all()):
-            raise RunError(f"{path}: the model's {name} is not a tensor of finite numbers")
-    pending = state.get("pending_log")
-    if pending is not None and not (isinstance(pending, dict) and {"loss", "psnr", "resolution"} <= set(pending)):
-        raise RunError(f"{path}: 'pending_log' is not a step's statistics")
-
-
-def _settings(config: RunConfig) -> dict:
-    """What binds a checkpoint to its run: the config without the iterations (``--resume`` may change them)."""
-    data = config.to_json()
-    data["train"].pop("iterations")
-    return data
-
-
-def _saved_config(saved: dict, what: str) -> RunConfig:
-    try:
-        text = json.dumps(saved)
-    except (TypeError, ValueError):
-        raise RunError(f"{what} is not a run configuration") from None
-    return RunConfig.from_json(text, what)
-
-
-def load_checkpoint(run_dir: Path, device: torch.device, config: RunConfig) -> dict:
-    """The run's checkpoint, read tensors-only (nothing in it can run code), checked, and bound to ``config``:
-    saved with the same settings, run id and dataset fingerprint (the iterations aside), within its steps."""
-    path = Path(run_dir) / CHECKPOINT_FILE
-    if not path.exists():
-        raise RunError(f"{run_dir} has no checkpoint yet ({CHECKPOINT_FILE} is missing)")
-    state = load_tensors(path, device, RunError)
-    _check_checkpoint(state, path)
-    changed = differences(_settings(_saved_config(state["config"], f"the config inside {path}")), _settings(config))
-    if changed:
-        raise RunError(f"{path} belongs to another run: it was saved with other settings than {CONFIG_FILE} "
-                       f"({', '.join(changed[:4])}); a checkpoint cannot be moved between runs")
-    if state["step"] > config.train.iterations:
-        raise RunError(f"{path} is at step {state['step']}, beyond the run's {config.train.iterations} iterations")
-    return state
-
-
-def load_model_state(model: AvatarField, state: dict) -> None:
-    """Load a checkpoint's model state. The occupancy grid's buffers may be missing or of an older layout: a
-    grid never written stays inactive, and missing parts keep their conservative defaults (nothing skipped)."""
-    known = model.state_dict().keys()
-    state = {k: v for k, v in state.items() if not k.startswith("occupancy.") or k in known}
-    try:
-        result = model.load_state_dict(state, strict=False)
-    except RuntimeError as exc:  # shapes that do not fit: PyTorch names them on the lines after the first
-        detail = next((line.strip() for line in str(exc).splitlines() if "mismatch" in line), first_line(exc))
-        raise RunError(f"the checkpoint does not fit the model: {detail[:200]}") from None
-    missing = [k for k in result.missing_keys if not k.startswith("occupancy.")]
-    if missing or result.unexpected_keys:
-        raise RunError(f"the checkpoint does not fit the model: missing {missing}, unexpected {result.unexpected_keys}")
-
-
-def load_run_dataset(run_dir: Path, config: RunConfig, progress: bool = True) -> TrackedDataset:
-    """The dataset a run was made from, checked against the run: its fingerprint and expression size."""
-    path = Path(config.dataset)
-    if not path.exists():
-        raise RunError(f"the run's dataset {path} is missing (moved or deleted?): {Path(run_dir) / CONFIG_FILE} "
-                       "names it")
-    try:
-        dataset = load_dataset(path, progress=progress)
-    except DatasetError as exc:
-        raise RunError(f"cannot load the dataset of run {run_dir}: {exc}") from None
-    if config.dataset_fingerprint is not None and dataset.fingerprint != config.dataset_fingerprint:
-        raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it (its {path.name}/"
-                       "dataset.json differs): train a new run on it")
-    check_expression_dim(dataset, config)
-    return dataset
-
-
-def check_expression_dim(dataset: TrackedDataset, config: RunConfig) -> None:
-    if dataset.expression_dim != config.model.expression_dim:
-        raise RunError(f"the dataset has {dataset.expression_dim} expression coefficients, the model expects "
-                       f"{config.model.expression_dim}")
-
-
-def load_avatar(run_dir: Path, device: torch.device) -> tuple[RunConfig, AvatarField, int]:
-    """The trained field of a run (in eval mode) with its config and checkpoint step (everything checked)."""
-    config = load_run_config(run_dir)
-    state = load_checkpoint(run_dir, device, config)
-    read_metrics(run_dir)  # a damaged run folder is refused as a whole
-    model = AvatarField(config.model, state["model"]["bbox_min"], state["model"]["bbox_max"]).to(device)
-    load_model_state(model, state["model"])
-    return config, model.eval(), int(state["step"])
-
-
-def load_run(run_dir: Path, device: torch.device, progress: bool = True
-             ) -> tuple[RunConfig, AvatarField, int, TrackedDataset]:
-    """:func:`load_avatar` and the run's dataset (:func:`load_run_dataset`): what eval and render use."""
-    config, model, step = load_avatar(run_dir, device)
-    return config, model, step, load_run_dataset(run_dir, config, progress)

@@ -19,10 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarmav.evaluate import mse, ssim
+from avatarmav.metrics import mse, ssim
 from avatarmav.model import MOTION_KINDS, ModelConfig
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import PRESETS, RunConfig, Trainer, psnr, resolve_device
+from avatarmav.metrics import psnr
+from avatarmav.resources import resolve_device
+from avatarmav.runconfig import PRESETS, RunConfig
+from avatarmav.train import Trainer
 
 NAMES = {"concat": "full (concat)", "sum": "full (sum)", "mlp": "MLP deformation", "direct": "direct motion voxels",
          "none": "without decoupling"}

@@ -41,7 +41,8 @@ def measure(mode: str, motion: str, precision: str, rays: int, samples: int, dat
     from avatarmav.model import ModelConfig
     from avatarmav.model.field import sample_bytes
     from avatarmav.render import render_image, render_memory
-    from avatarmav.train import RunConfig, Trainer, TrainConfig
+    from avatarmav.runconfig import RunConfig, TrainConfig
+    from avatarmav.train import Trainer
 
     torch.set_num_threads(2)
     model = ModelConfig(motion=motion, mlp_precision=precision)

@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 VIDEO = ROOT.parent / "shared" / "data" / "videos" / "mt_wojtek.mp4"
 BASELINE = "734dc69"  # the last commit before issue 6: the core issue's renderer and trainer
 NEVER = 10**9
-# each preset's motion variant (avatarmav.train.PRESET_MODELS), with 16^3 motion grids in both versions
+# each preset's motion variant (avatarmav.runconfig.PRESET_MODELS), with 16^3 motion grids in both versions
 MOTION = {"cpu": "sum", "paper": "concat"}
 
 
@@ -64,7 +64,12 @@ def prepare(dataset: Path | None, tmp: Path) -> Path:
 
 def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: torch.device):
     from avatarmav.model import ModelConfig
-    from avatarmav.train import PRESETS, RunConfig, Trainer
+    from avatarmav.train import Trainer
+
+    try:
+        from avatarmav.runconfig import PRESETS, RunConfig
+    except ImportError:  # the baseline keeps them in train.py
+        from avatarmav.train import PRESETS, RunConfig
 
     train = replace(PRESETS[preset], iterations=NEVER, eval_every=NEVER, preview_every=NEVER,
                     checkpoint_every=NEVER, checkpoint_minutes=NEVER, resolution_schedule=((0, 256),))

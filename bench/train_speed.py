@@ -20,7 +20,8 @@ import torch
 
 from avatarmav.model import ModelConfig
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import PRESETS, RunConfig, Trainer
+from avatarmav.runconfig import PRESETS, RunConfig
+from avatarmav.train import Trainer
 
 
 def time_iterations(dataset: Path, run: Path, variant: str, preset: str, device: torch.device, iters: int) -> float:

@@ -13,7 +13,8 @@ import torch
 from avatarmav.cli import main
 from avatarmav.model import ModelConfig
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import RunConfig, Trainer, TrainConfig
+from avatarmav.runconfig import RunConfig, TrainConfig
+from avatarmav.train import Trainer
 
 SYNTH = SynthConfig(frames=12, size=16, samples=16, expression_dim=4)
 MODEL = ModelConfig(motion="sum", expression_dim=4, appearance_resolution=8, motion_resolution=4,

@@ -71,10 +71,12 @@ def test_train_survives_a_kill_and_resumes(tmp_path, tiny_dataset):
     args = [*AVATARMAV, "train", str(tiny_dataset), str(run), *TINY, "--iterations", "400", "--checkpoint-every", "5"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not (run / "checkpoint.pt").exists():
+        deadline = time.monotonic() + 90  # killed once it has checkpointed and logged (a busy machine is slow)
+        while time.monotonic() < deadline and not (
+            (run / "checkpoint.pt").exists() and (run / "metrics.jsonl").exists()
+            and (run / "metrics.jsonl").read_text().strip()
+        ):
             time.sleep(0.2)
-        time.sleep(1.0)
         assert proc.poll() is None, "training ended before it could be killed"
         os.kill(proc.pid, signal.SIGKILL)
     finally:

@@ -15,14 +15,15 @@ from scipy.ndimage import gaussian_filter
 
 from avatarmav.dataset import load_dataset
 from avatarmav.errors import AvatarMavError, RunError
-from avatarmav.evaluate import (
-    EvalConfig, add_eval_arguments, cmd_eval, evaluate_run, lpips_metric, lpips_unavailable, mse, psnr_from_mse,
-    ssim,
-)
+from avatarmav.evaluate import EvalConfig, add_eval_arguments, cmd_eval, evaluate_run
+from avatarmav.metrics import lpips_metric, lpips_unavailable, mse, psnr, ssim
 from avatarmav.model import ModelConfig
+from avatarmav.reenact import Avatar
 from avatarmav.render import render_image
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import RunConfig, Trainer, TrainConfig, load_avatar
+from avatarmav.runconfig import RunConfig, TrainConfig
+from avatarmav.runfolder import load_avatar
+from avatarmav.train import Trainer
 
 TINY_TRAIN = TrainConfig(
     iterations=60, rays_per_batch=128, samples_per_ray=16, resolution_schedule=((0, 24),), log_every=1000,
@@ -70,14 +71,14 @@ def test_identical_images_score_perfectly():
     a = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(0))
     assert mse(a, a) == 0.0
     assert ssim(a, a) == pytest.approx(1.0, abs=1e-12)
-    assert psnr_from_mse(0.0) == 100.0  # capped rather than infinite
+    assert psnr(0.0) == 100.0  # capped rather than infinite
 
 
 def test_constant_offset_of_a_tenth_is_20_db():
     a = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.8
     assert mse(a, a + 0.1) == pytest.approx(0.01, rel=1e-12)
-    assert psnr_from_mse(0.01) == 20.0
-    assert psnr_from_mse(mse(a, a + 0.1)) == pytest.approx(20.0, abs=1e-10)
+    assert psnr(0.01) == 20.0
+    assert psnr(mse(a, a + 0.1)) == pytest.approx(20.0, abs=1e-10)
 
 
 def test_ssim_uses_a_data_range_of_one():
@@ -169,7 +170,7 @@ def test_rendering_a_runs_own_eval_split_matches_what_eval_scores(run, dataset, 
     )["rgb"]
     target = data.images[frame, ..., :3].float() / 255.0
     row = next(r for r in read_rows(run) if int(r["frame"]) == frame)
-    assert psnr_from_mse(mse(render, target)) == pytest.approx(float(row["psnr"]), abs=1e-4)
+    assert psnr(mse(render, target)) == pytest.approx(float(row["psnr"]), abs=1e-4)
     assert ssim(render, target) == pytest.approx(float(row["ssim"]), abs=1e-6)
 
 
@@ -179,6 +180,18 @@ def test_eval_at_another_resolution_and_sample_count(run, evaluated, tmp_path):
     assert summary["resolution"] == 16 and summary["psnr"] != evaluated["psnr"]
     assert len(read_rows(copy)) == 3
     assert np.array(Image.open(copy / "eval" / "comparison.png")).shape == (2 * 16, 3 * 16, 3)
+
+
+@pytest.mark.parametrize("change_at, final", [(2, 24), (3, 16)])
+def test_eval_and_render_default_to_the_width_of_the_last_step(dataset, tmp_path, change_at, final):
+    # 3 steps (0, 1, 2): a schedule that changes at step 2 trains its last step at 24 px; one that changes at
+    # step 3 never reaches it. eval scores and render draws at that one width (runconfig.TrainConfig.final_width).
+    train = replace(TINY_TRAIN, iterations=3, resolution_schedule=((0, 16), (change_at, 24)))
+    assert train.final_width(24) == final
+    train_run(dataset, tmp_path / "run", train)
+    summary = evaluate_run(tmp_path / "run", EvalConfig(fidelity=False, **CPU), progress=False)
+    assert summary["resolution"] == final
+    assert Avatar.load(tmp_path / "run", "cpu", progress=False).intrinsics(None).width == final
 
 
 def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, tmp_path, capsys):

@@ -9,7 +9,8 @@ import torch
 from avatarmav.model import ModelConfig
 from avatarmav.render import render_image
 from avatarmav.synth import SynthConfig, render_scene, write_synthetic_dataset
-from avatarmav.train import RunConfig, Trainer, TrainConfig
+from avatarmav.runconfig import RunConfig, TrainConfig
+from avatarmav.train import Trainer
 
 SIZE = 48
 BLINK = 2  # the scene's coefficient that closes the eyes (synth.py)

@@ -13,7 +13,8 @@ from avatarmav.model import AvatarField, ModelConfig
 from avatarmav.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points, refresh_occupancy
 from avatarmav.render import frame_rays, render_image, render_rays, render_rays_early_stop
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import RunConfig, Trainer, TrainConfig
+from avatarmav.runconfig import RunConfig, TrainConfig
+from avatarmav.train import Trainer
 
 BOX_MIN, BOX_MAX = torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0])
 
@@ -263,7 +264,7 @@ def test_a_fast_render_matches_the_reference_render(trained):
 
 def test_checkpoints_of_older_grid_layouts_load_conservatively():
     from avatarmav.errors import RunError
-    from avatarmav.train import load_model_state
+    from avatarmav.runfolder import load_model_state
 
     field = _shifting_field(shift=0.15)
     refresh_occupancy(field, torch.tensor([[1.0, 0.0]]), OccupancyConfig(), torch.Generator().manual_seed(0))

@@ -14,7 +14,8 @@ from avatarmav import pipeline
 from avatarmav.cli import main
 from avatarmav.pipeline import STATE_FILE, find_shared_video
 from avatarmav.report import write_report
-from avatarmav.train import Trainer, read_metrics
+from avatarmav.runfolder import read_metrics
+from avatarmav.train import Trainer
 from avatarmav.video import probe_video
 
 # The shortened demo: a 2 s clip, 64 px crops, 30 iterations of 128 rays, 32 px videos.

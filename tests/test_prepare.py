@@ -16,7 +16,8 @@ from avatarmav.errors import AvatarMavError
 from avatarmav.model import ModelConfig
 from avatarmav.prepare import PrepareConfig, _check_fit, prepare_dataset
 from avatarmav.preprocess import PreprocessConfig
-from avatarmav.train import PRESETS, RunConfig, Trainer
+from avatarmav.runconfig import PRESETS, RunConfig
+from avatarmav.train import Trainer
 from avatarmav.video import probe_video, read_frames, write_video
 
 VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"

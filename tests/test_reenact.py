@@ -24,7 +24,8 @@ from avatarmav.reenact import (
 from avatarmav.render import render_image
 from avatarmav.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
 from avatarmav.tracking import FaceModel, expression_signals
-from avatarmav.train import RunConfig, Trainer, TrainConfig
+from avatarmav.runconfig import RunConfig, TrainConfig
+from avatarmav.train import Trainer
 from avatarmav.video import probe_video
 
 SIZE = 24

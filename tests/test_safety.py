@@ -24,7 +24,9 @@ from avatarmav.fileio import MARKER_FILE
 from avatarmav.pipeline import Pipeline
 from avatarmav.report import write_report
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import RunConfig, Trainer, read_metrics
+from avatarmav.runconfig import RunConfig
+from avatarmav.runfolder import read_metrics
+from avatarmav.train import Trainer
 from avatarmav.video import write_video
 
 def commands_reading(run: Path, data: Path, out: Path) -> list[list]:

@@ -9,10 +9,9 @@ import torch
 
 from avatarmav.model import ModelConfig
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.train import (
-    CHECKPOINT_FILE, CLEAN_MOMENTS_EVERY, METRICS_FILE, RunConfig, Trainer, TrainConfig, load_avatar,
-    zero_vanishing_moments,
-)
+from avatarmav.runconfig import RunConfig, TrainConfig
+from avatarmav.runfolder import CHECKPOINT_FILE, METRICS_FILE, load_avatar
+from avatarmav.train import CLEAN_MOMENTS_EVERY, Trainer, zero_vanishing_moments
 
 # Stated threshold: 150 iterations of 256 rays on a 32 px synthetic head reach at least 20 dB held-out PSNR
 # (measured: about 23 dB; the untrained fog scores about 12 dB).
