@@ -37,12 +37,12 @@ class TrainConfig:
     # (first step, image width) pairs: 256 px, then 512 px from step 6000
     resolution_schedule: tuple[tuple[NonNegativeInt, TrainWidth], ...] = ((0, 256), (6000, 512))
     log_every: PositiveInt = 10
-    eval_every: PositiveInt = 1000  # held-out PSNR, estimated (Trainer.evaluate)
+    eval_every: PositiveInt = 1000  # held-out PSNR, estimated (train.HeldOutMonitor)
     eval_frames: PositiveInt = 8  # held-out frames it is estimated on, spread over all of them
     eval_pixels: PositiveInt | None = 4096  # pixels of each, drawn once; None: whole frames
-    # of each batch's rays drawn in the dataset's focus boxes, the eyes and the mouth (Trainer._focus_rays)
+    # of each batch's rays drawn in the dataset's focus boxes, the eyes and the mouth (train.RaySampler)
     focus_share: Fraction = 0.25
-    # frames drawn with weight 1 + rare_frames * |theta|^2 / mean |theta|^2 (Trainer._frame_weights): the rare
+    # frames drawn with weight 1 + rare_frames * |theta|^2 / mean |theta|^2 (train.RaySampler): the rare
     # expressions (a blink, a wide-open mouth) more often; 0: every training frame equally often
     rare_frames: NonNegativeFloat = 0.0
     preview_every: PositiveInt = 1000

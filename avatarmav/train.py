@@ -118,11 +118,186 @@ class TrainingDiverged(RunError):
     """The loss became NaN or infinite: training cannot go on from here."""
 
 
+# ---------------------------------------------------------------------------------------------- the parts
+# What a step needs besides the optimisation (as gsplat's strategies: small objects the loop uses): where the rays
+# come from, the held-out estimate and previews, when to checkpoint.
+
+
+class PixelGrids:
+    """``(H * W, 2)`` pixel-centre coordinates of the dataset's frames at each width, made once per width."""
+
+    def __init__(self, dataset: TrackedDataset, device: torch.device):
+        self.dataset, self.device, self._grids = dataset, device, {}
+
+    def __call__(self, width: int) -> torch.Tensor:
+        if width not in self._grids:
+            intr = self.dataset.intrinsics_at(width)
+            self._grids[width] = pixel_grid(intr.height, intr.width, self.device)
+        return self._grids[width]
+
+
+class RaySampler:
+    """Where a step's rays come from (docs/training.md, "Where the rays go"): one training frame, drawn uniformly
+    or its rare expressions more often, a share ``focus_share`` of the rays in the frame's eyes and mouth and the
+    rest uniform among the pixels whose ray crosses the canonical box. It draws from the run's one random stream,
+    ``generator`` (saved in the checkpoint), so a resumed run draws what the uninterrupted one would."""
+
+    def __init__(self, dataset: TrackedDataset, bbox_min: torch.Tensor, bbox_max: torch.Tensor, pixels: PixelGrids,
+                 generator: torch.Generator, source: str):
+        self.dataset, self.bbox_min, self.bbox_max, self.source = dataset, bbox_min, bbox_max, source
+        self.pixels, self.generator, self.device = pixels, generator, bbox_min.device
+        self._weights: torch.Tensor | None = None  # of the training frames, when rare_frames > 0
+
+    def sample(self, width: int, cfg: TrainConfig) -> tuple[Rays, torch.Tensor, torch.Tensor]:
+        """One training frame's ``rays_per_batch`` rays (only rays that cross the canonical box), their ``(R, 3)``
+        target colours and the frame's ``(E,)`` expression, at ``width``. ``cfg`` is read at each call: a
+        benchmark changes the rays per batch between steps."""
+        ds, train = self.dataset, self.dataset.train_indices
+        if cfg.rare_frames > 0:
+            frame = train[int(torch.multinomial(self.frame_weights(cfg.rare_frames), 1, generator=self.generator))]
+        else:
+            frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
+        intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self.pixels(width)
+        focus_idx, focus_rays = self.focus_rays(frame, intr, pose, round(cfg.focus_share * cfg.rays_per_batch))
+        idx, rays = self.rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
+        if len(focus_idx):
+            idx, rays = torch.cat([idx, focus_idx]), rays + focus_rays
+        image = ds.images_at(width)[frame].view(-1, 4)
+        target = image[idx.cpu(), :3].to(self.device).float() / 255.0
+        return rays, target, ds.expressions[frame].to(self.device)
+
+    def frame_weights(self, rare_frames: float) -> torch.Tensor:
+        """``(T,)`` sampling weights of the training frames: ``1 + rare_frames * |theta|^2 / mean |theta|^2``.
+
+        Coefficients are centred on the video's mean face, so a frame's squared norm says how far its
+        expression is from the usual one: a blink (eye coefficients near -4) is 4 % of a clip's frames and
+        otherwise gets 4 % of the steps.
+        """
+        if self._weights is None:
+            norms = self.dataset.expressions[self.dataset.train_indices].square().sum(-1)
+            self._weights = 1.0 + rare_frames * norms / norms.mean().clamp_min(1e-12)
+        return self._weights
+
+    def focus_rays(self, frame: int, intr, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
+        """Up to ``count`` pixel indices drawn uniformly in one of the frame's focus boxes (eyes, mouth; chosen
+        uniformly), and their rays; those that miss the canonical box are dropped. None without boxes.
+
+        A blink or a lip's edge is a few hundred pixels of a frame: drawn uniformly, a batch holds a handful of
+        them, and the loss hardly sees an eye close (docs/training.md, "Where the rays go").
+        """
+        boxes = self.dataset.focus_boxes
+        if boxes is None or count == 0:
+            return torch.zeros(0, dtype=torch.long, device=self.device), None
+        width = intr.width
+        box = (boxes[frame] * (width / self.dataset.resolution))[
+            torch.randint(len(boxes[frame]), (count,), generator=self.generator)]
+        u = box[:, 0] + torch.rand(count, generator=self.generator) * (box[:, 2] - box[:, 0])
+        v = box[:, 1] + torch.rand(count, generator=self.generator) * (box[:, 3] - box[:, 1])
+        cols, rows = u.floor().clamp(0, intr.width - 1).long(), v.floor().clamp(0, intr.height - 1).long()
+        draw = (rows * intr.width + cols).to(self.device)
+        rays, hit = frame_rays(intr, pose, self.pixels(width)[draw], self.bbox_min, self.bbox_max)
+        kept = hit.nonzero().squeeze(-1)
+        return draw[kept], rays[kept]
+
+    def rays_crossing_box(self, intr, pose, pixels: torch.Tensor, count: int) -> tuple[torch.Tensor, Rays]:
+        """``(count,)`` indices into ``(P, 2)`` pixels, drawn uniformly (with replacement) among those whose
+        ray crosses the canonical box, and their rays.
+
+        Pixels are drawn over the whole image and those that miss dropped, which is uniform over the hits as
+        well: a few thousand rays are cast instead of the whole frame (a portrait's box covers most of it).
+        A draw of 2, 4, then 8x ``count`` pixels is kept once it holds ``count`` hits; a frame where fewer
+        rays hit is cast whole.
+        """
+        bbox_min, bbox_max = self.bbox_min, self.bbox_max
+        for factor in (2, 4, 8):
+            draw = torch.randint(len(pixels), (factor * count,), generator=self.generator).to(self.device)
+            rays, hit = frame_rays(intr, pose, pixels[draw], bbox_min, bbox_max)
+            kept = hit.nonzero().squeeze(-1)[:count]
+            if len(kept) == count:
+                return draw[kept], rays[kept]
+        rays, hit = frame_rays(intr, pose, pixels, bbox_min, bbox_max)
+        hit_idx = hit.nonzero().squeeze(-1)
+        if hit_idx.numel() == 0:
+            raise DatasetError(f"no pixel's ray of a training frame of {self.source} crosses the canonical "
+                               "box: its tracked head pose does not face the camera; preprocess the video again")
+        idx = hit_idx[torch.randint(hit_idx.numel(), (count,), generator=self.generator).to(self.device)]
+        return idx, rays[idx]
+
+
+class HeldOutMonitor:
+    """Training's view of the held-out frames: the PSNR estimate logged as ``eval_psnr`` and the previews, with
+    eval's metrics and spread of frames (metrics.py)."""
+
+    def __init__(self, dataset: TrackedDataset, model: AvatarField, cfg: TrainConfig, pixels: PixelGrids):
+        self.dataset, self.model, self.cfg, self.pixels = dataset, model, cfg, pixels
+        self.device = model.bbox_min.device
+
+    def eval_indices(self) -> list[int]:
+        """``eval_frames`` held-out frames evenly spaced over all of them (first and last included): the held-out
+        frames right after the training part look like it, so the first alone overestimates."""
+        ev = self.dataset.eval_indices or self.dataset.train_indices[-1:]
+        return [ev[i] for i in spread(len(ev), self.cfg.eval_frames)]
+
+    def render_frame(self, frame: int, width: int) -> torch.Tensor:
+        """``(H, W, 3)`` render of a dataset frame at ``width``."""
+        return self._render(frame, width, self.pixels(width)).view(-1, width, 3)
+
+    def _render(self, frame: int, width: int, pixels_uv: torch.Tensor) -> torch.Tensor:
+        """``(P, 3)`` colours of a dataset frame at ``(P, 2)`` pixel positions of a ``width`` image, on the CPU."""
+        self.model.eval()
+        out = render_pixels(
+            self.model, self.dataset.intrinsics_at(width), self.dataset.pose(frame, self.device),
+            self.dataset.expressions[frame].to(self.device), pixels_uv, self.cfg.samples_per_ray,
+        )
+        self.model.train()
+        return out["rgb"].cpu()
+
+    def evaluate(self, width: int, frames: list[int] | None = None) -> float:
+        """Mean PSNR at ``width`` of ``frames`` (default: :meth:`eval_indices`), an estimate of ``avatarmav
+        eval``'s: each frame's error is measured on ``eval_pixels`` pixels drawn uniformly once per frame and
+        width (the same ones at every evaluation, so the curve is not noise), or on all of them."""
+        cfg, values = self.cfg, []
+        for frame in frames if frames is not None else self.eval_indices():
+            target = self.dataset.images_at(width)[frame, ..., :3].reshape(-1, 3).float() / 255.0
+            pixels = torch.arange(len(target))
+            if cfg.eval_pixels is not None and cfg.eval_pixels < len(target):
+                draw = torch.Generator().manual_seed(cfg.seed * 1_000_003 + frame * 8191 + width)
+                pixels = torch.randperm(len(target), generator=draw)[: cfg.eval_pixels]
+            render = self._render(frame, width, self.pixels(width)[pixels.to(self.device)])
+            values.append(psnr(mse(render, target[pixels])))
+        return float(np.mean(values))
+
+    def write_preview(self, path: Path, width: int) -> Path:
+        """Ground truth | render of the first evaluation frame at ``width``, as a PNG at ``path``."""
+        frame = self.eval_indices()[0]
+        target = self.dataset.images_at(width)[frame, ..., :3].float() / 255.0
+        side_by_side = torch.cat([target, self.render_frame(frame, width)], dim=1)
+        path.parent.mkdir(exist_ok=True)
+        with atomic_path(path) as tmp:
+            Image.fromarray(to_uint8(side_by_side)).save(tmp, format="PNG")
+        return path
+
+
+class CheckpointPolicy:
+    """When the loop checkpoints: every ``every`` steps, and at least every ``minutes`` (and at every stop)."""
+
+    def __init__(self, every: int, minutes: float):
+        self.every, self.minutes, self._last = every, minutes, time.monotonic()
+
+    def due(self, step: int) -> bool:
+        return step % self.every == 0 or time.monotonic() - self._last > self.minutes * 60
+
+    def written(self) -> None:
+        self._last = time.monotonic()
+
+
 # ---------------------------------------------------------------------------------------------- the trainer
 
 
 class Trainer:
-    """Trains one run. Use :meth:`create` for a new run folder and :meth:`resume` for an existing one."""
+    """Trains one run: the loop (:meth:`train`) and the step (:meth:`train_step`), with the parts above for the
+    rays (``sampler``), the held-out estimate and previews (``monitor``) and the checkpoints' timing. Use
+    :meth:`create` for a new run folder and :meth:`resume` for an existing one."""
 
     def __init__(self, run_dir: Path, config: RunConfig, dataset: TrackedDataset, device: torch.device):
         self.run_dir, self.config, self.dataset, self.device = Path(run_dir), config, dataset, device
@@ -138,8 +313,10 @@ class Trainer:
         self.saved_step: int | None = None  # the step of the checkpoint on disk
         self._pending: dict | None = None  # a finished step whose metrics line is not written yet
         self._last_logged = 0  # the step of the last metrics line
-        self._pixels: dict[int, torch.Tensor] = {}
-        self._weights: torch.Tensor | None = None  # of the training frames, when rare_frames > 0
+        self.pixels = PixelGrids(dataset, device)
+        self.sampler = RaySampler(dataset, self.model.bbox_min, self.model.bbox_max, self.pixels, self.generator,
+                                  config.dataset)
+        self.monitor = HeldOutMonitor(dataset, self.model, cfg, self.pixels)
 
     def _check_costs(self) -> None:
         """Refuse settings this machine cannot hold, before anything is allocated (docs/safety.md)."""
@@ -259,91 +436,10 @@ class Trainer:
         self._last_logged = record["step"]
 
     # ------------------------------------------------------------------ one iteration
-    def _pixel_grid(self, width: int) -> torch.Tensor:
-        if width not in self._pixels:
-            intr = self.dataset.intrinsics_at(width)
-            self._pixels[width] = pixel_grid(intr.height, intr.width, self.device)
-        return self._pixels[width]
-
-    def sample_batch(self, width: int):
-        """One training frame's rays (only rays that cross the canonical box) and their target colours: a share
-        ``focus_share`` drawn in the frame's eyes and mouth (:meth:`_focus_rays`), the rest uniformly."""
-        cfg, ds = self.config.train, self.dataset
-        train = ds.train_indices
-        if cfg.rare_frames > 0:
-            frame = train[int(torch.multinomial(self._frame_weights(), 1, generator=self.generator))]
-        else:
-            frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
-        intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self._pixel_grid(width)
-        focus_idx, focus_rays = self._focus_rays(frame, intr, pose, round(cfg.focus_share * cfg.rays_per_batch))
-        idx, rays = self._rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
-        if len(focus_idx):
-            idx, rays = torch.cat([idx, focus_idx]), rays + focus_rays
-        image = ds.images_at(width)[frame].view(-1, 4)
-        target = image[idx.cpu(), :3].to(self.device).float() / 255.0
-        return rays, target, ds.expressions[frame].to(self.device)
-
-    def _frame_weights(self) -> torch.Tensor:
-        """``(T,)`` sampling weights of the training frames: ``1 + rare_frames * |theta|^2 / mean |theta|^2``.
-
-        Coefficients are centred on the video's mean face, so a frame's squared norm says how far its
-        expression is from the usual one: a blink (eye coefficients near -4) is 4 % of a clip's frames and
-        otherwise gets 4 % of the steps.
-        """
-        if self._weights is None:
-            norms = self.dataset.expressions[self.dataset.train_indices].square().sum(-1)
-            self._weights = 1.0 + self.config.train.rare_frames * norms / norms.mean().clamp_min(1e-12)
-        return self._weights
-
-    def _focus_rays(self, frame: int, intr, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
-        """Up to ``count`` pixel indices drawn uniformly in one of the frame's focus boxes (eyes, mouth; chosen
-        uniformly), and their rays; those that miss the canonical box are dropped. None without boxes.
-
-        A blink or a lip's edge is a few hundred pixels of a frame: drawn uniformly, a batch holds a handful of
-        them, and the loss hardly sees an eye close (docs/training.md, "Where the rays go").
-        """
-        boxes = self.dataset.focus_boxes
-        if boxes is None or count == 0:
-            return torch.zeros(0, dtype=torch.long, device=self.device), None
-        width = intr.width
-        box = (boxes[frame] * (width / self.dataset.resolution))[
-            torch.randint(len(boxes[frame]), (count,), generator=self.generator)]
-        u = box[:, 0] + torch.rand(count, generator=self.generator) * (box[:, 2] - box[:, 0])
-        v = box[:, 1] + torch.rand(count, generator=self.generator) * (box[:, 3] - box[:, 1])
-        cols, rows = u.floor().clamp(0, intr.width - 1).long(), v.floor().clamp(0, intr.height - 1).long()
-        draw = (rows * intr.width + cols).to(self.device)
-        rays, hit = frame_rays(intr, pose, self._pixel_grid(width)[draw], self.model.bbox_min, self.model.bbox_max)
-        kept = hit.nonzero().squeeze(-1)
-        return draw[kept], rays[kept]
-
-    def _rays_crossing_box(self, intr, pose, pixels: torch.Tensor, count: int) -> tuple[torch.Tensor, Rays]:
-        """``(count,)`` indices into ``(P, 2)`` pixels, drawn uniformly (with replacement) among those whose
-        ray crosses the canonical box, and their rays.
-
-        Pixels are drawn over the whole image and those that miss dropped, which is uniform over the hits as
-        well: a few thousand rays are cast instead of the whole frame (a portrait's box covers most of it).
-        A draw of 2, 4, then 8x ``count`` pixels is kept once it holds ``count`` hits; a frame where fewer
-        rays hit is cast whole.
-        """
-        bbox_min, bbox_max = self.model.bbox_min, self.model.bbox_max
-        for factor in (2, 4, 8):
-            draw = torch.randint(len(pixels), (factor * count,), generator=self.generator).to(self.device)
-            rays, hit = frame_rays(intr, pose, pixels[draw], bbox_min, bbox_max)
-            kept = hit.nonzero().squeeze(-1)[:count]
-            if len(kept) == count:
-                return draw[kept], rays[kept]
-        rays, hit = frame_rays(intr, pose, pixels, bbox_min, bbox_max)
-        hit_idx = hit.nonzero().squeeze(-1)
-        if hit_idx.numel() == 0:
-            raise DatasetError(f"no pixel's ray of a training frame of {self.config.dataset} crosses the canonical "
-                               "box: its tracked head pose does not face the camera; preprocess the video again")
-        idx = hit_idx[torch.randint(hit_idx.numel(), (count,), generator=self.generator).to(self.device)]
-        return idx, rays[idx]
-
     def train_step(self) -> dict:
         cfg = self.config.train
         width = cfg.resolution_at(self.step, self.dataset.resolution)
-        rays, target, expression = self.sample_batch(width)
+        rays, target, expression = self.sampler.sample(width, cfg)
         n_rays = len(rays)
         chunk = self.ray_chunk()
         self.optimizer.zero_grad(set_to_none=True)
@@ -388,52 +484,6 @@ class Trainer:
         # Stratified jitter uses the CPU sampler's stream on CPU; on a GPU the global CUDA stream is used.
         return self.generator if self.device.type == "cpu" else None
 
-    # ------------------------------------------------------------------ evaluation and previews
-    def eval_indices(self) -> list[int]:
-        """``eval_frames`` held-out frames evenly spaced over all of them (first and last included): the held-out
-        frames right after the training part look like it, so the first alone overestimates."""
-        ev = self.dataset.eval_indices or self.dataset.train_indices[-1:]
-        return [ev[i] for i in spread(len(ev), self.config.train.eval_frames)]
-
-    def render_frame(self, frame: int, width: int) -> torch.Tensor:
-        """``(H, W, 3)`` render of a dataset frame at ``width``."""
-        return self._render(frame, width, self._pixel_grid(width)).view(-1, width, 3)
-
-    def _render(self, frame: int, width: int, pixels_uv: torch.Tensor) -> torch.Tensor:
-        """``(P, 3)`` colours of a dataset frame at ``(P, 2)`` pixel positions of a ``width`` image, on the CPU."""
-        self.model.eval()
-        out = render_pixels(
-            self.model, self.dataset.intrinsics_at(width), self.dataset.pose(frame, self.device),
-            self.dataset.expressions[frame].to(self.device), pixels_uv, self.config.train.samples_per_ray,
-        )
-        self.model.train()
-        return out["rgb"].cpu()
-
-    def evaluate(self, width: int, frames: list[int] | None = None) -> float:
-        """Mean PSNR at ``width`` of ``frames`` (default: :meth:`eval_indices`), an estimate of ``avatarmav
-        eval``'s: each frame's error is measured on ``eval_pixels`` pixels drawn uniformly once per frame and
-        width (the same ones at every evaluation, so the curve is not noise), or on all of them."""
-        cfg, values = self.config.train, []
-        for frame in frames if frames is not None else self.eval_indices():
-            target = self.dataset.images_at(width)[frame, ..., :3].reshape(-1, 3).float() / 255.0
-            pixels = torch.arange(len(target))
-            if cfg.eval_pixels is not None and cfg.eval_pixels < len(target):
-                draw = torch.Generator().manual_seed(cfg.seed * 1_000_003 + frame * 8191 + width)
-                pixels = torch.randperm(len(target), generator=draw)[: cfg.eval_pixels]
-            render = self._render(frame, width, self._pixel_grid(width)[pixels.to(self.device)])
-            values.append(psnr(mse(render, target[pixels])))
-        return float(np.mean(values))
-
-    def write_preview(self, width: int) -> Path:
-        frame = self.eval_indices()[0]
-        target = self.dataset.images_at(width)[frame, ..., :3].float() / 255.0
-        side_by_side = torch.cat([target, self.render_frame(frame, width)], dim=1)
-        path = self.run_dir / PREVIEWS_DIR / f"step_{self.step:06d}.png"
-        path.parent.mkdir(exist_ok=True)
-        with atomic_path(path) as tmp:
-            Image.fromarray(to_uint8(side_by_side)).save(tmp, format="PNG")
-        return path
-
     # ------------------------------------------------------------------ the loop
     def train(self, max_minutes: float | None = None, progress: bool = True) -> str:
         """Train until the configured iterations or the time budget; returns why it stopped (``"done"``,
@@ -441,7 +491,7 @@ class Trainer:
         last good state saved."""
         cfg = self.config.train
         start = time.monotonic()
-        last_checkpoint = start
+        checkpoints = CheckpointPolicy(cfg.checkpoint_every, cfg.checkpoint_minutes)
         bar = tqdm(
             total=cfg.iterations, initial=self.step, desc="training", unit="it", mininterval=0.5, disable=not progress
         )
@@ -460,12 +510,9 @@ class Trainer:
                 bar.update(1)
                 bar.set_postfix(loss=f"{stats['loss']:.4f}", psnr=f"{stats['psnr']:.2f}")
                 self._finish_step(stats)
-                if (
-                    self.step % cfg.checkpoint_every == 0
-                    or time.monotonic() - last_checkpoint > cfg.checkpoint_minutes * 60
-                ):
+                if checkpoints.due(self.step):
                     self.save_checkpoint()
-                    last_checkpoint = time.monotonic()
+                    checkpoints.written()
         except KeyboardInterrupt:
             reason = "interrupted"
         except TrainingDiverged as exc:
@@ -495,7 +542,7 @@ class Trainer:
             "psnr": stats["psnr"], "lr_grid": lrs[0], "lr_mlp": lrs[1], "resolution": stats["resolution"],
         }
         if self.step % cfg.eval_every == 0 or last_step:
-            record["eval_psnr"] = self.evaluate(stats["resolution"])
+            record["eval_psnr"] = self.monitor.evaluate(stats["resolution"])
         if self.step % cfg.preview_every == 0 or last_step:
-            self.write_preview(stats["resolution"])
+            self.monitor.write_preview(self.run_dir / PREVIEWS_DIR / f"step_{self.step:06d}.png", stats["resolution"])
         self._log(record)

@@ -38,7 +38,7 @@ def score(trainer: Trainer, frames: int) -> dict:
     values = []
     for frame in picks:
         target = trainer.dataset.images_at(width)[frame, ..., :3].float() / 255.0
-        render = trainer.render_frame(frame, width)
+        render = trainer.monitor.render_frame(frame, width)
         values.append((mse(render, target), ssim(render, target)))
     errors, similarities = np.array(values).T
     return {"mse": float(errors.mean()), "psnr": float(np.mean([psnr(e) for e in errors])),

@@ -60,7 +60,8 @@ def prepare(dataset: Path | None, tmp: Path) -> Path:
 
 
 # ---------------------------------------------------------------- worker: runs on either version of the package
-# Only what both versions have: Trainer.create / train_step / render_frame, PRESETS, RunConfig, render_image.
+# Only what both versions have: Trainer.create / train_step, a frame's render (Trainer.render_frame before
+# issue 18, Trainer.monitor.render_frame since), PRESETS, RunConfig, render_image.
 
 def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: torch.device):
     from avatarmav.model import ModelConfig
@@ -78,10 +79,11 @@ def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: tor
 
 
 def heldout_psnr(trainer, frames: list[int], width: int = 256) -> float:
+    renderer = getattr(trainer, "monitor", trainer)  # the baseline's Trainer renders frames itself
     values = []
     for frame in frames:
         target = trainer.dataset.images_at(width)[frame, ..., :3].float() / 255.0
-        mse = float((trainer.render_frame(frame, width) - target).square().mean())
+        mse = float((renderer.render_frame(frame, width) - target).square().mean())
         values.append(-10.0 * np.log10(max(mse, 1e-10)))
     return float(np.mean(values))
 
@@ -141,7 +143,7 @@ def sample_shares(trainer) -> dict | None:
     from avatarmav.render import sample_along_rays
 
     with torch.no_grad():
-        rays, _, expression = trainer.sample_batch(256)
+        rays, _, expression = trainer.sampler.sample(256, trainer.config.train)
         t, _ = sample_along_rays(rays.near, rays.far, trainer.config.train.samples_per_ray, stratified=True)
         points = (rays.origins[:, None] + t[..., None] * rays.dirs[:, None]).reshape(-1, 3)
         kept = model.occupancy.query(points)

@@ -106,9 +106,9 @@ def test_training_on_the_preprocessed_video_learns(wojtek, tmp_path):
     train = replace(PRESETS["cpu"], iterations=200, eval_every=200, preview_every=200)
     config = RunConfig(dataset=str(out), preset="cpu", model=ModelConfig(motion="sum"), train=train)
     trainer = Trainer.create(out, tmp_path / "run", config, torch.device("cpu"))
-    before = trainer.evaluate(256)
+    before = trainer.monitor.evaluate(256)
     trainer.train(progress=False)
-    after = trainer.evaluate(256)
+    after = trainer.monitor.evaluate(256)
     assert after > before + 8.0 and after > 22.0, (before, after)
 
 

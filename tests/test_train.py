@@ -52,9 +52,9 @@ def read_metrics(run: Path) -> list[dict]:
 
 def test_training_beats_untrained_model_and_threshold(synth_dataset, tmp_path):
     trainer = make_trainer(synth_dataset, tmp_path / "run", SMALL_TRAIN)
-    untrained = trainer.evaluate(32)
+    untrained = trainer.monitor.evaluate(32)
     assert trainer.train(progress=False) == "done"
-    trained = trainer.evaluate(32)
+    trained = trainer.monitor.evaluate(32)
     assert trained > untrained + 6.0
     assert trained > HELD_OUT_PSNR_THRESHOLD
 
@@ -118,12 +118,12 @@ def test_training_rays_are_drawn_uniformly_among_the_pixels_that_see_the_box(syn
     centre = (model.bbox_min + model.bbox_max) / 2
     model.bbox_min.copy_(centre + (model.bbox_min - centre) * box_scale)
     model.bbox_max.copy_(centre + (model.bbox_max - centre) * box_scale)
-    intr, pose, pixels = ds.intrinsics_at(32), ds.pose(ds.train_indices[0], trainer.device), trainer._pixel_grid(32)
+    intr, pose, pixels = ds.intrinsics_at(32), ds.pose(ds.train_indices[0], trainer.device), trainer.pixels(32)
     hit = frame_rays(intr, pose, pixels, model.bbox_min, model.bbox_max)[1]
     assert 0 < hit.sum() < len(hit)
     counts = torch.zeros(len(pixels))
     for _ in range(40):
-        counts += torch.bincount(trainer._rays_crossing_box(intr, pose, pixels, 256)[0], minlength=len(pixels))
+        counts += torch.bincount(trainer.sampler.rays_crossing_box(intr, pose, pixels, 256)[0], minlength=len(pixels))
     assert counts[~hit].sum() == 0
     expected = 40 * 256 / hit.sum()
     assert (counts[hit] - expected).abs().max() < 6 * expected**0.5  # Poisson spread around uniform
@@ -136,7 +136,7 @@ def test_a_frame_whose_rays_miss_the_box_is_a_clear_error(synth_dataset, tmp_pat
     trainer.model.bbox_min += 100.0  # far behind the camera's view
     trainer.model.bbox_max += 100.0
     with pytest.raises(DatasetError, match="crosses the canonical box"):
-        trainer.sample_batch(32)
+        trainer.sampler.sample(32, trainer.config.train)
 
 
 def denormal_count(tensor: torch.Tensor) -> int:
@@ -176,13 +176,13 @@ def test_the_held_out_estimate_spreads_over_the_held_out_frames_and_is_close_to_
                                                                      eval_pixels=256))
     trainer.train(progress=False)
     held_out = trainer.dataset.eval_indices
-    picks = trainer.eval_indices()
+    picks = trainer.monitor.eval_indices()
     assert picks[0] == held_out[0] and picks[-1] == held_out[-1] and len(picks) == 3
-    estimate = trainer.evaluate(32)
-    assert estimate == trainer.evaluate(32)  # the same pixels every time
+    estimate = trainer.monitor.evaluate(32)
+    assert estimate == trainer.monitor.evaluate(32)  # the same pixels every time
     whole = replace(trainer.config.train, eval_pixels=None)
     trainer.config = replace(trainer.config, train=whole)
-    assert abs(estimate - trainer.evaluate(32)) < 1.0  # 256 of 1024 pixels per frame
+    assert abs(estimate - trainer.monitor.evaluate(32)) < 1.0  # 256 of 1024 pixels per frame
 
 
 def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
@@ -192,7 +192,7 @@ def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
     trainer.dataset.focus_boxes = boxes.expand(n, 3, 4).clone()  # in native (32 px) pixels
     frame, width = trainer.dataset.train_indices[0], 16  # at half the native width the boxes halve
     intr = trainer.dataset.intrinsics_at(width)
-    idx, rays = trainer._focus_rays(frame, intr, trainer.dataset.pose(frame), 300)
+    idx, rays = trainer.sampler.focus_rays(frame, intr, trainer.dataset.pose(frame), 300)
     assert 250 < len(idx) <= 300 and len(rays) == len(idx)  # nearly all of them cross the canonical box
     u, v = idx % width, idx // width
     half = boxes / 2
@@ -201,11 +201,11 @@ def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
         inside |= (u >= b[0].floor()) & (u < b[2]) & (v >= b[1].floor()) & (v < b[3])
     assert inside.all()
     assert {int(i) for i in torch.bucketize(u.float(), torch.tensor([8.0]))} == {0, 1}  # both eyes and more
-    rays, target, _ = trainer.sample_batch(width)
+    rays, target, _ = trainer.sampler.sample(width, trainer.config.train)
     assert len(rays) == len(target) == SMALL_TRAIN.rays_per_batch
     trainer.dataset.focus_boxes = None  # a dataset without landmarks: every ray is drawn uniformly
-    assert len(trainer._focus_rays(frame, intr, trainer.dataset.pose(frame), 300)[0]) == 0
-    assert len(trainer.sample_batch(width)[0]) == SMALL_TRAIN.rays_per_batch
+    assert len(trainer.sampler.focus_rays(frame, intr, trainer.dataset.pose(frame), 300)[0]) == 0
+    assert len(trainer.sampler.sample(width, trainer.config.train)[0]) == SMALL_TRAIN.rays_per_batch
 
 
 def test_rare_expressions_are_drawn_more_often(synth_dataset, tmp_path):
@@ -213,11 +213,11 @@ def test_rare_expressions_are_drawn_more_often(synth_dataset, tmp_path):
     train = trainer.dataset.train_indices
     trainer.dataset.expressions[train[3]] *= 4.0  # one frame with a rare expression, far from the usual ones
     norms = trainer.dataset.expressions[train].square().sum(-1)
-    weights = trainer._frame_weights()
+    weights = trainer.sampler.frame_weights(trainer.config.train.rare_frames)
     assert torch.allclose(weights, 1 + norms / norms.mean())
     counts = torch.bincount(torch.multinomial(weights, 20_000, replacement=True, generator=trainer.generator),
                             minlength=len(train)).float()
     expected = 20_000 * weights / weights.sum()
     assert ((counts - expected).abs() < 5 * expected.sqrt()).all()
     assert counts[3] > 3 * counts.median()  # drawn several times as often as a usual frame
-    assert len(trainer.sample_batch(32)[0]) == SMALL_TRAIN.rays_per_batch
+    assert len(trainer.sampler.sample(32, trainer.config.train)[0]) == SMALL_TRAIN.rays_per_batch
