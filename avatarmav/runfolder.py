@@ -1,7 +1,7 @@
 """The run folder: every name in it, and reading and writing what it holds (docs/training.md, "The run folder").
 
     .avatarmav          marker: avatarmav made this run folder (fileio.py, ownership)
-    config.json         RunConfig (train.py)
+    config.json         RunConfig (runconfig.py), written when training starts (train.py)
     checkpoint.pt       the last saved training state (train.py)
     metrics.jsonl       one JSON line per logged step (train.py)
     previews/           step_NNNNNN.png, ground truth | render (train.py)
@@ -51,6 +51,7 @@ RUN_FOLDER = FolderKind("run", (
     *(f"{EVAL_DIR}/{name}" for name in (FRAMES_FILE, SUMMARY_FILE, COMPARISON_FILE)),
     f"{RENDERS_DIR}/*.mp4", f"{RENDERS_DIR}/{RENDER_INDEX}", REPORT_FILE,
 ))
+
 
 # ---------------------------------------------------------------------------------------------- writing
 
