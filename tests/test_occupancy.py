@@ -242,8 +242,8 @@ def test_training_with_skipping_learns_as_well_as_without(trained):
     assert fast.model.occupancy.active and not plain.model.occupancy.active
     assert fast.model.occupancy.occupied_fraction() < 0.95  # the synthetic head fills most of its box
     width = 32
-    assert fast.evaluate(width) > 20.0
-    assert fast.evaluate(width) > plain.evaluate(width) - 1.0
+    assert fast.monitor.evaluate(width) > 20.0
+    assert fast.monitor.evaluate(width) > plain.monitor.evaluate(width) - 1.0
 
 
 def test_a_fast_render_matches_the_reference_render(trained):
