@@ -306,14 +306,14 @@ def test_ctrl_c_during_the_last_evaluation_keeps_its_metrics_line(pristine, tmp_
     data = pristine / "data"
     config = RunConfig(dataset=str(data), preset="cpu", model=MODEL, train=TRAIN)
     trainer = Trainer.create(data, tmp_path / "run", config, torch.device("cpu"))
-    original = Trainer.evaluate
+    original = trainer.monitor.evaluate
 
-    def interrupted(self, *args, **kwargs):
-        if self.step == TRAIN.iterations:
+    def interrupted(*args, **kwargs):
+        if trainer.step == TRAIN.iterations:
             raise KeyboardInterrupt
-        return original(self, *args, **kwargs)
+        return original(*args, **kwargs)
 
-    monkeypatch.setattr(Trainer, "evaluate", interrupted)
+    monkeypatch.setattr(trainer.monitor, "evaluate", interrupted)
     assert trainer.train(progress=False) == "interrupted"
     assert read_metrics(tmp_path / "run")[-1]["step"] == 15  # the last step's line is not written yet
     monkeypatch.undo()
