@@ -41,10 +41,10 @@ from .fileio import atomic_path, check_output_file, require_writable
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
 from .render import render_image, require_render_memory, to_uint8
-from .tracking import FaceModel, expression_signals
 from .resources import resolve_device
 from .runconfig import RunConfig
 from .runfolder import load_run
+from .tracking import FaceModel, expression_signals
 from .validation import PositiveInt, config
 from .video import write_video
 
@@ -158,7 +158,7 @@ def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.n
     """Map ``(N, E_d)`` coefficients of the driver's face model to ``(N, E_a)`` of the avatar's, whose own
     coefficients over its video are ``own`` ``(T, E_a)``.
 
-    Two things are matched by one least-squares fit. (1) Each frame's landmark deformation from the driver's
+    One least-squares fit of three terms. (1) Each frame's landmark deformation from the driver's
     neutral, ``d = driver.shape(theta) - driver.neutral``, scaled by the ratio of the face sizes (about 1: both
     models are in head units normalised by the face width): ``||B^T theta_a - d||^2`` with the avatar's basis
     ``B`` ``(E_a, 478 * 3)``. (2) The eyes' and the mouth's openness and the gaze
