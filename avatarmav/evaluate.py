@@ -101,7 +101,8 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     cfg = cfg or EvalConfig()
     run_dir = Path(run_dir)
     device = resolve_device(cfg.device)
-    config, model, step, dataset = load_run(run_dir, device, progress)
+    avatar, dataset = load_run(run_dir, device, progress)
+    config, model = avatar.config, avatar.field
     width = _eval_width(cfg, config, dataset)
     frames = dataset.eval_indices
     if not frames:
@@ -120,7 +121,8 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         for frame in tqdm(frames, desc="evaluating", unit="frame", disable=not progress):
             t0 = time.perf_counter()
             render = render_image(
-                model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk
+                model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk,
+                grid=avatar.grid,
             )["rgb"].cpu()  # the copy to the CPU waits for the GPU, so the time is the whole render's
             render_ms.append((time.perf_counter() - t0) * 1000.0)
             target = targets[frame, ..., :3].float() / 255.0
@@ -144,7 +146,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         "frames": len(rows),
         "resolution": width,
         "render_ms_per_frame": float(np.mean(timed)),
-        "step": step,
+        "step": avatar.step,
         "dataset": config.dataset,
     }
     if lpips_fn is None:

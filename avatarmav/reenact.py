@@ -40,6 +40,7 @@ from .fidelity import fidelity_meter, summarise, summary_line
 from .fileio import atomic_path, check_output_file, require_writable
 from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
 from .model import AvatarField
+from .model.occupancy import OccupancyGrid
 from .render import render_image, require_render_memory, to_uint8
 from .resources import resolve_device
 from .runconfig import RunConfig
@@ -238,11 +239,12 @@ def _face_model(dataset_dir: Path) -> FaceModel | None:
 
 @dataclass
 class Avatar:
-    """A trained avatar ready to render: its field, its dataset (camera, poses, expressions), its mean pose
-    (the average of its training poses) and the run's samples per ray."""
+    """A trained avatar ready to render: its field and occupancy grid, its dataset (camera, poses, expressions),
+    its mean pose (the average of its training poses) and the run's samples per ray."""
 
     config: RunConfig
     field: AvatarField
+    grid: OccupancyGrid
     dataset: TrackedDataset
     mean_pose: HeadPose
     samples: int
@@ -251,9 +253,11 @@ class Avatar:
     @staticmethod
     def load(run_dir: Path, device: str = "auto", samples: int | None = None, progress: bool = True) -> "Avatar":
         dev = resolve_device(device)
-        config, field, _, dataset = load_run(Path(run_dir), dev, progress)
+        trained, dataset = load_run(Path(run_dir), dev, progress)
         pose = dataset_mean_pose(dataset, dataset.train_indices)
-        return Avatar(config, field, dataset, pose, samples or config.train.samples_per_ray, dev)
+        config = trained.config
+        return Avatar(config, trained.field, trained.grid, dataset, pose, samples or config.train.samples_per_ray,
+                      dev)
 
     @property
     def dataset_dir(self) -> Path:
@@ -291,7 +295,7 @@ class Avatar:
     def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
         """``(H, W, 3)`` float image in [0, 1] over white, on the CPU."""
         pose = HeadPose(pose.rotation.to(self.device), pose.translation.to(self.device), pose.scale)
-        out = render_image(self.field, intr, pose, expression.to(self.device), self.samples)
+        out = render_image(self.field, intr, pose, expression.to(self.device), self.samples, grid=self.grid)
         return out["rgb"].clamp(0, 1).cpu()
 
 

@@ -1,12 +1,23 @@
-"""Volume rendering of the avatar field: rays, samples in the canonical box, alpha compositing over white.
+"""Volume rendering of a field: rays, samples in the canonical box, alpha compositing over white.
 
 Rays are cast from the camera (docs/conventions.md), mapped into canonical head space with the frame's head
 pose and clipped to the canonical box; the field is only evaluated between a ray's entry and exit.
+
+The renderer takes any :class:`Field`, two stages it calls in turn, and an optional occupancy grid, as
+nerfacc's samplers take a radiance field's functions and an estimator: the avatar (``model.AvatarField``) and
+the synthetic dataset's analytic head (``synth.py``) are rendered by the same code. With a grid, both skipping
+steps happen here (``model/occupancy.py``): samples in unoccupied cells are not warped, warped samples landing
+in empty appearance are not shaded.
+
+Fast paths are named options, each with its reference: ``fast=False`` evaluates every sample front to back
+(:func:`render_rays`), ``fast=True`` adds early ray termination (:func:`render_rays_early_stop`); the field's own
+are its ``kernels`` (``model.Kernels``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -14,6 +25,7 @@ import torch
 from .geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
 from .model import AvatarField
 from .model.field import sample_bytes
+from .model.occupancy import OccupancyGrid
 from .resources import require_memory
 
 SEGMENT = 16  # samples per ray evaluated together by the early-stopping renderer
@@ -21,6 +33,23 @@ CHUNK = 8192  # rays per pass of a full-image render
 # Per pixel of a full-image render: its ray (origin view, direction, near, far, hit), colour, alpha, depth
 PIXEL_BYTES = 64
 DISTANCE_BYTES = 16  # per sample of a chunk's rays: its distance, interval and their segment copies
+
+
+class Field(Protocol):
+    """What the renderer needs of a field (``model.AvatarField`` is one): its canonical box and two stages.
+
+    ``warp(points_can (P, 3), expression (E,)) -> (P, 3)`` canonical offsets ``dx``;
+    ``shade(warped_can (P, 3), dirs_can (R, 3), expression (E,), ray_index (P,) | None) -> (rgb (P, 3),
+    density (P,))`` at the warped points ``x + dx`` (without ``ray_index``: ``P / R`` samples per ray, in order).
+    """
+
+    bbox_min: torch.Tensor
+    bbox_max: torch.Tensor
+
+    def warp(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor: ...
+
+    def shade(self, warped_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+              ray_index: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 @dataclass
@@ -112,46 +141,50 @@ def composite(
 
 
 def _query_samples(
-    field: AvatarField, points: torch.Tensor, dirs: torch.Tensor, expression: torch.Tensor, skip_empty: bool
+    field: Field, points: torch.Tensor, dirs: torch.Tensor, expression: torch.Tensor, grid: OccupancyGrid | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The field at ``(R, S, 3)`` samples of rays with ``(R, 3)`` directions: ``rgb`` ``(R, S, 3)``,
     ``density`` ``(R, S)`` and offset lengths ``(R, S)``.
 
-    With ``skip_empty`` and an active occupancy grid, only samples in occupied cells are evaluated; the others
-    get zero density (and colour, offsets), which composites exactly like an empty sample.
+    With an active ``grid``, only the samples in its occupied cells are warped, and only those whose warped
+    point lands in its appearance are shaded; the others get zero density (and colour, offsets), which
+    composites exactly like an empty sample.
     """
     n_rays, n_samples = points.shape[:2]
-    occupancy = field.occupancy
-    if not (skip_empty and occupancy.active):
-        out = field(points, dirs, expression)
-        return (out.rgb.view(n_rays, n_samples, 3), out.density.view(n_rays, n_samples),
-                out.offsets.norm(dim=-1).view(n_rays, n_samples))
-    keep = occupancy.query(points).view(-1).nonzero().squeeze(-1)
-    out = field(points.reshape(-1, 3)[keep], dirs, expression, ray_index=keep // n_samples, skip_empty=True)
+    flat = points.reshape(-1, 3)
+    if grid is None or not grid.active:
+        offsets = field.warp(flat, expression)
+        rgb, density = field.shade(flat + offsets, dirs, expression)
+        return (rgb.view(n_rays, n_samples, 3), density.view(n_rays, n_samples),
+                offsets.norm(dim=-1).view(n_rays, n_samples))
+    warped = grid.query(flat).nonzero().squeeze(-1)  # skip 1: the sampling space
+    offsets = field.warp(flat[warped], expression)
+    moved = flat[warped] + offsets
+    lands = grid.query_appearance(moved.detach()).nonzero().squeeze(-1)  # skip 2: the appearance space
+    shaded = warped[lands]
+    rgb, density = field.shade(moved[lands], dirs, expression, ray_index=shaded // n_samples)
 
-    def dense(values: torch.Tensor) -> torch.Tensor:
-        full = values.new_zeros(n_rays * n_samples, *values.shape[1:]).index_copy(0, keep, values)
+    def dense(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        full = values.new_zeros(n_rays * n_samples, *values.shape[1:]).index_copy(0, index, values)
         return full.view(n_rays, n_samples, *values.shape[1:])
 
-    return dense(out.rgb), dense(out.density), dense(out.offsets.norm(dim=-1))
+    return dense(rgb, shaded), dense(density, shaded), dense(offsets.norm(dim=-1), warped)
 
 
 def render_rays(
-    field: AvatarField,
+    field: Field,
     rays: Rays,
     expression: torch.Tensor,
     n_samples: int,
     stratified: bool = False,
     generator: torch.Generator | None = None,
-    skip_empty: bool = True,
+    grid: OccupancyGrid | None = None,
 ) -> RenderOutput:
-    """Render rays that cross the canonical box, for one frame's ``(E,)`` expression (differentiable).
-
-    ``skip_empty``: evaluate only samples in occupied cells of the field's occupancy grid (once it is active).
-    """
+    """Render rays that cross the canonical box, for one frame's ``(E,)`` expression (differentiable): every
+    sample evaluated, or with ``grid`` those the grid keeps (:func:`_query_samples`)."""
     t, deltas = sample_along_rays(rays.near, rays.far, n_samples, stratified, generator)
     points = rays.origins[:, None, :] + t[..., None] * rays.dirs[:, None, :]  # (R, S, 3)
-    rgb_s, density, offset_lengths = _query_samples(field, points, rays.dirs, expression, skip_empty)
+    rgb_s, density, offset_lengths = _query_samples(field, points, rays.dirs, expression, grid)
     rgb, alpha, weights = composite(rgb_s, density, deltas)
     depth = (weights * t).sum(dim=-1) * rays.scale / alpha.clamp_min(1e-6)
     return RenderOutput(rgb=rgb, alpha=alpha, depth=torch.where(alpha > 1e-6, depth, 0.0),
@@ -160,8 +193,8 @@ def render_rays(
 
 @torch.no_grad()
 def render_rays_early_stop(
-    field: AvatarField, rays: Rays, expression: torch.Tensor, n_samples: int, min_transmittance: float = 1e-3,
-    segment: int = SEGMENT, skip_empty: bool = True,
+    field: Field, rays: Rays, expression: torch.Tensor, n_samples: int, min_transmittance: float = 1e-3,
+    segment: int = SEGMENT, grid: OccupancyGrid | None = None,
 ) -> RenderOutput:
     """:func:`render_rays` (bin-centre samples, no gradients) front to back in segments of ``segment``
     samples, dropping a ray once its transmittance is below ``min_transmittance`` (early ray termination).
@@ -179,7 +212,7 @@ def render_rays_early_stop(
         part = slice(start, start + segment)
         ts, ds, sub = t[alive, part], deltas[alive, part], rays[alive]
         points = sub.origins[:, None, :] + ts[..., None] * sub.dirs[:, None, :]
-        rgb_s, density, _ = _query_samples(field, points, sub.dirs, expression, skip_empty)
+        rgb_s, density, _ = _query_samples(field, points, sub.dirs, expression, grid)
         seg_rgb, seg_alpha, seg_weights = composite(rgb_s, density, ds, background=0.0)
         before = transmittance[alive]
         colour[alive] += before[:, None] * seg_rgb
@@ -196,7 +229,7 @@ def render_rays_early_stop(
 
 @torch.no_grad()
 def render_pixels(
-    field: AvatarField,
+    field: Field,
     intr: Intrinsics,
     pose: HeadPose,
     expression: torch.Tensor,
@@ -204,11 +237,12 @@ def render_pixels(
     n_samples: int = 64,
     chunk: int = CHUNK,
     fast: bool = True,
+    grid: OccupancyGrid | None = None,
 ) -> dict[str, torch.Tensor]:
     """Render the pixels at ``(P, 2)`` continuous positions ``pixels_uv`` in chunks of rays (bounded memory).
 
-    ``fast``: empty-space skipping and early ray termination (:func:`render_rays_early_stop`); without it,
-    every sample is evaluated (:func:`render_rays`, the reference).
+    ``fast``: early ray termination (:func:`render_rays_early_stop`) and empty-space skipping with ``grid``;
+    without it, every sample is evaluated (:func:`render_rays`, the reference; ``grid`` unused).
     Returns ``rgb`` ``(P, 3)``, ``alpha`` ``(P,)`` and ``depth`` ``(P,)`` on the field's device; pixels whose
     ray misses the canonical box are white with zero alpha and depth.
     """
@@ -222,27 +256,28 @@ def render_pixels(
     for start in range(0, hit_idx.numel(), chunk):
         idx = hit_idx[start : start + chunk]
         if fast:
-            out = render_rays_early_stop(field, rays[idx], expression, n_samples)
+            out = render_rays_early_stop(field, rays[idx], expression, n_samples, grid=grid)
         else:
-            out = render_rays(field, rays[idx], expression, n_samples, skip_empty=False)
+            out = render_rays(field, rays[idx], expression, n_samples)
         rgb[idx], alpha[idx], depth[idx] = out.rgb, out.alpha, out.depth
     return {"rgb": rgb, "alpha": alpha, "depth": depth}
 
 
 def render_image(
-    field: AvatarField,
+    field: Field,
     intr: Intrinsics,
     pose: HeadPose,
     expression: torch.Tensor,
     n_samples: int = 64,
     chunk: int = CHUNK,
     fast: bool = True,
+    grid: OccupancyGrid | None = None,
 ) -> dict[str, torch.Tensor]:
     """Render a full ``intr.height x intr.width`` image (:func:`render_pixels` of every pixel): ``rgb``
     ``(H, W, 3)``, ``alpha`` ``(H, W)`` and ``depth`` ``(H, W)``."""
     h, w = intr.height, intr.width
     out = render_pixels(field, intr, pose, expression, pixel_grid(h, w, field.bbox_min.device), n_samples, chunk,
-                        fast)
+                        fast, grid)
     return {"rgb": out["rgb"].view(h, w, 3), "alpha": out["alpha"].view(h, w), "depth": out["depth"].view(h, w)}
 
 

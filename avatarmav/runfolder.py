@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -31,6 +32,7 @@ from .dataset import TrackedDataset, load_dataset
 from .errors import DatasetError, RunError
 from .fileio import FolderKind, atomic_path, first_line, load_tensors, mark_folder, read_file, write_json
 from .model import AvatarField
+from .model.occupancy import OccupancyGrid
 from .runconfig import RunConfig
 from .validation import STRICT, NonNegativeFloat, PositiveInt, differences, parse_json
 
@@ -70,7 +72,8 @@ def write_run_config(run_dir: Path, config: RunConfig) -> None:
 
 
 def save_checkpoint(run_dir: Path, state: dict) -> None:
-    """Write a training state (the fields of :data:`CHECKPOINT_FIELDS`) atomically: a crash keeps the last."""
+    """Write a training state (the fields of :data:`CHECKPOINT_FIELDS`, and the occupancy grid's tensors as
+    ``occupancy``) atomically: a crash keeps the last."""
     with atomic_path(Path(run_dir) / CHECKPOINT_FILE) as tmp:
         torch.save(state, tmp)
 
@@ -155,7 +158,10 @@ def _check_checkpoint(state, path: Path) -> None:
     for name in ("bbox_min", "bbox_max"):
         if not (isinstance(state["model"].get(name), torch.Tensor) and state["model"][name].shape == (3,)):
             raise RunError(f"{path}: the model's {name} is missing or not 3 numbers")
-    for name, tensor in state["model"].items():
+    grid = state.get("occupancy", {})
+    if not isinstance(grid, dict):
+        raise RunError(f"{path}: 'occupancy' is not the occupancy grid's tensors")
+    for name, tensor in (*state["model"].items(), *(("occupancy." + k, v) for k, v in grid.items())):
         if not isinstance(tensor, torch.Tensor) or (tensor.is_floating_point() and not torch.isfinite(tensor).all()):
             raise RunError(f"{path}: the model's {name} is not a tensor of finite numbers")
     pending = state.get("pending_log")
@@ -195,19 +201,24 @@ def load_checkpoint(run_dir: Path, device: torch.device, config: RunConfig) -> d
     return state
 
 
-def load_model_state(model: AvatarField, state: dict) -> None:
-    """Load a checkpoint's model state. The occupancy grid's buffers may be missing or of an older layout: a
-    grid never written stays inactive, and missing parts keep their conservative defaults (nothing skipped)."""
-    known = model.state_dict().keys()
-    state = {k: v for k, v in state.items() if not k.startswith("occupancy.") or k in known}
+def load_model_state(model: AvatarField, grid: OccupancyGrid, state: dict) -> None:
+    """Load a checkpoint's field and occupancy grid. The grid's tensors are its ``occupancy`` entry, or in
+    checkpoints written before the grid left the field (issue 18) the model's ``occupancy.*`` entries; they
+    may be missing or of an older layout: a grid never written stays inactive, and missing parts keep their
+    conservative defaults (nothing skipped)."""
+    field_state = {k: v for k, v in state["model"].items() if not k.startswith("occupancy.")}
+    grid_state = state.get("occupancy") or {k.removeprefix("occupancy."): v for k, v in state["model"].items()
+                                            if k.startswith("occupancy.")}
     try:
-        result = model.load_state_dict(state, strict=False)
+        result = model.load_state_dict(field_state, strict=False)
+        known = grid.state_dict().keys()
+        grid.load_state_dict({k: v for k, v in grid_state.items() if k in known}, strict=False)
     except RuntimeError as exc:  # shapes that do not fit: PyTorch names them on the lines after the first
         detail = next((line.strip() for line in str(exc).splitlines() if "mismatch" in line), first_line(exc))
         raise RunError(f"the checkpoint does not fit the model: {detail[:200]}") from None
-    missing = [k for k in result.missing_keys if not k.startswith("occupancy.")]
-    if missing or result.unexpected_keys:
-        raise RunError(f"the checkpoint does not fit the model: missing {missing}, unexpected {result.unexpected_keys}")
+    if result.missing_keys or result.unexpected_keys:
+        raise RunError(f"the checkpoint does not fit the model: missing {result.missing_keys}, unexpected "
+                       f"{result.unexpected_keys}")
 
 
 def load_run_dataset(run_dir: Path, config: RunConfig, progress: bool = True) -> TrackedDataset:
@@ -233,18 +244,29 @@ def check_expression_dim(dataset: TrackedDataset, config: RunConfig) -> None:
                        f"{config.model.expression_dim}")
 
 
-def load_avatar(run_dir: Path, device: torch.device) -> tuple[RunConfig, AvatarField, int]:
-    """The trained field of a run (in eval mode) with its config and checkpoint step (everything checked)."""
+@dataclass
+class TrainedAvatar:
+    """A run's trained field (in eval mode) and its occupancy grid, with the run's config and checkpoint step."""
+
+    config: RunConfig
+    field: AvatarField
+    grid: OccupancyGrid
+    step: int
+
+
+def load_avatar(run_dir: Path, device: torch.device) -> TrainedAvatar:
+    """The trained avatar of a run, everything checked."""
     config = load_run_config(run_dir)
     state = load_checkpoint(run_dir, device, config)
     read_metrics(run_dir)  # a damaged run folder is refused as a whole
-    model = AvatarField(config.model, state["model"]["bbox_min"], state["model"]["bbox_max"]).to(device)
-    load_model_state(model, state["model"])
-    return config, model.eval(), int(state["step"])
+    bbox_min, bbox_max = state["model"]["bbox_min"], state["model"]["bbox_max"]
+    model = AvatarField(config.model, bbox_min, bbox_max).to(device)
+    grid = OccupancyGrid(config.model.occupancy_resolution, bbox_min, bbox_max).to(device)
+    load_model_state(model, grid, state)
+    return TrainedAvatar(config, model.eval(), grid, int(state["step"]))
 
 
-def load_run(run_dir: Path, device: torch.device, progress: bool = True
-             ) -> tuple[RunConfig, AvatarField, int, TrackedDataset]:
+def load_run(run_dir: Path, device: torch.device, progress: bool = True) -> tuple[TrainedAvatar, TrackedDataset]:
     """:func:`load_avatar` and the run's dataset (:func:`load_run_dataset`): what eval and render use."""
-    config, model, step = load_avatar(run_dir, device)
-    return config, model, step, load_run_dataset(run_dir, config, progress)
+    avatar = load_avatar(run_dir, device)
+    return avatar, load_run_dataset(run_dir, avatar.config, progress)

@@ -7,8 +7,8 @@ act on it, each on its own part, so tests can check that driving moves the right
 - theta_1 raises the eyebrows; theta_2 closes the eyes (blink); theta_3 flushes the cheeks (colour only).
 
 The remaining coefficients are smooth noise with no effect, like the weak coefficients of a real tracker.
-Frames are rendered by ray marching the analytic density with the project's own compositing, from a fixed
-camera, while the head turns and nods.
+Frames are rendered by the project's own renderer (render.py: the analytic head is a field with no motion
+stage), from a fixed camera, while the head turns and nods.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from tqdm import tqdm
 from .dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION, TrackedDataset, clip_boxes
 from .fileio import check_output_folder
 from .geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid, project
-from .render import composite, frame_rays, sample_along_rays
+from .render import render_pixels
 from .resources import require_memory, require_space
 from .validation import FieldOfView, Fraction, ImageSide, Seed, config
 
@@ -146,23 +146,28 @@ RENDER_CHUNK = 4096  # rays per pass of the ground-truth renderer
 SCENE_BYTES_PER_SAMPLE = 400  # points, density, colour and the blobs' temporaries: twice the 200 measured
 
 
+class AnalyticHead:
+    """The analytic scene as a field for the renderer (``render.Field``): its motion is in its shading (the
+    jaw is a backward warp inside :func:`scene_density_colour`), so its ``warp`` stage moves nothing."""
+
+    bbox_min, bbox_max = torch.tensor(BBOX_MIN), torch.tensor(BBOX_MAX)
+
+    def warp(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(points_can)
+
+    def shade(self, warped_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+              ray_index: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        density, colour = scene_density_colour(warped_can, expression)
+        return colour, density
+
+
 @torch.no_grad()
 def render_scene(intr: Intrinsics, pose: HeadPose, theta: torch.Tensor, samples: int) -> torch.Tensor:
-    """Ground-truth ``(H, W, 4)`` uint8 RGBA frame of the analytic scene, composited over white (in chunks of
-    :data:`RENDER_CHUNK` rays: the memory does not grow with the image)."""
-    bbox_min, bbox_max = torch.tensor(BBOX_MIN), torch.tensor(BBOX_MAX)
-    rays, hit = frame_rays(intr, pose, pixel_grid(intr.height, intr.width), bbox_min, bbox_max)
-    rgba = torch.ones(intr.height * intr.width, 4)
-    rgba[:, 3] = 0.0
-    hit_index = hit.nonzero().squeeze(-1)
-    for start in range(0, len(hit_index), RENDER_CHUNK):
-        index = hit_index[start : start + RENDER_CHUNK]
-        part = rays[index]
-        t, deltas = sample_along_rays(part.near, part.far, samples, stratified=False)
-        points = part.origins[:, None] + t[..., None] * part.dirs[:, None]
-        density, colour = scene_density_colour(points.reshape(-1, 3), theta)
-        rgb, alpha, _ = composite(colour.view(*t.shape, 3), density.view(t.shape), deltas)
-        rgba[index] = torch.cat([rgb, alpha[:, None]], dim=-1)
+    """Ground-truth ``(H, W, 4)`` uint8 RGBA frame of the analytic scene, composited over white (every sample
+    evaluated, in chunks of :data:`RENDER_CHUNK` rays: the memory does not grow with the image)."""
+    out = render_pixels(AnalyticHead(), intr, pose, theta, pixel_grid(intr.height, intr.width), samples,
+                        chunk=RENDER_CHUNK, fast=False)
+    rgba = torch.cat([out["rgb"], out["alpha"][:, None]], dim=-1)
     return (rgba.view(intr.height, intr.width, 4) * 255).round().byte()
 
 

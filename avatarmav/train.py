@@ -25,7 +25,7 @@ from .metrics import mse, psnr, spread
 from .model import AvatarField
 from .model.field import sample_bytes, state_bytes
 from .model.occupancy import CHUNK as REFRESH_CHUNK
-from .model.occupancy import refresh_occupancy
+from .model.occupancy import OccupancyGrid, grid_bytes
 from .render import Rays, frame_rays, render_pixels, render_rays, to_uint8
 from .resources import require_memory, require_space
 from .runconfig import RunConfig, TrainConfig
@@ -98,6 +98,7 @@ def training_memory(config: RunConfig, dataset: TrackedDataset, device: torch.de
     samples = min(ray_chunk(cfg, device), cfg.rays_per_batch) * cfg.samples_per_ray * per_sample
     refresh = REFRESH_CHUNK * per_sample if cfg.occupancy is not None else 0
     parameters, buffers = state_bytes(config.model)
+    buffers += grid_bytes(config.model.occupancy_resolution)
     on_device = max(samples, refresh) + 16 * parameters + buffers + DRAW_FACTOR * cfg.rays_per_batch * RAY_BYTES
     native = dataset.resolution
     resized = sum(dataset.num_frames * dataset.intrinsics_at(w).height * w * 4 for w in cfg.widths(native)
@@ -228,8 +229,9 @@ class HeldOutMonitor:
     """Training's view of the held-out frames: the PSNR estimate logged as ``eval_psnr`` and the previews, with
     eval's metrics and spread of frames (metrics.py)."""
 
-    def __init__(self, dataset: TrackedDataset, model: AvatarField, cfg: TrainConfig, pixels: PixelGrids):
-        self.dataset, self.model, self.cfg, self.pixels = dataset, model, cfg, pixels
+    def __init__(self, dataset: TrackedDataset, model: AvatarField, grid: OccupancyGrid, cfg: TrainConfig,
+                 pixels: PixelGrids):
+        self.dataset, self.model, self.grid, self.cfg, self.pixels = dataset, model, grid, cfg, pixels
         self.device = model.bbox_min.device
 
     def eval_indices(self) -> list[int]:
@@ -247,7 +249,7 @@ class HeldOutMonitor:
         self.model.eval()
         out = render_pixels(
             self.model, self.dataset.intrinsics_at(width), self.dataset.pose(frame, self.device),
-            self.dataset.expressions[frame].to(self.device), pixels_uv, self.cfg.samples_per_ray,
+            self.dataset.expressions[frame].to(self.device), pixels_uv, self.cfg.samples_per_ray, grid=self.grid,
         )
         self.model.train()
         return out["rgb"].cpu()
@@ -296,8 +298,9 @@ class CheckpointPolicy:
 
 class Trainer:
     """Trains one run: the loop (:meth:`train`) and the step (:meth:`train_step`), with the parts above for the
-    rays (``sampler``), the held-out estimate and previews (``monitor``) and the checkpoints' timing. Use
-    :meth:`create` for a new run folder and :meth:`resume` for an existing one."""
+    rays (``sampler``), the held-out estimate and previews (``monitor``) and the checkpoints' timing, and the
+    field's occupancy grid (``grid``, which keeps its own schedule). Use :meth:`create` for a new run folder and
+    :meth:`resume` for an existing one."""
 
     def __init__(self, run_dir: Path, config: RunConfig, dataset: TrackedDataset, device: torch.device):
         self.run_dir, self.config, self.dataset, self.device = Path(run_dir), config, dataset, device
@@ -306,6 +309,8 @@ class Trainer:
         self._check_costs()
         torch.manual_seed(cfg.seed)
         self.model = AvatarField(config.model, dataset.bbox_min, dataset.bbox_max).to(device)
+        self.grid = OccupancyGrid(config.model.occupancy_resolution, dataset.bbox_min, dataset.bbox_max).to(device)
+        self.train_expressions = dataset.expressions[dataset.train_indices]  # (F, E): what the grid refreshes for
         self.optimizer, self.scheduler = build_optimizer(self.model, cfg)
         self.generator = torch.Generator(device="cpu").manual_seed(cfg.seed)
         self.step = 0
@@ -316,7 +321,7 @@ class Trainer:
         self.pixels = PixelGrids(dataset, device)
         self.sampler = RaySampler(dataset, self.model.bbox_min, self.model.bbox_max, self.pixels, self.generator,
                                   config.dataset)
-        self.monitor = HeldOutMonitor(dataset, self.model, cfg, self.pixels)
+        self.monitor = HeldOutMonitor(dataset, self.model, self.grid, cfg, self.pixels)
 
     def _check_costs(self) -> None:
         """Refuse settings this machine cannot hold, before anything is allocated (docs/safety.md)."""
@@ -388,6 +393,7 @@ class Trainer:
             "step": self.step,
             "train_seconds": self.train_seconds,
             "model": self.model.state_dict(),
+            "occupancy": self.grid.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "generator": self.generator.get_state(),
@@ -402,7 +408,7 @@ class Trainer:
     def load_state(self, state: dict) -> None:
         """Restore a checkpoint's state (checked by :func:`load_checkpoint`) into this trainer."""
         try:
-            load_model_state(self.model, state["model"])
+            load_model_state(self.model, self.grid, state)
             self.optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])
             self.generator.set_state(state["generator"])
@@ -450,7 +456,7 @@ class Trainer:
             part = slice(start, start + chunk)
             out = render_rays(
                 self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
-                generator=self._device_generator(), skip_empty=cfg.occupancy is not None,
+                generator=self._device_generator(), grid=self.grid if cfg.occupancy is not None else None,
             )
             # eq. 8: L1 over colour channels + lambda * sum over samples of ||delta x||, averaged over rays
             residual = out.rgb - target[part]
@@ -465,17 +471,10 @@ class Trainer:
         self.step += 1
         if self.step % CLEAN_MOMENTS_EVERY == 0:
             zero_vanishing_moments(self.optimizer)
-        occ = cfg.occupancy
-        if occ is not None and self.step >= occ.warmup and self.step % occ.update_every == 0:
-            self.update_occupancy()
+        if cfg.occupancy is not None:
+            self.grid.update_every_n_steps(self.step, self.model.appearance_density, self.model.motion_offsets,
+                                           self.train_expressions, cfg.occupancy, self.generator)
         return {"loss": loss_sum, "psnr": psnr(squared_error / (3 * n_rays)), "resolution": width}
-
-    def update_occupancy(self) -> None:
-        """Refresh the occupancy grid from the field and a few random training expressions."""
-        occ, train = self.config.train.occupancy, self.dataset.train_indices
-        picks = torch.randint(len(train), (occ.expressions,), generator=self.generator).tolist()
-        thetas = self.dataset.expressions[[train[i] for i in picks]].to(self.device)
-        refresh_occupancy(self.model, thetas, occ, self.generator)
 
     def ray_chunk(self) -> int:
         return ray_chunk(self.config.train, self.device)

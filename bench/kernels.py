@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
 from avatarmav.model.field import MLP
 from avatarmav.model.grids import multi_distance_sample, sample_blocks
@@ -47,26 +46,17 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def reference_lookup(grid: torch.Tensor, points: torch.Tensor, levels: int) -> torch.Tensor:
-    blocks, n = points.shape[:2]
-    return torch.cat([
-        F.grid_sample(grid[:, :: 2**k, :: 2**k, :: 2**k][None].expand(blocks, -1, -1, -1, -1),
-                      points.view(blocks, 1, 1, n, 3), align_corners=True).view(blocks, grid.shape[0], n)
-        for k in range(levels)
-    ], dim=1)
-
-
 def lookup_figures(samples: int, device: torch.device) -> list[dict]:
     rows = []
-    blocks = sample_blocks(samples, device, pad=True)
+    blocks = sample_blocks(device)
     for name, channels, vertices, point_grad in (("concat basis", 64, 17, False), ("appearance", 4, 65, True)):
         grid = torch.randn(channels, vertices, vertices, vertices, device=device, requires_grad=True)
         points = (torch.rand(blocks, samples // blocks, 3, device=device) * 1.8 - 0.9).requires_grad_(point_grad)
         upstream = torch.randn(blocks, 3 * channels, samples // blocks, device=device)
-        for impl, lookup in (("grid_sample 3D", reference_lookup), ("avatarmav", multi_distance_sample)):
+        for impl, method in (("grid_sample 3D", "reference"), ("avatarmav", "auto")):
             with torch.no_grad():
-                forward = median_ms(lambda _: lookup(grid, points, 3), device)
-            both = median_ms(lambda _: lookup(grid, points, 3).backward(upstream), device)
+                forward = median_ms(lambda _: multi_distance_sample(grid, points, 3, method), device)
+            both = median_ms(lambda _: multi_distance_sample(grid, points, 3, method).backward(upstream), device)
             rows.append({"grid": name, "impl": impl, "samples": samples, "forward_ms": forward,
                          "forward_backward_ms": both})
             print(json.dumps(rows[-1]), flush=True)
@@ -75,7 +65,7 @@ def lookup_figures(samples: int, device: torch.device) -> list[dict]:
 
 def mlp_figures(samples: int, device: torch.device) -> list[dict]:
     rows = []
-    blocks, rays = sample_blocks(samples, device, pad=True), 1024
+    blocks, rays = sample_blocks(device), 1024
     net = MLP(12, 64, 1, 4, ray_dim=3, cond_dim=32, n_freqs=4).to(device)
     inputs = []
     for i in range(7):  # a new sample count for each call, as in training

@@ -1,11 +1,10 @@
-"""Issue 6's figures: the fast renderer and trainer against the plain version of the core issue, in one run.
+"""Issue 6's figures: the fast renderer and trainer against the plain reference, in one run.
 
     python bench/speed.py [--dataset DATA] [--budgets 1 2 5 10] [--device cpu] [--json bench/results/speed.json]
 
-*plain* is the package as it was before any of the speed work (``--baseline``, a git revision: its
-``avatarmav/`` is extracted with ``git archive``, or a folder holding it; imported in a worker process);
-*fast* is this checkout.
-Both workers make the same measurements on the preprocessed ``mt_wojtek.mp4`` (made here with ``avatarmav
+*plain* is the reference kept in the package (``model.REFERENCE`` kernels, in blocks per CPU thread as the
+core issue's version had them; no occupancy grid, every sample rendered, the MLPs in float32); *fast* is the
+package's defaults. Each runs in its own worker process. Both workers make the same measurements on the preprocessed ``mt_wojtek.mp4`` (made here with ``avatarmav
 preprocess`` when ``--dataset`` is not given; the video comes from ../shared/data/videos), at 256 px. The
 training budgets run one version after the other; the timings of 2. and 3. alternate between the versions
 round by round (the other worker waits meanwhile), so that the machine's drift over minutes falls on both:
@@ -20,15 +19,14 @@ round by round (the other worker waits meanwhile), so that the machine's drift o
    after one to warm up.
 3. ``render``: milliseconds per full frame at 256 and 512 px on the model of 1. (median of 2 rounds of 2).
 
-*fast* also reports its numbers with empty-space skipping off (``skip_empty: false``: its own per-sample code
-on every sample) and the share of samples evaluated. Prints each figure as it comes and writes the JSON anew
+*fast* also reports its numbers with empty-space skipping off (``skip_empty: false``: its own kernels on every
+sample) and the share of samples evaluated. Prints each figure as it comes and writes the JSON anew
 after each (atomically: a run stopped by a time limit keeps what it measured).
 """
 
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import os
 import statistics
@@ -36,16 +34,24 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from avatarmav.fileio import write_json
+from avatarmav.metrics import mse, psnr
+from avatarmav.model import FAST, REFERENCE, ModelConfig, OccupancyConfig
+from avatarmav.render import render_image, sample_along_rays
+from avatarmav.runconfig import PRESETS, RunConfig, TrainConfig
+from avatarmav.train import Trainer
+
 ROOT = Path(__file__).resolve().parents[1]
 VIDEO = ROOT.parent / "shared" / "data" / "videos" / "mt_wojtek.mp4"
-BASELINE = "734dc69"  # the last commit before issue 6: the core issue's renderer and trainer
 NEVER = 10**9
+# The plain reference: the reference kernels, in blocks per CPU thread as the core issue's version had them.
+PLAIN = replace(REFERENCE, layout="auto")
 # each preset's motion variant (avatarmav.runconfig.PRESET_MODELS), with 16^3 motion grids in both versions
 MOTION = {"cpu": "sum", "paper": "concat"}
 
@@ -59,43 +65,30 @@ def prepare(dataset: Path | None, tmp: Path) -> Path:
     return out
 
 
-# ---------------------------------------------------------------- worker: runs on either version of the package
-# Only what both versions have: Trainer.create / train_step, a frame's render (Trainer.render_frame before
-# issue 18, Trainer.monitor.render_frame since), PRESETS, RunConfig, render_image.
-
-def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: torch.device):
-    from avatarmav.model import ModelConfig
-    from avatarmav.train import Trainer
-
-    try:
-        from avatarmav.runconfig import PRESETS, RunConfig
-    except ImportError:  # the baseline keeps them in train.py
-        from avatarmav.train import PRESETS, RunConfig
-
+# ---------------------------------------------------------------- worker: one variant of the package
+def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: torch.device, variant: str) -> Trainer:
+    plain = variant == "plain"
     train = replace(PRESETS[preset], iterations=NEVER, eval_every=NEVER, preview_every=NEVER,
-                    checkpoint_every=NEVER, checkpoint_minutes=NEVER, resolution_schedule=((0, 256),))
-    config = RunConfig(dataset=str(dataset), preset=preset, model=ModelConfig(motion=motion), train=train)
-    return Trainer.create(dataset, run, config, device)
+                    checkpoint_every=NEVER, checkpoint_minutes=NEVER, resolution_schedule=((0, 256),),
+                    occupancy=None if plain else OccupancyConfig())
+    model = ModelConfig(motion=motion, mlp_precision="float32" if plain else "auto")
+    config = RunConfig(dataset=str(dataset), preset=preset, model=model, train=train)
+    trainer = Trainer.create(dataset, run, config, device)
+    trainer.model.kernels = PLAIN if plain else FAST
+    return trainer
 
 
-def heldout_psnr(trainer, frames: list[int], width: int = 256) -> float:
-    renderer = getattr(trainer, "monitor", trainer)  # the baseline's Trainer renders frames itself
-    values = []
-    for frame in frames:
-        target = trainer.dataset.images_at(width)[frame, ..., :3].float() / 255.0
-        mse = float((renderer.render_frame(frame, width) - target).square().mean())
-        values.append(-10.0 * np.log10(max(mse, 1e-10)))
-    return float(np.mean(values))
+def heldout_psnr(trainer: Trainer, frames: list[int], width: int = 256) -> float:
+    targets = trainer.dataset.images_at(width)
+    return float(np.mean([psnr(mse(trainer.monitor.render_frame(frame, width), targets[frame, ..., :3].float() / 255))
+                          for frame in frames]))
 
 
-def with_skipping(trainer, on: bool):
-    """The train config with empty-space skipping on or off (None: this version has none)."""
-    train = trainer.config.train
-    if "occupancy" not in {f.name for f in fields(train)}:
-        return None if on else train
-    from avatarmav.model.occupancy import OccupancyConfig
-
-    return replace(train, occupancy=OccupancyConfig() if on else None)
+def with_skipping(trainer: Trainer, on: bool) -> TrainConfig | None:
+    """The train config with empty-space skipping on or off (None: the plain variant has none)."""
+    if trainer.model.kernels == PLAIN:
+        return None if on else trainer.config.train
+    return replace(trainer.config.train, occupancy=OccupancyConfig() if on else None)
 
 
 def sync(device: torch.device) -> None:
@@ -119,14 +112,12 @@ def seconds_per_iteration(trainer, rays: int, train_cfg, iters: int) -> float:
         trainer.config.train = saved
 
 
-def render_ms(trainer, width: int, fast: bool | None, frames: int = 2) -> float:
-    from avatarmav.render import render_image
-
+def render_ms(trainer: Trainer, width: int, fast: bool, frames: int = 2) -> float:
     model, ds = trainer.model.eval(), trainer.dataset
     f = ds.eval_indices[0]
     args = (model, ds.intrinsics_at(width), ds.pose(f, trainer.device), ds.expressions[f].to(trainer.device),
             trainer.config.train.samples_per_ray)
-    kwargs = {} if fast is None else {"fast": fast}
+    kwargs = {"fast": fast, "grid": trainer.grid}
     render_image(*args, **kwargs)["rgb"].cpu()
     start = time.perf_counter()
     for _ in range(frames):
@@ -135,20 +126,18 @@ def render_ms(trainer, width: int, fast: bool | None, frames: int = 2) -> float:
     return 1000 * (time.perf_counter() - start) / frames
 
 
-def sample_shares(trainer) -> dict | None:
+def sample_shares(trainer: Trainer) -> dict | None:
     """Shares of a training batch's samples evaluated by the motion field and by the appearance (fast only)."""
-    model = trainer.model
-    if not getattr(getattr(model, "occupancy", None), "active", False):
+    model, grid = trainer.model, trainer.grid
+    if not grid.active:
         return None
-    from avatarmav.render import sample_along_rays
-
     with torch.no_grad():
         rays, _, expression = trainer.sampler.sample(256, trainer.config.train)
         t, _ = sample_along_rays(rays.near, rays.far, trainer.config.train.samples_per_ray, stratified=True)
         points = (rays.origins[:, None] + t[..., None] * rays.dirs[:, None]).reshape(-1, 3)
-        kept = model.occupancy.query(points)
+        kept = grid.query(points)
         warped = points[kept] + model.motion_offsets(points[kept], expression)
-        shaded = model.occupancy.query_appearance(warped)
+        shaded = grid.query_appearance(warped)
     return {"motion": float(kept.float().mean()), "appearance": float(shaded.sum()) / points.shape[0]}
 
 
@@ -159,7 +148,8 @@ def train_models(args: argparse.Namespace, name: str, device: torch.device, say)
     """The budget runs of ``args.preset`` (held-out PSNR at each budget) and the other preset's model trained
     ``args.warmup`` iterations (so that *fast* has an occupancy grid): the figures and the trainers by preset."""
     tmp = Path(args.tmp)
-    trainer = make_trainer(args.dataset, tmp / f"{name}-{args.preset}", args.preset, MOTION[args.preset], device)
+    trainer = make_trainer(args.dataset, tmp / f"{name}-{args.preset}", args.preset, MOTION[args.preset], device,
+                           name)
     ev = trainer.dataset.eval_indices
     frames = [ev[i] for i in np.linspace(0, len(ev) - 1, args.eval_frames).round().astype(int)]
     budgets, clock = [], 0.0
@@ -175,7 +165,7 @@ def train_models(args: argparse.Namespace, name: str, device: torch.device, say)
         say(f"{budget:g} min of training, step {trainer.step}, held-out PSNR {value:.2f} dB")
     models = {args.preset: trainer}
     for preset in sorted(set(MOTION) - {args.preset}):
-        models[preset] = make_trainer(args.dataset, tmp / f"{name}-{preset}", preset, MOTION[preset], device)
+        models[preset] = make_trainer(args.dataset, tmp / f"{name}-{preset}", preset, MOTION[preset], device, name)
         models[preset].config.train = replace(models[preset].config.train, rays_per_batch=1024)
         for _ in range(args.warmup):
             models[preset].train_step()
@@ -184,14 +174,11 @@ def train_models(args: argparse.Namespace, name: str, device: torch.device, say)
 
 
 def serve(args: argparse.Namespace) -> None:
-    """A worker, run on one version of the package: answers the parent's requests, one JSON line each way
+    """A worker, one variant (``plain`` or ``fast``): answers the parent's requests, one JSON line each way
     (``train`` first, then timing rounds), so that the parent can alternate the two versions round by round
     while the other one waits. Progress goes to stderr."""
     name, device = args.worker, torch.device(args.device)
     say = lambda text: print(f"{name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
-    from avatarmav.render import render_image
-
-    fast_kw = "fast" in inspect.signature(render_image).parameters  # the plain version has no fast renderer
     models: dict = {}
     for line in sys.stdin:
         request = json.loads(line)
@@ -199,31 +186,30 @@ def serve(args: argparse.Namespace) -> None:
             answer = True
         elif request["do"] == "train":
             figures, models = train_models(args, name, device, say)
-            answer = {"package": str(Path(__import__("avatarmav").__file__).parent), **figures}
+            answer = figures
         elif request["do"] == "iterations":
             trainer = models[request["preset"]]
             cfg = with_skipping(trainer, request["skip_empty"])
             answer = None if cfg is None else seconds_per_iteration(trainer, request["rays"], cfg, args.iters)
-        elif request["do"] == "render":
-            if fast_kw:
-                answer = render_ms(models[args.preset], request["width"], request["fast"])
-            else:  # the plain version: its one renderer evaluates every sample
-                answer = None if request["fast"] else render_ms(models[args.preset], request["width"], None)
+        elif request["do"] == "render":  # the plain variant renders every sample only
+            plain = models[args.preset].model.kernels == PLAIN
+            answer = None if plain and request["fast"] else render_ms(models[args.preset], request["width"],
+                                                                        request["fast"])
         else:
             break
         print(json.dumps(answer), flush=True)
 
 
-# ---------------------------------------------------------------- parent: one worker per version
+# ---------------------------------------------------------------- parent: one worker per variant
 class Worker:
-    """A :func:`serve` process on the package under ``package_root``."""
+    """A :func:`serve` process of variant ``name``."""
 
-    def __init__(self, name: str, package_root: Path, args: argparse.Namespace, dataset: Path, tmp: Path):
+    def __init__(self, name: str, args: argparse.Namespace, dataset: Path, tmp: Path):
         command = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--tmp", str(tmp),
                    "--dataset", str(dataset), "--device", args.device, "--eval-frames", str(args.eval_frames),
                    "--iters", str(args.iters), "--warmup", str(args.warmup), "--preset", args.preset,
                    "--budgets", *map(str, args.budgets)]
-        env = dict(os.environ, PYTHONPATH=str(package_root))
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
         self.name = name
         self.process = subprocess.Popen(command, env=env, cwd=tmp, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                         text=True)
@@ -282,23 +268,6 @@ def measure(workers: list[Worker], results: dict, save) -> None:
             save()
 
 
-def baseline_package(baseline: str, tmp: Path) -> Path:
-    """The plain version's package root: a folder that holds its ``avatarmav/`` (``bench/gpu.sh --prepare``
-    leaves one for a machine without the git history), or else a git revision, extracted into ``tmp``."""
-    if (Path(baseline) / "avatarmav").is_dir():
-        return Path(baseline).resolve()
-    return extract_baseline(baseline, tmp)
-
-
-def extract_baseline(revision: str, tmp: Path) -> Path:
-    target = tmp / "baseline"
-    target.mkdir()
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", revision, "avatarmav"], check=True,
-                             capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(target)], input=archive, check=True)
-    return target
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", type=Path, help="preprocessed mt_wojtek (default: preprocess it here)")
@@ -309,9 +278,7 @@ def main() -> None:
                         help="iterations (1024 rays) of the other preset's model before timing it")
     parser.add_argument("--preset", choices=sorted(MOTION), default="cpu", help="recipe of the budget runs (cpu)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
-    parser.add_argument("--baseline", default=BASELINE,
-                        help=f"the plain version: a git revision ({BASELINE}) or a folder holding its avatarmav/ "
-                             "package; 'none' measures this checkout only")
+    parser.add_argument("--no-plain", action="store_true", help="measure the fast variant only")
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "speed.json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--tmp", help=argparse.SUPPRESS)
@@ -319,17 +286,13 @@ def main() -> None:
     if args.worker:
         serve(args)
         return
-    results: dict = {"threads": torch.get_num_threads(), "device": args.device, "baseline": args.baseline,
+    results: dict = {"threads": torch.get_num_threads(), "device": args.device,
                      "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None}
-    from avatarmav.fileio import write_json  # this checkout's, here in the parent only (workers import theirs)
-
     args.json.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         dataset = prepare(args.dataset, tmp).resolve()
-        workers = [] if args.baseline == "none" else [
-            Worker("plain", baseline_package(args.baseline, tmp), args, dataset, tmp)]
-        workers.append(Worker("fast", ROOT, args, dataset, tmp))
+        workers = [Worker(name, args, dataset, tmp) for name in (("fast",) if args.no_plain else ("plain", "fast"))]
         try:
             measure(workers, results, lambda: write_json(args.json, results))
         finally:

@@ -162,11 +162,12 @@ def test_eval_writes_csv_summary_and_comparison(run, dataset, evaluated):
 
 
 def test_rendering_a_runs_own_eval_split_matches_what_eval_scores(run, dataset, evaluated):
-    config, model, _ = load_avatar(run, torch.device("cpu"))
+    avatar = load_avatar(run, torch.device("cpu"))
     data = load_dataset(dataset, progress=False)
     frame = data.eval_indices[1]
     render = render_image(
-        model, data.intrinsics_at(24), data.pose(frame), data.expressions[frame], config.train.samples_per_ray
+        avatar.field, data.intrinsics_at(24), data.pose(frame), data.expressions[frame],
+        avatar.config.train.samples_per_ray, grid=avatar.grid,
     )["rgb"]
     target = data.images[frame, ..., :3].float() / 255.0
     row = next(r for r in read_rows(run) if int(r["frame"]) == frame)

@@ -44,7 +44,7 @@ def test_the_eyes_close_on_held_out_frames_as_far_as_the_ground_truth(tmp_path):
                                                                                      SYNTH.samples))
         eyes = change.abs() > 0.3 * change.abs().max()
         truth.append(float(grey(ds.images[frame])[eyes].mean()) / 255.0)
-        image = render_image(model, intr, pose, theta, TRAIN.samples_per_ray)["rgb"]
+        image = render_image(model, intr, pose, theta, TRAIN.samples_per_ray, grid=trainer.grid)["rgb"]
         rendered.append(float(image.mean(-1)[eyes].mean()))
         thetas.append(float(theta[BLINK]))
     truth, rendered = np.array(truth), np.array(rendered)

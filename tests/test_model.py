@@ -6,8 +6,8 @@ import pytest
 import torch
 
 import avatarmav.model.field as field_module
-from avatarmav.model import MOTION_KINDS, AvatarField, ModelConfig
-from avatarmav.model.encoding import encoded_dim, positional_encoding
+from avatarmav.model import FAST, MOTION_KINDS, REFERENCE, AvatarField, Kernels, ModelConfig
+from avatarmav.model.encoding import encoded_dim, positional_encoding, reference_encoding
 from avatarmav.model.field import MLP, ConcatMotion, matmul_dtype
 from avatarmav.model.grids import grid_vertices, multi_distance_sample, sample_grid
 
@@ -37,19 +37,15 @@ def test_positional_encoding_layout_and_size():
     assert torch.allclose(enc[2 + k * 2 + d], torch.sin(4 * x[d]))
     assert torch.allclose(enc[2 + 6 + k * 2 + d], torch.cos(4 * x[d]))
     assert positional_encoding(x, 0) is x
-
-
-def reference_positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
-    """gamma written out: a sine and a cosine of every scaled input, autograd for the gradient."""
-    scaled = [2.0**k * x for k in range(n_freqs)]
-    return torch.cat([x, *map(torch.sin, scaled), *map(torch.cos, scaled)], dim=-2)
+    assert torch.equal(reference_encoding(x, 3)[:2], x)
+    assert torch.allclose(reference_encoding(x, 3)[2 + 6 + k * 2 + d], torch.cos(4 * x[d]))
 
 
 def test_positional_encoding_values_and_gradient_match_the_direct_formula():
     torch.manual_seed(0)
     x = (torch.randn(2, 5, 300) * 3).requires_grad_()  # (B, D, N), values well past 2 pi
     upstream = torch.randn(2, encoded_dim(5, 4), 300)
-    fast, slow = positional_encoding(x, 4), reference_positional_encoding(x, 4)
+    fast, slow = positional_encoding(x, 4), reference_encoding(x, 4)
     assert torch.allclose(fast, slow, atol=1e-5)
     (grad_fast,) = torch.autograd.grad(fast, x, upstream)
     (grad_slow,) = torch.autograd.grad(slow, x, upstream)
@@ -63,7 +59,7 @@ def test_positional_encoding_written_into_a_padded_bfloat16_input():
     x = (torch.randn(2, 5, 300) * 3).requires_grad_()
     enc = positional_encoding(x, 4, torch.bfloat16, 320)
     assert enc.shape == (2, encoded_dim(5, 4), 320) and enc.dtype == torch.bfloat16
-    slow = reference_positional_encoding(x, 4)
+    slow = reference_encoding(x, 4)
     assert torch.equal(enc[..., 300:], torch.zeros_like(enc[..., 300:]))
     assert torch.allclose(enc[..., :300].float(), slow, rtol=8e-3, atol=1e-5)  # rounded once, to 8 bits
     upstream = torch.randn(2, encoded_dim(5, 4), 320).to(torch.bfloat16)
@@ -77,11 +73,12 @@ def test_positional_encoding_written_into_a_padded_bfloat16_input():
 
 
 @pytest.mark.parametrize("blocks", [1, 2])
-def test_sample_grid_matches_slow_trilinear(blocks):
+@pytest.mark.parametrize("method", ["reference", "slab", "sparse"])
+def test_sample_grid_matches_slow_trilinear(blocks, method):
     torch.manual_seed(0)
     grid = torch.randn(3, 5, 6, 7)
     points = torch.rand(blocks, 8, 3) * 2 - 1
-    out = sample_grid(grid, points)
+    out = sample_grid(grid, points, method)
     assert out.shape == (blocks, 3, 8)
     for b, n in itertools.product(range(blocks), range(8)):
         assert torch.allclose(out[b, :, n].double(), reference_trilinear(grid, points[b, n]), atol=1e-5)
@@ -125,13 +122,17 @@ def test_mlp_shared_inputs_equal_plain_concatenation(n_freqs):
     ray_input = torch.randn(blocks, 3, rays)
     cond = torch.randn(5)
     out = net(x, ray_input=ray_input, cond=cond)
-    encoded_rays = reference_positional_encoding(ray_input, n_freqs).repeat_interleave(samples, dim=2)
-    full = torch.cat([reference_positional_encoding(x, n_freqs), encoded_rays,
-                      cond[None, :, None].expand(blocks, 5, rays * samples)], 1)
-    reference = full.transpose(1, 2)
+    # the reference: every sample's inputs concatenated, as written out here for the first sample of ray 1
+    first = torch.cat([reference_encoding(x[0, :, samples : samples + 1], n_freqs),
+                       reference_encoding(ray_input[0, :, 1:2], n_freqs), cond[:, None]])[:, 0]
+    h = first
     for i, layer in enumerate(net.layers):
-        reference = layer(reference if i == 0 else torch.relu(reference))
-    assert torch.allclose(out, reference.transpose(1, 2), atol=1e-5)
+        h = layer(h if i == 0 else torch.relu(h))
+    assert torch.allclose(net.reference(x, ray_input, cond)[0, :, samples], h, atol=1e-5)
+    assert torch.allclose(out, net.reference(x, ray_input, cond), atol=1e-5)
+    index = torch.randint(0, rays, (blocks, rays * samples))  # each sample's ray given by its index
+    by_index = net(x, ray_input=ray_input[:1], cond=cond, ray_index=index)
+    assert torch.allclose(by_index, net.reference(x, ray_input[:1], cond, index), atol=1e-5)
 
 
 @pytest.mark.parametrize("layout", ["plain", "per ray", "by index"])
@@ -227,51 +228,76 @@ def test_density_is_zero_outside_the_box():
     assert out.density[0] > 0 and out.density[1] == 0
 
 
-def test_block_split_does_not_change_the_result(monkeypatch):
-    torch.manual_seed(5)
-    field = AvatarField(ModelConfig(motion="concat", **SMALL), torch.tensor([-1.0] * 3), torch.tensor([1.0] * 3))
+def _random_field(motion: str, seed: int, kernels: Kernels = FAST) -> AvatarField:
+    torch.manual_seed(seed)
+    field = AvatarField(ModelConfig(motion=motion, mlp_precision="float32", **SMALL), torch.tensor([-1.0] * 3),
+                        torch.tensor([1.0] * 3), kernels)
     for p in field.parameters():
         torch.nn.init.normal_(p, std=0.3)
-    points, dirs, theta = torch.rand(8, 5, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(8, 3)), torch.randn(5)
-    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device, pad=False: 1)
-    one = field(points, dirs, theta)
-    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device, pad=False: 4)
-    four = field(points, dirs, theta)
+    return field
+
+
+@pytest.fixture
+def four_threads():
+    """Four blocks of samples in the ``auto`` layout on a CPU, whatever this machine has."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(4)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("motion", MOTION_KINDS)
+def test_the_fast_kernels_compute_the_reference_field_and_its_gradients(motion, four_threads):
+    """Every fast path (blocks per thread, slab and sparse interpolation, shared MLP inputs as biases, the
+    double-angle encoding) against the plain version kept in the package, values and gradients."""
+    fast, reference = _random_field(motion, 5), _random_field(motion, 5, REFERENCE)
+    points, dirs = torch.rand(9, 5, 3) * 2.2 - 1.1, torch.nn.functional.normalize(torch.randn(9, 3))
+    theta = torch.randn(5)
+    results = []
+    for field in (fast, reference):
+        out = field(points, dirs, theta)
+        loss = (out.rgb.sum(dim=-1) + out.density + out.offsets.sum(dim=-1)) @ torch.linspace(-1, 1, 45)
+        results.append((out, torch.autograd.grad(loss, list(field.parameters()))))
+    (got, got_grads), (want, want_grads) = results
+    for a, b in ((got.rgb, want.rgb), (got.density, want.density), (got.offsets, want.offsets)):
+        assert torch.allclose(a, b, atol=1e-4)
+    for a, b in zip(got_grads, want_grads):
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-3)
+
+
+def test_the_flat_layout_and_blocks_per_thread_agree(four_threads):
+    flat, blocked = _random_field("concat", 5, Kernels(layout="flat")), _random_field("concat", 5)
+    points, dirs, theta = torch.rand(7, 5, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(7, 3)), torch.randn(5)
+    one, four = flat(points, dirs, theta), blocked(points, dirs, theta)  # 7 rays: padded to 4 blocks
     for a, b in ((one.rgb, four.rgb), (one.density, four.density), (one.offsets, four.offsets)):
         assert torch.allclose(a, b, atol=1e-5)
 
 
-@pytest.mark.parametrize("blocks", [1, 4])
-def test_samples_named_by_ray_index_match_the_same_samples_in_ray_order(monkeypatch, blocks):
+@pytest.mark.parametrize("kernels", [FAST, REFERENCE], ids=["fast", "reference"])
+def test_samples_named_by_ray_index_match_the_same_samples_in_ray_order(kernels, four_threads):
     """The empty-space-skipping path (any samples, each with its ray's index; padded to the blocks) gives what
     the dense path gives for the same samples."""
-    torch.manual_seed(6)
-    field = AvatarField(ModelConfig(motion="sum", **SMALL), torch.tensor([-1.0] * 3), torch.tensor([1.0] * 3))
-    for p in field.parameters():
-        torch.nn.init.normal_(p, std=0.3)
+    field = _random_field("sum", 6, kernels)
     points, dirs, theta = torch.rand(8, 5, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(8, 3)), torch.randn(5)
-    monkeypatch.setattr(field_module, "sample_blocks", lambda n, device, pad=False: blocks)
     dense = field(points, dirs, theta)
     keep = torch.tensor([0, 3, 4, 9, 17, 18, 22, 31, 38])  # 9 of 40 samples: not a multiple of 4 blocks
-    sparse = field(points.reshape(-1, 3)[keep], dirs, theta, ray_index=keep // 5)
-    for a, b in ((dense.rgb[keep], sparse.rgb), (dense.density[keep], sparse.density),
-                 (dense.offsets[keep], sparse.offsets)):
+    kept = points.reshape(-1, 3)[keep]
+    offsets = field.warp(kept, theta)
+    rgb, density = field.shade(kept + offsets, dirs, theta, ray_index=keep // 5)
+    for a, b in ((dense.rgb[keep], rgb), (dense.density[keep], density), (dense.offsets[keep], offsets)):
         assert a.shape == b.shape and torch.allclose(a, b, atol=1e-5)
-    none = field(points.reshape(-1, 3)[:0], dirs, theta, ray_index=keep[:0])
-    assert none.rgb.shape == (0, 3) and none.density.shape == (0,)
+    rgb, density = field.shade(kept[:0], dirs, theta, ray_index=keep[:0])
+    assert rgb.shape == (0, 3) and density.shape == (0,) and field.warp(kept[:0], theta).shape == (0, 3)
+
+
+def test_unknown_kernels_are_refused():
+    with pytest.raises(ValueError, match="unknown interpolation 'cubic'"):
+        Kernels(interpolation="cubic")
 
 
 def test_unknown_variant_is_refused():
     with pytest.raises(ValueError, match="motion = .warp.: Input should be .concat., .sum."):
         ModelConfig(motion="warp")
-
-
-def _grid_sample_3d(grid: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """PyTorch's 3D trilinear ``grid_sample``: the reference for points inside the box."""
-    blocks, n = points.shape[:2]
-    out = torch.nn.functional.grid_sample(grid[None].expand(blocks, -1, -1, -1, -1), points.view(blocks, 1, 1, n, 3),
-                                          align_corners=True)
-    return out.view(blocks, grid.shape[0], n)
 
 
 @pytest.mark.parametrize("needs", [(True, True), (True, False), (False, True)])
@@ -281,7 +307,7 @@ def test_multi_distance_sample_and_its_gradients_match_3d_grid_sample(needs):
     points = (torch.rand(2, 200, 3) * 2 - 1).requires_grad_(needs[1])
     upstream = torch.randn(2, 9, 200)
     ours = multi_distance_sample(grid, points, levels=3)
-    reference = torch.cat([_grid_sample_3d(grid[:, ::s, ::s, ::s], points) for s in (1, 2, 4)], dim=1)
+    reference = multi_distance_sample(grid, points, 3, "reference")
     assert torch.allclose(ours, reference, atol=1e-4)  # float32 rounding of the stacked slices' rows
     inputs = [t for t in (grid, points) if t.requires_grad]
     for got, want in zip(torch.autograd.grad(ours, inputs, upstream), torch.autograd.grad(reference, inputs, upstream)):
@@ -317,8 +343,7 @@ def test_the_sparse_lookup_of_many_channels_matches_3d_grid_sample():
     upstream = torch.randn(2, 3 * grids.SPARSE_FROM, 300)
     ours = multi_distance_sample(grid, points, levels=3)
     assert ours.grad_fn.name().startswith("_SparseMultiDistanceSample")
-    inside = (points.abs() <= 1).all(dim=-1)[:, None]
-    reference = torch.cat([_grid_sample_3d(grid[:, ::s, ::s, ::s], points) for s in (1, 2, 4)], dim=1) * inside
+    reference = multi_distance_sample(grid, points, 3, "reference")
     assert torch.allclose(ours, reference, atol=1e-5)
     (got,), (want,) = torch.autograd.grad(ours, grid, upstream), torch.autograd.grad(reference, grid, upstream)
     assert torch.allclose(got, want, atol=1e-4)

@@ -10,8 +10,8 @@ import torch
 
 from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, pixel_grid
 from avatarmav.model import AvatarField, ModelConfig
-from avatarmav.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points, refresh_occupancy
-from avatarmav.render import frame_rays, render_image, render_rays, render_rays_early_stop
+from avatarmav.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points
+from avatarmav.render import _query_samples, frame_rays, render_image, render_rays, render_rays_early_stop
 from avatarmav.synth import SynthConfig, write_synthetic_dataset
 from avatarmav.runconfig import RunConfig, TrainConfig
 from avatarmav.train import Trainer
@@ -109,18 +109,30 @@ def _shifting_field(shift: float) -> AvatarField:
     return field
 
 
+def _refreshed(field: AvatarField, thetas: torch.Tensor, cfg: OccupancyConfig = OccupancyConfig(),
+               generator: torch.Generator | None = None, grid: OccupancyGrid | None = None) -> OccupancyGrid:
+    """``grid`` (default: a new one, the field's resolution) refreshed once from the field's two functions."""
+    grid = grid or OccupancyGrid(field.cfg.occupancy_resolution, field.bbox_min, field.bbox_max)
+    grid.refresh(field.appearance_density, field.motion_offsets, thetas, cfg,
+                 generator or torch.Generator().manual_seed(0))
+    return grid
+
+
+def _density(field: AvatarField, points: torch.Tensor, dirs: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """``(P,)`` density of the field at ``(P, 3)`` sample points, each its own ray, motion applied."""
+    return field.shade(points + field.warp(points, theta), dirs, theta, ray_index=torch.arange(len(points)))[1]
+
+
 def test_the_grid_holds_every_dense_point_of_every_training_expression():
     field = _shifting_field(shift=0.15)  # a mouth-sized motion: the ball's radius is 0.3, a cell 0.0625
     thetas = torch.tensor([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.3]])
-    refresh_occupancy(field, thetas, OccupancyConfig(), torch.Generator().manual_seed(0))
-    grid = field.occupancy
+    grid = _refreshed(field, thetas)
     assert grid.offset.max() == pytest.approx(0.15, rel=0.05)
     assert 0.05 < grid.occupied_fraction() < 0.6  # something is skipped, nothing dense is
     points = torch.rand(20000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
     dirs = torch.nn.functional.normalize(torch.ones(20000, 3), dim=-1)
     for theta in thetas:
-        density = field(points, dirs, theta, ray_index=torch.arange(20000)).density
-        dense = density > 0.05
+        dense = _density(field, points, dirs, theta) > 0.05
         assert dense.sum() > 100
         assert grid.query(points[dense]).all()
 
@@ -154,35 +166,56 @@ def test_a_partial_refresh_finds_density_that_appears_outside_the_grid():
     field = _shifting_field(shift=0.0)
     cfg = OccupancyConfig(full_updates=1, explore_every=3)
     theta, generator = torch.tensor([[0.0, 0.0]]), torch.Generator().manual_seed(0)
-    refresh_occupancy(field, theta, cfg, generator)
+    grid = _refreshed(field, theta, cfg, generator)
     measured = []
-    field.appearance_density = lambda points, *args, measure=field.appearance_density: (
-        measured.append(len(points)) or measure(points, *args))
+
+    def density_fn(points, *args):  # the field's function, counting the points measured
+        measured.append(len(points))
+        return field.appearance_density(points, *args)
+
     with torch.no_grad():
         field.appearance[0] = field.appearance[0].roll(5, dims=-1)  # the ball moves 0.6 along x
     points = torch.rand(20000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
-    dense = field(points, torch.ones(20000, 3) / 3**0.5, theta[0], ray_index=torch.arange(20000)).density > 0.05
-    assert not field.occupancy.query(points[dense]).all()
+    dense = _density(field, points, torch.ones(20000, 3) / 3**0.5, theta[0]) > 0.05
+    assert not grid.query(points[dense]).all()
     for _ in range(cfg.explore_every):
-        refresh_occupancy(field, theta, cfg, generator)
-    assert field.occupancy.query(points[dense]).all()
-    assert sum(measured) < 0.6 * cfg.explore_every * field.occupancy.resolution**3
+        grid.refresh(density_fn, field.motion_offsets, theta, cfg, generator)
+    assert grid.query(points[dense]).all()
+    assert sum(measured) < 0.6 * cfg.explore_every * grid.resolution**3
 
 
 def test_samples_warped_into_empty_appearance_are_not_shaded_and_the_rest_are_exact():
+    """The renderer's two skips: samples in unoccupied cells are neither warped nor shaded, warped samples in
+    empty appearance are not shaded; the rest are what the field gives every sample."""
     field = _shifting_field(shift=0.15)
     theta = torch.tensor([1.0, 0.0])
-    refresh_occupancy(field, theta[None], OccupancyConfig(), torch.Generator().manual_seed(0))
-    points = torch.rand(5000, 3, generator=torch.Generator().manual_seed(2)) * 2 - 1
-    dirs, index = torch.nn.functional.normalize(torch.ones(5000, 3), dim=-1), torch.arange(5000)
-    full = field(points, dirs, theta, ray_index=index)
-    skipped = field(points, dirs, theta, ray_index=index, skip_empty=True)
-    shaded = field.occupancy.query_appearance(points + full.offsets)
-    assert 0.01 < shaded.float().mean() < 0.2  # the ball and a cell around it
-    torch.testing.assert_close(skipped.density[shaded], full.density[shaded])
-    torch.testing.assert_close(skipped.rgb[shaded], full.rgb[shaded])
-    torch.testing.assert_close(skipped.offsets, full.offsets)
-    assert (skipped.density[~shaded] == 0).all() and full.density[~shaded].max() < 0.05
+    grid = _refreshed(field, theta[None])
+    points = torch.rand(500, 10, 3, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.ones(500, 3), dim=-1)
+    full = field(points, dirs, theta)
+    calls = []
+
+    class Counted:  # the field's two stages, counting the samples each is given
+        bbox_min, bbox_max = field.bbox_min, field.bbox_max
+
+        def warp(self, points_can, expression):
+            calls.append(("warp", len(points_can)))
+            return field.warp(points_can, expression)
+
+        def shade(self, warped_can, *args, **kwargs):
+            calls.append(("shade", len(warped_can)))
+            return field.shade(warped_can, *args, **kwargs)
+
+    rgb, density, offset_lengths = _query_samples(Counted(), points, dirs, theta, grid)
+    flat = points.reshape(-1, 3)
+    occupied = grid.query(flat)
+    shaded = occupied & grid.query_appearance(flat + full.offsets)
+    assert calls == [("warp", int(occupied.sum())), ("shade", int(shaded.sum()))]
+    assert 0.01 < shaded.float().mean() < 0.2 and occupied.float().mean() < 0.6  # the ball and cells around it
+    torch.testing.assert_close(density.reshape(-1)[shaded], full.density[shaded])
+    torch.testing.assert_close(rgb.reshape(-1, 3)[shaded], full.rgb[shaded])
+    torch.testing.assert_close(offset_lengths.reshape(-1)[occupied], full.offsets.norm(dim=-1)[occupied])
+    assert (density.reshape(-1)[~shaded] == 0).all() and full.density[~shaded].max() < 0.05
 
 
 def _frontal_rays():
@@ -195,11 +228,11 @@ def _frontal_rays():
 
 def test_skipped_samples_composite_like_empty_ones():
     field = _shifting_field(shift=0.15)
-    refresh_occupancy(field, torch.tensor([[1.0, 0.0]]), OccupancyConfig(), torch.Generator().manual_seed(0))
+    grid = _refreshed(field, torch.tensor([[1.0, 0.0]]))
     rays = _frontal_rays()
     theta = torch.tensor([1.0, 0.0])
-    plain = render_rays(field, rays, theta, 48, skip_empty=False)
-    skipped = render_rays(field, rays, theta, 48, skip_empty=True)
+    plain = render_rays(field, rays, theta, 48)
+    skipped = render_rays(field, rays, theta, 48, grid=grid)
     assert plain.alpha.max() > 0.9
     torch.testing.assert_close(skipped.rgb, plain.rgb, atol=2e-3, rtol=0)
     torch.testing.assert_close(skipped.alpha, plain.alpha, atol=2e-3, rtol=0)
@@ -209,10 +242,9 @@ def test_early_termination_differs_by_at_most_the_transmittance_threshold():
     field = _shifting_field(shift=0.5)
     rays = _frontal_rays()
     theta = torch.tensor([1.0, 0.0])
-    reference = render_rays(field, rays, theta, 64, skip_empty=False)
+    reference = render_rays(field, rays, theta, 64)
     for threshold in (1e-3, 1e-2):
-        early = render_rays_early_stop(field, rays, theta, 64, min_transmittance=threshold, segment=8,
-                                       skip_empty=False)
+        early = render_rays_early_stop(field, rays, theta, 64, min_transmittance=threshold, segment=8)
         assert (early.rgb - reference.rgb).abs().max() <= threshold + 1e-5
         assert (early.alpha - reference.alpha).abs().max() <= threshold + 1e-5
         hit_rays = reference.alpha > 0.99
@@ -239,8 +271,8 @@ def trained(tmp_path_factory):
 
 def test_training_with_skipping_learns_as_well_as_without(trained):
     fast, plain = trained["fast"], trained["plain"]
-    assert fast.model.occupancy.active and not plain.model.occupancy.active
-    assert fast.model.occupancy.occupied_fraction() < 0.95  # the synthetic head fills most of its box
+    assert fast.grid.active and not plain.grid.active
+    assert fast.grid.occupied_fraction() < 0.95  # the synthetic head fills most of its box
     width = 32
     assert fast.monitor.evaluate(width) > 20.0
     assert fast.monitor.evaluate(width) > plain.monitor.evaluate(width) - 1.0
@@ -252,7 +284,7 @@ def test_a_fast_render_matches_the_reference_render(trained):
     frame = ds.eval_indices[0]
     intr = ds.intrinsics_at(32)
     args = (model, intr, ds.pose(frame), ds.expressions[frame], 32)
-    fast, reference = render_image(*args, fast=True), render_image(*args, fast=False)
+    fast, reference = render_image(*args, fast=True, grid=trained["fast"].grid), render_image(*args, fast=False)
     diff = (fast["rgb"] - reference["rgb"]).abs()
     assert diff.mean() < 2e-3 and diff.max() < 0.05
     # On the head the opacity agrees; off it, the reference also gathers a thin fog of cells below the
@@ -267,17 +299,21 @@ def test_checkpoints_of_older_grid_layouts_load_conservatively():
     from avatarmav.runfolder import load_model_state
 
     field = _shifting_field(shift=0.15)
-    refresh_occupancy(field, torch.tensor([[1.0, 0.0]]), OccupancyConfig(), torch.Generator().manual_seed(0))
-    state = field.state_dict()
-    older = {k: v for k, v in state.items() if k not in ("occupancy.offset", "occupancy.appearance")}
+    grid = _refreshed(field, torch.tensor([[1.0, 0.0]]))
+    state = {"model": field.state_dict(), "occupancy": grid.state_dict()}
+    inside_field = {**state["model"], **{f"occupancy.{k}": v for k, v in state["occupancy"].items()}}
+    older = {k: v for k, v in inside_field.items() if k not in ("occupancy.offset", "occupancy.appearance")}
     older["occupancy.max_offset"] = torch.tensor(0.15)  # the layout with one global offset
-    loaded = _shifting_field(shift=0.15)
-    load_model_state(loaded, older)
-    assert loaded.occupancy.active and torch.equal(loaded.occupancy.occupied, field.occupancy.occupied)
-    assert loaded.occupancy.appearance.all()  # nothing skipped after the warp until the next refresh
-    no_grid = {k: v for k, v in state.items() if not k.startswith("occupancy.")}
-    fresh = _shifting_field(shift=0.15)
-    load_model_state(fresh, no_grid)
-    assert not fresh.occupancy.active
+    for saved, all_cells in (({"model": inside_field}, False), (state, False), ({"model": older}, True)):
+        loaded = _shifting_field(shift=0.15)
+        loaded_grid = OccupancyGrid(32, BOX_MIN, BOX_MAX)
+        load_model_state(loaded, loaded_grid, saved)  # the grid in the field (before issue 18), beside it, older
+        assert loaded_grid.active and torch.equal(loaded_grid.occupied, grid.occupied)
+        assert torch.equal(loaded.appearance, field.appearance)
+        # an older grid has no appearance cells: nothing is skipped after the warp until the next refresh
+        assert loaded_grid.appearance.all() if all_cells else torch.equal(loaded_grid.appearance, grid.appearance)
+    fresh, fresh_grid = _shifting_field(shift=0.15), OccupancyGrid(32, BOX_MIN, BOX_MAX)
+    load_model_state(fresh, fresh_grid, {"model": state["model"]})
+    assert not fresh_grid.active
     with pytest.raises(RunError, match="does not fit"):
-        load_model_state(fresh, {k: v for k, v in state.items() if k != "appearance"})
+        load_model_state(fresh, fresh_grid, {"model": {k: v for k, v in state["model"].items() if k != "appearance"}})

@@ -119,7 +119,8 @@ def test_view_at_zero_angles_is_the_render_at_the_mean_pose(trained):
     _, run = trained
     avatar = Avatar.load(run, "cpu", progress=False)
     intr = avatar.dataset.intrinsics_at(SIZE)
-    expected = render_image(avatar.field, intr, avatar.mean_pose, torch.zeros(EXPRESSION_DIM), TRAIN.samples_per_ray)
+    expected = render_image(avatar.field, intr, avatar.mean_pose, torch.zeros(EXPRESSION_DIM), TRAIN.samples_per_ray,
+                            grid=avatar.grid)
     view = render_view(run, yaw=0.0, pitch=0.0, expression="neutral", device="cpu")
     assert view.shape == (SIZE, SIZE, 3)
     assert torch.allclose(view, expected["rgb"].clamp(0, 1))
@@ -175,7 +176,8 @@ def test_self_reenactment_renders_the_held_out_frames(trained, tmp_path):
     avatar = Avatar.load(run, "cpu", progress=False)
     ds = avatar.dataset
     assert np.array_equal(frames[0, :, :SIZE], ds.images[20, ..., :3].numpy())
-    own = render_image(avatar.field, ds.intrinsics_at(SIZE), ds.pose(20), ds.expressions[20], TRAIN.samples_per_ray)
+    own = render_image(avatar.field, ds.intrinsics_at(SIZE), ds.pose(20), ds.expressions[20], TRAIN.samples_per_ray,
+                       grid=avatar.grid)
     assert np.array_equal(frames[0, :, SIZE:], (own["rgb"].clamp(0, 1) * 255).round().byte().numpy())
 
 

@@ -73,8 +73,8 @@ def test_training_beats_untrained_model_and_threshold(synth_dataset, tmp_path):
     assert sorted(p.name for p in (tmp_path / "run" / "previews").iterdir()) == [
         "step_000075.png", "step_000150.png"
     ]
-    config, model, step = load_avatar(tmp_path / "run", torch.device("cpu"))
-    assert config.train == SMALL_TRAIN and not model.training and step == 150
+    avatar = load_avatar(tmp_path / "run", torch.device("cpu"))
+    assert avatar.config.train == SMALL_TRAIN and not avatar.field.training and avatar.step == 150
 
 
 def test_resume_continues_the_same_run(synth_dataset, tmp_path):

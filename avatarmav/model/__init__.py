@@ -1,5 +1,7 @@
-"""The avatar model: voxel grids, encodings and the motion-aware field."""
+"""The avatar model: voxel grids, encodings, the motion-aware field and its occupancy grid (a sibling)."""
 
-from .field import MOTION_KINDS, PRECISIONS, AvatarField, FieldOutput, ModelConfig
+from .field import FAST, MOTION_KINDS, PRECISIONS, REFERENCE, AvatarField, FieldOutput, Kernels, ModelConfig
+from .occupancy import OccupancyConfig, OccupancyGrid
 
-__all__ = ["MOTION_KINDS", "PRECISIONS", "AvatarField", "FieldOutput", "ModelConfig"]
+__all__ = ["FAST", "MOTION_KINDS", "PRECISIONS", "REFERENCE", "AvatarField", "FieldOutput", "Kernels", "ModelConfig",
+           "OccupancyConfig", "OccupancyGrid"]

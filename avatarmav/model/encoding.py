@@ -82,3 +82,10 @@ class _Encoding(torch.autograd.Function):
 def _sines_and_cosines(encoded: torch.Tensor, d: int, n_freqs: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``(..., F * D, N)`` sine and cosine channels of an encoding ``(..., D * (1 + 2F), N)``, as views."""
     return encoded.narrow(-2, d, n_freqs * d), encoded.narrow(-2, d + n_freqs * d, n_freqs * d)
+
+
+def reference_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """:func:`positional_encoding` written plainly (``sin`` and ``cos`` of every octave, concatenated; autograd
+    does the backward): the reference the fast encoding is tested against."""
+    octaves = [x * 2.0**k for k in range(n_freqs)]
+    return torch.cat([x, *map(torch.sin, octaves), *map(torch.cos, octaves)], dim=-2)

@@ -28,14 +28,46 @@ import torch.nn.functional as F
 from pydantic import Field
 
 from ..validation import config
-from .encoding import encoded_dim, positional_encoding
-from .grids import grid_vertices, inside_box, multi_distance_sample, normalise_points, sample_blocks, sample_grid
-from .occupancy import OccupancyGrid
+from .encoding import encoded_dim, positional_encoding, reference_encoding
+from .grids import (INTERPOLATIONS, LAYOUTS, Interpolation, Layout, grid_vertices, inside_box, multi_distance_sample,
+                    normalise_points, sample_blocks, sample_grid)
 
 MotionKind = Literal["concat", "sum", "mlp", "direct", "none"]
 MOTION_KINDS: tuple[str, ...] = ("concat", "sum", "mlp", "direct", "none")
 Precision = Literal["auto", "float32", "bfloat16"]
 PRECISIONS: tuple[str, ...] = ("auto", "float32", "bfloat16")
+
+
+MlpKernel = Literal["fast", "reference"]
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """The field's named fast paths: how it computes, not what (docs/model.md, "Performance notes"). Every
+    choice gives the same function to rounding; :data:`REFERENCE` is the plain version, kept in the package for
+    the tests and as the speed baseline (``bench/speed.py``). Not saved with a run: any checkpoint renders with
+    any kernels.
+
+    ``layout``: ``auto`` puts the samples in one block per CPU thread (PyTorch's CPU ``grid_sample``
+    parallelises over blocks only), ``flat`` in one block. ``interpolation``: :data:`~.grids.INTERPOLATIONS`.
+    ``mlp``: ``fast`` adds the inputs a ray or a frame shares as biases, runs the products in the model's
+    ``mlp_precision`` and encodes by the double-angle formulas; ``reference`` concatenates every sample's
+    encoded inputs and runs ``nn.Linear`` in float32.
+    """
+
+    layout: Layout = "auto"
+    interpolation: Interpolation = "auto"
+    mlp: MlpKernel = "fast"
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (("layout", self.layout, LAYOUTS), ("interpolation", self.interpolation,
+                                     INTERPOLATIONS), ("mlp", self.mlp, ("fast", "reference"))):
+            if value not in allowed:
+                raise ValueError(f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
+
+
+FAST = Kernels()
+REFERENCE = Kernels(layout="flat", interpolation="reference", mlp="reference")
 
 
 Width = Annotated[int, Field(ge=1, le=4096)]  # channels or MLP units
@@ -119,6 +151,7 @@ class MLP(nn.Module):
     expression); their part of the first layer is computed once per ray or once per call and added as a bias.
     ``zero_last`` starts the output at exactly zero (offsets: the avatar starts undeformed) while the hidden
     layers still get gradients once the output layer moves. ``precision``: see :func:`matmul_dtype`.
+    ``kernels.mlp == "reference"`` computes the same plainly (:meth:`reference`).
     """
 
     def __init__(
@@ -136,11 +169,13 @@ class MLP(nn.Module):
 
     def forward(
         self, x: torch.Tensor, ray_input: torch.Tensor | None = None, cond: torch.Tensor | None = None,
-        ray_index: torch.Tensor | None = None,
+        ray_index: torch.Tensor | None = None, kernels: Kernels = FAST,
     ) -> torch.Tensor:
         """``x`` ``(B, D_in, N)``. ``ray_input``: ``(B, D_ray, R)`` with the ``N / R`` samples of each ray
         consecutive, or, with ``ray_index`` ``(B, N)`` (the ray of each sample), ``(1, D_ray, R)`` for all rays.
         The products run in :func:`matmul_dtype` of ``precision``; the output has ``x``'s dtype."""
+        if kernels.mlp == "reference":
+            return self.reference(x, ray_input, cond, ray_index)
         dtype = matmul_dtype(self.precision, x.device)
         weights = [layer.weight.to(dtype) for layer in self.layers]
         biases = [layer.bias.to(dtype) for layer in self.layers]
@@ -176,6 +211,24 @@ class MLP(nn.Module):
             h = torch.baddbmm(bias[:, None], _batched(weight, h), torch.relu_(h))
         return h[..., :n_samples].to(out_dtype)
 
+    def reference(self, x: torch.Tensor, ray_input: torch.Tensor | None = None, cond: torch.Tensor | None = None,
+                  ray_index: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`forward` written plainly, in float32: every sample's encoded input, its ray's and the
+        frame's concatenated, through ``nn.Linear`` layers."""
+        blocks, _, n = x.shape
+        inputs = [reference_encoding(x.float(), self.n_freqs)]
+        if ray_input is not None:
+            rays = reference_encoding(ray_input.float(), self.n_freqs)
+            if ray_index is not None:
+                rays = rays[0][:, ray_index.reshape(-1)].view(-1, blocks, n).transpose(0, 1)
+            inputs.append(rays.repeat_interleave(n // rays.shape[2], dim=2))
+        if cond is not None:
+            inputs.append(cond.float()[None, :, None].expand(blocks, -1, n))
+        h = torch.cat(inputs, dim=1).transpose(1, 2)
+        for i, layer in enumerate(self.layers):
+            h = layer(h if i == 0 else torch.relu(h))
+        return h.transpose(1, 2).to(x.dtype)
+
 
 def _bucket(n: int) -> int:
     """``n`` rounded up to a multiple of a sixteenth of the power of two below it."""
@@ -203,10 +256,10 @@ class ConcatMotion(nn.Module):
         self.f_d = MLP(self.basis.shape[0] * self.levels, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True,
                        precision=cfg.mlp_precision)
 
-    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor, kernels: Kernels = FAST) -> torch.Tensor:
         # Interpolation is linear, so weighting the grids once equals weighting every sample's features.
         grid = self.basis * expression.repeat_interleave(self.channels)[:, None, None, None]
-        return self.f_d(multi_distance_sample(grid, points_norm, self.levels))
+        return self.f_d(multi_distance_sample(grid, points_norm, self.levels, kernels.interpolation), kernels=kernels)
 
 
 class SumMotion(nn.Module):
@@ -221,10 +274,10 @@ class SumMotion(nn.Module):
         self.f_d = MLP(cfg.motion_channels * self.levels, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True,
                        precision=cfg.mlp_precision, n_freqs=cfg.n_freqs)
 
-    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor, kernels: Kernels = FAST) -> torch.Tensor:
         grid = self.mean + torch.einsum("n,ncxyz->cxyz", expression, self.basis)  # once per frame, on the grids
-        feats = multi_distance_sample(grid, points_norm, self.levels)
-        return self.offset_scale * self.f_d(feats)
+        feats = multi_distance_sample(grid, points_norm, self.levels, kernels.interpolation)
+        return self.offset_scale * self.f_d(feats, kernels=kernels)
 
 
 class MLPMotion(nn.Module):
@@ -235,8 +288,8 @@ class MLPMotion(nn.Module):
         self.net = MLP(3, cfg.deform_mlp_width, cfg.deform_mlp_depth, 3, cond_dim=cfg.expression_dim,
                        zero_last=True, precision=cfg.mlp_precision, n_freqs=cfg.n_freqs)
 
-    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.net(points_norm.transpose(1, 2), cond=expression)
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor, kernels: Kernels = FAST) -> torch.Tensor:
+        return self.net(points_norm.transpose(1, 2), cond=expression, kernels=kernels)
 
 
 class DirectMotion(nn.Module):
@@ -247,8 +300,8 @@ class DirectMotion(nn.Module):
         n = grid_vertices(cfg.motion_resolution, cfg.interp_levels)
         self.basis = nn.Parameter(torch.zeros(cfg.expression_dim, 3, n, n, n))
 
-    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return sample_grid(torch.einsum("n,ncxyz->cxyz", expression, self.basis), points_norm)
+    def forward(self, points_norm: torch.Tensor, expression: torch.Tensor, kernels: Kernels = FAST) -> torch.Tensor:
+        return sample_grid(torch.einsum("n,ncxyz->cxyz", expression, self.basis), points_norm, kernels.interpolation)
 
 
 MOTION_MODULES = {"concat": ConcatMotion, "sum": SumMotion, "mlp": MLPMotion, "direct": DirectMotion}
@@ -265,11 +318,18 @@ class FieldOutput:
 
 
 class AvatarField(nn.Module):
-    """Colour and density of the avatar at canonical points, for one frame's expression."""
+    """Colour and density of the avatar at canonical points, for one frame's expression, in two stages that a
+    renderer calls in turn (render.py; an occupancy grid may skip samples before each):
 
-    def __init__(self, cfg: ModelConfig, bbox_min: torch.Tensor, bbox_max: torch.Tensor):
+    - :meth:`warp`: the motion field's offsets ``dx(x, theta)`` at sample points ``x``;
+    - :meth:`shade`: colour and density of the canonical appearance at the warped points ``x + dx``.
+
+    ``kernels``: how both compute (:class:`Kernels`; :data:`REFERENCE` is the plain version).
+    """
+
+    def __init__(self, cfg: ModelConfig, bbox_min: torch.Tensor, bbox_max: torch.Tensor, kernels: Kernels = FAST):
         super().__init__()
-        self.cfg = cfg
+        self.cfg, self.kernels = cfg, kernels
         self.register_buffer("bbox_min", torch.as_tensor(bbox_min, dtype=torch.float32).clone())
         self.register_buffer("bbox_max", torch.as_tensor(bbox_max, dtype=torch.float32).clone())
         self.motion = MOTION_MODULES[cfg.motion](cfg) if cfg.motion != "none" else None
@@ -279,7 +339,6 @@ class AvatarField(nn.Module):
         feat_dim = self.appearance.shape[0] * cfg.interp_levels
         self.f_a = MLP(feat_dim, cfg.mlp_width, cfg.mlp_depth, 4, ray_dim=3, cond_dim=cfg.expression_dim,
                        precision=cfg.mlp_precision, n_freqs=cfg.n_freqs)
-        self.occupancy = OccupancyGrid(cfg.occupancy_resolution, self.bbox_min, self.bbox_max)
 
     def grid_parameters(self) -> list[nn.Parameter]:
         """Voxel grids (learning rate 1e-2 in the paper); :meth:`mlp_parameters` are the rest (1e-3)."""
@@ -294,115 +353,74 @@ class AvatarField(nn.Module):
         weights = torch.cat([expression.new_ones(1), expression]).repeat_interleave(self.cfg.appearance_channels)
         return self.appearance * weights[:, None, None, None]
 
-    def forward(
-        self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
-        ray_index: torch.Tensor | None = None, skip_empty: bool = False,
-    ) -> FieldOutput:
-        """Query the field at the samples of a bundle of rays.
+    def forward(self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor) -> FieldOutput:
+        """Both stages at every sample of a bundle of rays: ``(R, S, 3)`` canonical points, ``S`` per ray,
+        ``(R, 3)`` unit view directions, ``(E,)`` the frame's theta -> ``P = R * S`` outputs in ray-major order."""
+        points = points_can.reshape(-1, 3)
+        offsets = self.warp(points, expression)
+        rgb, density = self.shade(points + offsets, dirs_can, expression)
+        return FieldOutput(rgb=rgb, density=density, offsets=offsets)
 
-        Args:
-            points_can: ``(R, S, 3)`` canonical sample points, ``S`` per ray, or ``(P, 3)`` samples of any
-                rays with ``ray_index`` ``(P,)`` naming the ray of each (after empty-space skipping);
-            dirs_can: ``(R, 3)`` unit view directions of the rays; expression: ``(E,)`` the frame's theta.
-            skip_empty: with ``ray_index`` and an active occupancy grid, samples whose warped point lands in an
-                empty cell of the appearance space get zero colour and density without evaluating ``F_a``.
-        Returns:
-            per-sample outputs, ``P = R * S`` samples in ray-major order, or the ``P`` samples given.
-        """
-        if points_can.numel() == 0:
-            empty = points_can.new_zeros(0, 3)
-            return FieldOutput(rgb=empty, density=points_can.new_zeros(0), offsets=empty)
-        if ray_index is not None:
-            return self._forward_samples(points_can, dirs_can, expression, ray_index, skip_empty)
-        n_rays, n_samples = points_can.shape[:2]
-        # The S samples of a ray stay together in one block, with their ray's direction.
-        blocks = sample_blocks(n_rays, points_can.device)
-        offsets, warped_norm = self._warp(self._blocked(points_can, blocks), expression)
-        raw = self._appearance(warped_norm, dirs_can.reshape(blocks, -1, 3), None, expression)
-        rgb, density = self._outputs(raw, warped_norm, n_rays * n_samples)
-        return FieldOutput(rgb=rgb, density=density, offsets=offsets.reshape(-1, 3))
+    def warp(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        """``(P, 3)`` canonical sample points -> ``(P, 3)`` canonical motion offsets for the ``(E,)``
+        expression (zeros for the ``none`` variant)."""
+        if self.motion is None or points_can.shape[0] == 0:
+            return torch.zeros_like(points_can)
+        blocks = sample_blocks(points_can.device, self.kernels.layout)
+        points_norm = _in_blocks(normalise_points(points_can, self.bbox_min, self.bbox_max), blocks)
+        offsets = self.motion(points_norm, expression, self.kernels)  # (B, 3, N)
+        return offsets.transpose(1, 2).reshape(-1, 3)[: points_can.shape[0]]
 
-    def _forward_samples(self, points_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
-                         ray_index: torch.Tensor, skip_empty: bool) -> FieldOutput:
-        """:meth:`forward` for ``(P, 3)`` samples of the rays ``ray_index`` ``(P,)``."""
-        n = points_can.shape[0]
-        blocks = sample_blocks(n, points_can.device, pad=True)
-        offsets, warped_norm = self._warp(self._blocked(points_can, blocks), expression)
-        offsets, warped_norm = offsets.reshape(-1, 3)[:n], warped_norm.reshape(-1, 3)[:n]
-        if not (skip_empty and self.occupancy.active):
-            rgb, density = self._shade(warped_norm, dirs_can, ray_index, expression)
-            return FieldOutput(rgb=rgb, density=density, offsets=offsets)
-        keep = self.occupancy.query_appearance(points_can + offsets.detach()).nonzero().squeeze(-1)
-        rgb_kept, density_kept = self._shade(warped_norm[keep], dirs_can, ray_index[keep], expression)
-        return FieldOutput(rgb=rgb_kept.new_zeros(n, 3).index_copy(0, keep, rgb_kept),
-                           density=density_kept.new_zeros(n).index_copy(0, keep, density_kept), offsets=offsets)
-
-    def _shade(self, warped_norm: torch.Tensor, dirs_can: torch.Tensor, ray_index: torch.Tensor,
-               expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(P, 3)`` warped normalised points of the rays ``ray_index`` ``(P,)`` with ``(R, 3)`` directions ->
-        ``rgb`` ``(P, 3)`` and ``density`` ``(P,)``."""
-        n = warped_norm.shape[0]
+    def shade(self, warped_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+              ray_index: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Colour ``(P, 3)`` and density ``(P,)`` at ``(P, 3)`` warped canonical points seen along the ``(R, 3)``
+        directions of their rays: the ray of each sample is ``ray_index`` ``(P,)``, or without it the samples are
+        ``P / R`` per ray in ray-major order (their direction enters ``F_a`` once per ray, without gathering).
+        Nothing exists outside the canonical box (zero density)."""
+        n = warped_can.shape[0]
         if n == 0:
-            return warped_norm.new_zeros(0, 3), warped_norm.new_zeros(0)
-        blocks = sample_blocks(n, warped_norm.device, pad=True)
-        points_blocks = _pad_to(warped_norm, blocks).view(blocks, -1, 3)
-        raw = self._appearance(points_blocks, dirs_can[None], _pad_to(ray_index, blocks).view(blocks, -1), expression)
-        return self._outputs(raw, points_blocks, n)
-
-    def _blocked(self, points_can: torch.Tensor, blocks: int) -> torch.Tensor:
-        """``(..., 3)`` canonical points -> ``(B, N, 3)`` normalised box coordinates, padded to ``blocks``."""
-        flat = normalise_points(points_can, self.bbox_min, self.bbox_max).reshape(-1, 3)
-        return _pad_to(flat, blocks).view(blocks, -1, 3)
-
-    def _outputs(self, raw: torch.Tensor, warped_norm: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """F_a's raw ``(B, 4, N)`` output at ``(B, N, 3)`` warped normalised points -> ``rgb`` ``(n, 3)`` and
-        ``density`` ``(n,)`` of the first ``n`` samples (the rest is padding)."""
+            return warped_can.new_zeros(0, 3), warped_can.new_zeros(0)
+        blocks = sample_blocks(warped_can.device, self.kernels.layout)
+        warped_norm = normalise_points(warped_can, self.bbox_min, self.bbox_max)
+        if ray_index is None:  # whole rays in each block, with their directions
+            n_rays = dirs_can.shape[0]
+            points = _in_blocks(warped_norm.view(n_rays, -1, 3), blocks).view(blocks, -1, 3)
+            raw = self._appearance(points, _in_blocks(dirs_can, blocks), None, expression)
+        else:
+            points = _in_blocks(warped_norm, blocks)
+            raw = self._appearance(points, dirs_can[None], _in_blocks(ray_index, blocks), expression)
         rgb = torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n]
-        return rgb, self._density(raw, warped_norm).reshape(-1)[:n]
-
-    def _density(self, raw: torch.Tensor, warped_norm: torch.Tensor) -> torch.Tensor:
-        """``(B, N)`` density from F_a's raw ``(B, 4, N)`` output; nothing exists outside the canonical box."""
-        return F.softplus(raw[:, 3] + self.cfg.density_shift) * inside_box(warped_norm)
-
-    def _warp(self, points_norm: torch.Tensor, expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B, N, 3)`` normalised points -> canonical offsets ``(B, N, 3)`` and warped normalised points."""
-        if self.motion is None:
-            return torch.zeros_like(points_norm), points_norm
-        offsets = self.motion(points_norm, expression).transpose(1, 2)
-        # Offsets live in canonical units; the grids are sampled in normalised box coordinates.
-        return offsets, points_norm + offsets * (2.0 / (self.bbox_max - self.bbox_min))
+        density = F.softplus(raw[:, 3] + self.cfg.density_shift) * inside_box(points)
+        return rgb, density.reshape(-1)[:n]
 
     def _appearance(self, warped_norm: torch.Tensor, dirs_blocks: torch.Tensor, index_blocks: torch.Tensor | None,
                     expression: torch.Tensor) -> torch.Tensor:
-        """Raw ``(B, 4, N)`` output of F_a at warped normalised points (eq. 7: F_a(gamma(v_a), gamma(d), theta);
-        d is per ray and theta per frame, so they enter as biases)."""
-        feats = multi_distance_sample(self.appearance_grid(expression), warped_norm, self.cfg.interp_levels)
-        return self.f_a(feats, ray_input=dirs_blocks.transpose(1, 2), cond=expression, ray_index=index_blocks)
+        """Raw ``(B, 4, N)`` output of F_a at ``(B, N, 3)`` warped normalised points (eq. 7:
+        F_a(gamma(v_a), gamma(d), theta); d is per ray and theta per frame, so they enter as biases)."""
+        feats = multi_distance_sample(self.appearance_grid(expression), warped_norm, self.cfg.interp_levels,
+                                      self.kernels.interpolation)
+        return self.f_a(feats, ray_input=dirs_blocks.transpose(1, 2), cond=expression, ray_index=index_blocks,
+                        kernels=self.kernels)
 
+    # What an occupancy grid measures (occupancy.py): the two stages without gradients.
     @torch.no_grad()
     def motion_offsets(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        """``(P, 3)`` canonical points -> ``(P, 3)`` motion offsets for one expression (zeros without motion)."""
-        n = points_can.shape[0]
-        blocks = sample_blocks(n, points_can.device, pad=True)
-        return self._warp(self._blocked(points_can, blocks), expression)[0].reshape(-1, 3)[:n]
+        """:meth:`warp` without gradients."""
+        return self.warp(points_can, expression)
 
     @torch.no_grad()
     def appearance_density(self, points_can: torch.Tensor, dirs_can: torch.Tensor,
                            expression: torch.Tensor) -> torch.Tensor:
-        """``(P,)`` density of the canonical appearance at ``(P, 3)`` points (no motion applied), seen along
-        ``(P, 3)`` directions with one expression: what the occupancy grid keeps."""
-        n = points_can.shape[0]
-        blocks = sample_blocks(n, points_can.device, pad=True)
-        points_norm = self._blocked(points_can, blocks)
-        # Each point is a ray of one sample: its direction enters F_a per block, without gathering by ray.
-        raw = self._appearance(points_norm, _pad_to(dirs_can, blocks).view(blocks, -1, 3), None, expression)
-        return self._density(raw, points_norm).reshape(-1)[:n]
+        """``(P,)`` density of the canonical appearance at ``(P, 3)`` points (no motion applied), each seen
+        along its own ``(P, 3)`` direction, for one expression."""
+        return self.shade(points_can, dirs_can, expression)[1]
 
 
-def _pad_to(values: torch.Tensor, blocks: int) -> torch.Tensor:
-    """Repeat the last row of ``values`` until its length divides into ``blocks`` equal blocks."""
+def _in_blocks(values: torch.Tensor, blocks: int) -> torch.Tensor:
+    """``(n, ...)`` -> ``(blocks, ceil(n / blocks), ...)``, the last row repeated to fill the last block."""
     pad = (-values.shape[0]) % blocks
-    return values if pad == 0 else torch.cat([values, values[-1:].expand(pad, *values.shape[1:])])
+    padded = values if pad == 0 else torch.cat([values, values[-1:].expand(pad, *values.shape[1:])])
+    return padded.view(blocks, -1, *values.shape[1:])
 
 
 def _is_grid(name: str) -> bool:
@@ -410,8 +428,9 @@ def _is_grid(name: str) -> bool:
 
 
 def state_bytes(cfg: ModelConfig) -> tuple[int, int]:
-    """``(parameters, buffer bytes)`` of an :class:`AvatarField` built from ``cfg``, counted on PyTorch's meta
-    device: nothing is allocated, so a configuration can be costed before it is built."""
+    """``(parameters, buffer bytes)`` of an :class:`AvatarField` built from ``cfg`` (its occupancy grid aside:
+    ``occupancy.grid_bytes``), counted on PyTorch's meta device: nothing is allocated, so a configuration can be
+    costed before it is built."""
     with torch.device("meta"):
         field = AvatarField(cfg, torch.zeros(3, device="meta"), torch.ones(3, device="meta"))
     buffers = sum(b.numel() * b.element_size() for b in field.buffers())

@@ -4,13 +4,20 @@ A grid tensor has shape ``(C, Lz, Ly, Lx)`` (vertices, not cells). Points are gi
 coordinates ``(x, y, z)`` in ``[-1, 1]``: -1 is ``bbox_min``, +1 is ``bbox_max`` (docs/conventions.md).
 
 Samples are processed in blocks: points ``(B, N, 3)``, features ``(B, C, N)`` (channel-first, the layout
-``grid_sample`` returns, so no transposes are needed). On a CPU, ``B`` is the number of threads, because
-PyTorch's CPU kernels parallelise ``grid_sample`` over the batch only; on a GPU ``B`` is 1.
+``grid_sample`` returns, so no transposes are needed). With the ``auto`` layout, on a CPU, ``B`` is the number
+of threads, because PyTorch's CPU kernels parallelise ``grid_sample`` over the batch only; on a GPU ``B`` is 1
+(:func:`sample_blocks`).
+
+The interpolation has named implementations (:data:`INTERPOLATIONS`), all the same function to float32
+rounding: ``reference`` (PyTorch's 3D ``grid_sample`` per level, the plain version the others are tested
+against), ``slab`` (2D samples of stacked z-slices) and ``sparse`` (products with sparse interpolation
+matrices; points that need no gradient). ``auto`` picks the fastest for the device and the grid.
 """
 
 from __future__ import annotations
 
 import warnings
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -26,7 +33,13 @@ def inside_box(points_norm: torch.Tensor) -> torch.Tensor:
     return points_norm.abs().amax(dim=-1) <= 1.0  # 1.5x faster than all() over a dimension of 3 on a CPU
 
 
-def sample_grid(grid: torch.Tensor, points_norm: torch.Tensor) -> torch.Tensor:
+Interpolation = Literal["auto", "reference", "slab", "sparse"]
+INTERPOLATIONS: tuple[str, ...] = ("auto", "reference", "slab", "sparse")
+Layout = Literal["auto", "flat"]
+LAYOUTS: tuple[str, ...] = ("auto", "flat")
+
+
+def sample_grid(grid: torch.Tensor, points_norm: torch.Tensor, method: Interpolation = "auto") -> torch.Tensor:
     """Trilinear interpolation of a grid at points (the vertices on the box faces at -1 and +1); zero outside
     the box.
 
@@ -35,28 +48,46 @@ def sample_grid(grid: torch.Tensor, points_norm: torch.Tensor) -> torch.Tensor:
     Returns:
         ``(B, C, N)`` features.
     """
-    return multi_distance_sample(grid, points_norm, 1)
+    return multi_distance_sample(grid, points_norm, 1, method)
 
 
-def multi_distance_sample(grid: torch.Tensor, points_norm: torch.Tensor, levels: int) -> torch.Tensor:
+def multi_distance_sample(grid: torch.Tensor, points_norm: torch.Tensor, levels: int,
+                          method: Interpolation = "auto") -> torch.Tensor:
     """K-distance interpolation: sample the grid and its 2x, 4x, ... vertex-subsampled versions, concatenated.
 
     Subsampling keeps every ``2^k``-th vertex, so a grid of ``m * 2^(K-1) + 1`` vertices per axis keeps its
     corners on the box corners at every level. Each level is interpolated trilinearly, zero outside the box.
 
     Args:
-        grid: ``(C, Lz, Ly, Lx)`` with ``Lz >= 2``; points_norm: ``(B, N, 3)``.
+        grid: ``(C, Lz, Ly, Lx)`` with ``Lz >= 2``; points_norm: ``(B, N, 3)``; method: see the module
+            docstring (``sparse`` gives no gradient to the points).
     Returns:
         ``(B, C * levels, N)``, level-major (all channels of stride 1, then of stride 2, ...).
     """
-    if grid.shape[0] >= SPARSE_FROM and grid.device.type == "cpu" and not points_norm.requires_grad:
+    if method == "auto":
+        sparse = grid.shape[0] >= SPARSE_FROM and grid.device.type == "cpu" and not points_norm.requires_grad
+        method = "sparse" if sparse else "slab"
+    if method == "reference":
+        return torch.cat([_grid_sample_3d(_level(grid, k), points_norm) for k in range(levels)], dim=1)
+    if method == "sparse":
         return _SparseMultiDistanceSample.apply(grid, points_norm, levels)
-    return _MultiDistanceSample.apply(grid, points_norm, levels)
+    if method == "slab":
+        return _MultiDistanceSample.apply(grid, points_norm, levels)
+    raise ValueError(f"unknown interpolation {method!r}; choose one of {', '.join(INTERPOLATIONS)}")
 
 
-# Channels from which a CPU lookup whose points need no gradient (the motion grids: rays' sample points) goes
-# through sparse interpolation matrices (the `concat` motion basis: 64 channels).
+# Channels from which `auto` sends a CPU lookup whose points need no gradient (the motion grids: rays' sample
+# points) through sparse interpolation matrices (the `concat` motion basis: 64 channels).
 SPARSE_FROM = 16
+
+
+def _grid_sample_3d(grid: torch.Tensor, points_norm: torch.Tensor) -> torch.Tensor:
+    """The reference trilinear lookup: ``(C, D, H, W)`` grid, ``(B, N, 3)`` points -> ``(B, C, N)``, zero
+    outside the box (``grid_sample``'s zero padding alone would blend the faces' values out to a cell beyond)."""
+    blocks, n = points_norm.shape[:2]
+    out = F.grid_sample(grid[None].expand(blocks, -1, -1, -1, -1), points_norm.view(blocks, 1, 1, n, 3),
+                        align_corners=True)
+    return out.view(blocks, grid.shape[0], n) * inside_box(points_norm)[:, None]
 
 
 class _MultiDistanceSample(torch.autograd.Function):
@@ -253,10 +284,9 @@ def grid_vertices(cells: int, levels: int) -> int:
     return cells + 1
 
 
-def sample_blocks(n_items: int, device: torch.device, pad: bool = False) -> int:
-    """How many blocks to split ``n_items`` rays or samples into (see the module docstring). Without ``pad``
-    the items must divide evenly (else one block); with it the caller pads them to a multiple."""
-    if device.type != "cpu":
-        return 1
-    threads = torch.get_num_threads()
-    return threads if pad or n_items % threads == 0 else 1
+def sample_blocks(device: torch.device, layout: Layout = "auto") -> int:
+    """How many blocks to split rays or samples into (see the module docstring); the caller pads them to a
+    multiple. ``flat``: one block (the reference)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
+    return torch.get_num_threads() if layout == "auto" and device.type == "cpu" else 1

@@ -16,12 +16,16 @@ A cell of the sampling space is occupied when an ``appearance`` cell lies within
 reaches as far as the face moves where it moves, and stays tight around still parts. Samples in other cells
 have (up to the threshold) no density for any expression seen in training, and are skipped before anything
 is evaluated. The samples kept are then warped, and those whose warped point lands outside ``appearance`` are
-skipped too, before the appearance grid and MLP (``AvatarField.forward``).
+skipped too, before the appearance grid and MLP. Both skips happen in the renderer (``render.py``).
+
+The grid is the field's sibling, as nerfacc's estimators are: it knows nothing of the field but two functions
+it is given (the appearance density and the motion offsets), and it owns its update schedule
+(:meth:`OccupancyGrid.update_every_n_steps`), which training calls after every step.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Protocol
+from typing import Annotated, Callable
 
 import torch
 import torch.nn as nn
@@ -172,6 +176,59 @@ class OccupancyGrid(nn.Module):
     def occupied_fraction(self) -> float:
         return float(self.occupied.float().mean())
 
+    def update_every_n_steps(self, step: int, density_fn: DensityFn, offset_fn: OffsetFn,
+                             expressions: torch.Tensor, cfg: OccupancyConfig, generator: torch.Generator) -> bool:
+        """The grid's schedule, called after training step ``step``: from ``cfg.warmup`` on, every
+        ``cfg.update_every`` steps, :meth:`refresh` for ``cfg.expressions`` expressions drawn from the ``(F, E)``
+        training ``expressions``. Returns whether it refreshed."""
+        if step < cfg.warmup or step % cfg.update_every:
+            return False
+        picks = torch.randint(len(expressions), (cfg.expressions,), generator=generator)
+        self.refresh(density_fn, offset_fn, expressions[picks].to(self.density.device), cfg, generator)
+        return True
+
+    @torch.no_grad()
+    def refresh(self, density_fn: DensityFn, offset_fn: OffsetFn, expressions: torch.Tensor, cfg: OccupancyConfig,
+                generator: torch.Generator) -> None:
+        """Update the grid for ``(F, E)`` training expressions (see the module docstring).
+
+        The appearance density is measured at jittered centres of :meth:`cells_to_measure` with random view
+        directions, the chunks of cells taking the expressions in turn; offsets at a jittered point per cell
+        of a ``cfg.offset_resolution`` grid, for every expression.
+        """
+        measured = self.cells_to_measure(cfg).nonzero().squeeze(-1)
+        centres = self.cell_centres(jitter=generator, cells=measured)
+        dirs = F.normalize(torch.randn(centres.shape, generator=generator), dim=-1).to(centres.device)
+        chunk = min(CHUNK, -(-len(centres) // len(expressions)))  # at least one chunk per expression
+        density = centres.new_zeros(self.resolution**3).index_copy(0, measured, torch.cat([
+            density_fn(points, view, expressions[k % len(expressions)])
+            for k, (points, view) in enumerate(zip(centres.split(chunk), dirs.split(chunk)))
+        ]))
+        self.fold_density(density, cfg)
+        probes = cell_points(cfg.offset_resolution, self.bbox_min, self.bbox_max, jitter=generator)
+        largest = probes.new_zeros(probes.shape[0])
+        for theta in expressions:
+            for points, best in zip(probes.split(CHUNK), largest.split(CHUNK)):
+                offsets = offset_fn(points, theta)
+                lands = self.query_appearance(points + offsets)
+                torch.maximum(best, offsets.norm(dim=-1).masked_fill(~lands, 0.0), out=best)
+        r = cfg.offset_resolution
+        self.fold_offset(_local_maximum(largest.view(r, r, r), self.resolution), cfg)
+
+
+# The field's functions a grid measures (AvatarField.appearance_density and .motion_offsets):
+# (P, 3) canonical points, (P, 3) view directions, (E,) expression -> (P,) density;
+# (P, 3) canonical points, (E,) expression -> (P, 3) canonical offsets.
+DensityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+OffsetFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def grid_bytes(resolution: int) -> int:
+    """Bytes of an :class:`OccupancyGrid`'s buffers at ``resolution`` cells per axis."""
+    with torch.device("meta"):  # nothing allocated
+        grid = OccupancyGrid(resolution, torch.zeros(3), torch.ones(3))
+    return sum(b.numel() * b.element_size() for b in grid.buffers())
+
 
 def _grow(values: torch.Tensor) -> torch.Tensor:
     """``(r, r, r)`` values -> the maximum over each cell and its 26 neighbours (bool cells: grown by one).
@@ -193,46 +250,3 @@ def _local_maximum(values: torch.Tensor, size: int) -> torch.Tensor:
     ``size`` cells per axis (nearest)."""
     local = _grow(values)[None, None]
     return F.interpolate(local, size=(size, size, size), mode="nearest")[0, 0]
-
-
-class FieldFunctions(Protocol):
-    """What a refresh needs of the field (``AvatarField`` has it): its grid and box, and two functions."""
-
-    occupancy: OccupancyGrid
-    bbox_min: torch.Tensor
-    bbox_max: torch.Tensor
-
-    def appearance_density(self, points_can: torch.Tensor, dirs_can: torch.Tensor,
-                           expression: torch.Tensor) -> torch.Tensor: ...
-
-    def motion_offsets(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor: ...
-
-
-@torch.no_grad()
-def refresh_occupancy(field: FieldFunctions, expressions: torch.Tensor, cfg: OccupancyConfig,
-                      generator: torch.Generator) -> None:
-    """Update ``field.occupancy`` for ``(F, E)`` training expressions (see the module docstring).
-
-    The appearance density is measured at jittered centres of :meth:`OccupancyGrid.cells_to_measure` with
-    random view directions, the chunks of cells taking the expressions in turn; offsets at a jittered point
-    per cell of a ``cfg.offset_resolution`` grid, for every expression.
-    """
-    grid = field.occupancy
-    measured = grid.cells_to_measure(cfg).nonzero().squeeze(-1)
-    centres = grid.cell_centres(jitter=generator, cells=measured)
-    dirs = F.normalize(torch.randn(centres.shape, generator=generator), dim=-1).to(centres.device)
-    chunk = min(CHUNK, -(-len(centres) // len(expressions)))  # at least one chunk per expression
-    density = centres.new_zeros(grid.resolution**3).index_copy(0, measured, torch.cat([
-        field.appearance_density(points, view, expressions[k % len(expressions)])
-        for k, (points, view) in enumerate(zip(centres.split(chunk), dirs.split(chunk)))
-    ]))
-    grid.fold_density(density, cfg)
-    probes = cell_points(cfg.offset_resolution, field.bbox_min, field.bbox_max, jitter=generator)
-    largest = probes.new_zeros(probes.shape[0])
-    for theta in expressions:
-        for points, best in zip(probes.split(CHUNK), largest.split(CHUNK)):
-            offsets = field.motion_offsets(points, theta)
-            lands = grid.query_appearance(points + offsets)
-            torch.maximum(best, offsets.norm(dim=-1).masked_fill(~lands, 0.0), out=best)
-    r = cfg.offset_resolution
-    grid.fold_offset(_local_maximum(largest.view(r, r, r), grid.resolution), cfg)
