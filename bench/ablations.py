@@ -19,13 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarmav.metrics import mse, ssim
-from avatarmav.model import MOTION_KINDS, ModelConfig
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.metrics import psnr
-from avatarmav.resources import resolve_device
-from avatarmav.runconfig import PRESETS, RunConfig
-from avatarmav.train import Trainer
+from avatarmav.avatar.model import MOTION_KINDS, ModelConfig
+from avatarmav.avatar.runconfig import PRESETS, RunConfig
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
+from avatarmav.core.metrics import mse, psnr, ssim
+from avatarmav.core.resources import resolve_device
 
 NAMES = {"concat": "full (concat)", "sum": "full (sum)", "mlp": "MLP deformation", "direct": "direct motion voxels",
          "none": "without decoupling"}

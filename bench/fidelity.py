@@ -24,10 +24,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from avatarmav.errors import AvatarMavError  # noqa: E402
-from avatarmav.fileio import write_json  # noqa: E402
-from avatarmav.pipeline import PipelineConfig, run_pipeline  # noqa: E402
-from avatarmav.pipelinefolder import STATE_FILE  # noqa: E402
+from avatarmav.app.pipeline import PipelineConfig, run_pipeline  # noqa: E402
+from avatarmav.app.pipelinefolder import STATE_FILE  # noqa: E402
+from avatarmav.core.errors import AvatarMavError  # noqa: E402
+from avatarmav.core.fileio import write_json  # noqa: E402
 
 VIDEOS = ROOT.parent / "shared" / "data" / "videos"
 COLUMNS = ("psnr", "ssim", "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr",

@@ -14,7 +14,7 @@ prepared=bench/gpu
 if [[ "${1:-}" == "--prepare" ]]; then
     rm -rf "$prepared"
     mkdir -p "$prepared"
-    .venv/bin/python -m avatarmav.cli preprocess ../shared/data/videos/mt_wojtek.mp4 "$prepared/wojtek" \
+    .venv/bin/python -m avatarmav preprocess ../shared/data/videos/mt_wojtek.mp4 "$prepared/wojtek" \
         --no-overlay-video
     # only what training reads (dataset.json, frames/): the device tool carries 64 MiB at most
     rm -f "$prepared"/wojtek/{landmarks.npz,face_model.npz,contact_sheet.png}

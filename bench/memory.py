@@ -38,11 +38,11 @@ def measure(mode: str, motion: str, precision: str, rays: int, samples: int, dat
     ``train``) or a full-frame render (``render``)."""
     import torch
 
-    from avatarmav.model import ModelConfig
-    from avatarmav.model.field import sample_bytes
-    from avatarmav.render import render_image, render_memory
-    from avatarmav.runconfig import RunConfig, TrainConfig
-    from avatarmav.train import Trainer
+    from avatarmav.avatar.model import ModelConfig
+    from avatarmav.avatar.model.field import sample_bytes
+    from avatarmav.avatar.render import render_image, render_memory
+    from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+    from avatarmav.avatar.train import Trainer
 
     torch.set_num_threads(2)
     model = ModelConfig(motion=motion, mlp_precision=precision)
@@ -79,8 +79,8 @@ def main() -> None:
         print(json.dumps(measure(mode, motion, precision, args.rays, args.samples, Path(dataset))))
         return
 
-    from avatarmav.model.field import _native_cpu_bfloat16
-    from avatarmav.synth import SynthConfig, write_synthetic_dataset
+    from avatarmav.avatar.model.field import _native_cpu_bfloat16
+    from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
 
     precisions = ("float32", "bfloat16") if _native_cpu_bfloat16() else ("float32",)
     rows = []

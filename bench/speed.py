@@ -40,19 +40,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from avatarmav.fileio import write_json
-from avatarmav.metrics import mse, psnr
-from avatarmav.model import FAST, REFERENCE, ModelConfig, OccupancyConfig
-from avatarmav.render import render_image, sample_along_rays
-from avatarmav.runconfig import PRESETS, RunConfig, TrainConfig
-from avatarmav.train import Trainer
+from avatarmav.avatar.model import FAST, REFERENCE, ModelConfig, OccupancyConfig
+from avatarmav.avatar.render import render_image, sample_along_rays
+from avatarmav.avatar.runconfig import PRESETS, RunConfig, TrainConfig
+from avatarmav.avatar.train import Trainer
+from avatarmav.core.fileio import write_json
+from avatarmav.core.metrics import mse, psnr
 
 ROOT = Path(__file__).resolve().parents[1]
 VIDEO = ROOT.parent / "shared" / "data" / "videos" / "mt_wojtek.mp4"
 NEVER = 10**9
 # The plain reference: the reference kernels, in blocks per CPU thread as the core issue's version had them.
 PLAIN = replace(REFERENCE, layout="auto")
-# each preset's motion variant (avatarmav.runconfig.PRESET_MODELS), with 16^3 motion grids in both versions
+# each preset's motion variant (avatarmav.avatar.runconfig.PRESET_MODELS), with 16^3 motion grids in both versions
 MOTION = {"cpu": "sum", "paper": "concat"}
 
 
@@ -60,7 +60,7 @@ def prepare(dataset: Path | None, tmp: Path) -> Path:
     if dataset is not None:
         return dataset
     out = tmp / "wojtek"
-    subprocess.run([sys.executable, "-m", "avatarmav.cli", "preprocess", str(VIDEO), str(out),
+    subprocess.run([sys.executable, "-m", "avatarmav", "preprocess", str(VIDEO), str(out),
                     "--no-overlay-video"], check=True)
     return out
 

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import torch
 
-from avatarmav.model import ModelConfig
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.runconfig import PRESETS, RunConfig
-from avatarmav.train import Trainer
+from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.runconfig import PRESETS, RunConfig
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
 
 
 def time_iterations(dataset: Path, run: Path, variant: str, preset: str, device: torch.device, iters: int) -> float:

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import torch
 
-from avatarmav.cli import main
-from avatarmav.model import ModelConfig
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.runconfig import RunConfig, TrainConfig
-from avatarmav.train import Trainer
+from avatarmav.app.cli import main
+from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
 
 SYNTH = SynthConfig(frames=12, size=16, samples=16, expression_dim=4)
 MODEL = ModelConfig(motion="sum", expression_dim=4, appearance_resolution=8, motion_resolution=4,

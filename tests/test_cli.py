@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
 
-AVATARMAV = [sys.executable, "-m", "avatarmav.cli"]
+AVATARMAV = [sys.executable, "-m", "avatarmav"]
 TINY = ["--preset", "cpu", "--rays", "64", "--samples", "16", "--device", "cpu"]
 
 
@@ -61,7 +61,8 @@ def test_user_mistakes_get_one_line_errors(tmp_path, tiny_dataset):
     assert_user_error(run_cli("train", not_a_dataset, tmp_path / "run"), "dataset.json", "not a tracked dataset")
     assert_user_error(run_cli("train", "--resume", tmp_path / "missing-run"), "run folder", "does not exist")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--preset", "gpu"), "invalid choice")
-    assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--iterations", "0"), "positive")
+    assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--iterations", "0"),
+                      "--iterations 0: Input should be greater than or equal to 1")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--precision", "half"), "invalid choice")
     assert_user_error(run_cli("train", tmp_path / "run"), "give a DATASET")
 

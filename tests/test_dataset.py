@@ -11,10 +11,10 @@ import pytest
 import torch
 from PIL import Image
 
-from avatarmav import geometry
-from avatarmav.dataset import DATASET_FILE, TrackedDataset, load_dataset
-from avatarmav.errors import AvatarMavError, DatasetError
-from avatarmav.geometry import Intrinsics
+from avatarmav.core import geometry
+from avatarmav.core.dataset import DATASET_FILE, TrackedDataset, load_dataset
+from avatarmav.core.errors import AvatarMavError, DatasetError
+from avatarmav.core.geometry import Intrinsics
 
 # A non-square native resolution, so that width/height mix-ups show.
 WIDTH, HEIGHT, EXPR_DIM = 8, 6, 3
@@ -435,7 +435,7 @@ def test_focus_boxes_round_trip_and_are_checked(tmp_path):
 
 
 def test_focus_boxes_surround_the_eyes_and_mouth_landmarks():
-    from avatarmav.dataset import EYE_MARGIN, EYE_POINTS, LIP_POINTS, MOUTH_MARGIN, focus_boxes
+    from avatarmav.core.dataset import EYE_MARGIN, EYE_POINTS, LIP_POINTS, MOUTH_MARGIN, focus_boxes
 
     landmarks = np.full((2, 478, 3), 50.0)
     landmarks[:, list(EYE_POINTS[0]), :2] = np.linspace([10.0, 20.0], [30.0, 30.0], len(EYE_POINTS[0]))

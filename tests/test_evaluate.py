@@ -1,6 +1,5 @@
 """Evaluation of a trained run: the metrics against known values, and eval RUN end to end on a tiny run."""
 
-import argparse
 import csv
 import json
 import shutil
@@ -13,17 +12,18 @@ import torch
 from PIL import Image
 from scipy.ndimage import gaussian_filter
 
-from avatarmav.dataset import load_dataset
-from avatarmav.errors import AvatarMavError, RunError
-from avatarmav.evaluate import EvalConfig, add_eval_arguments, cmd_eval, evaluate_run
-from avatarmav.metrics import lpips_metric, lpips_unavailable, mse, psnr, ssim
-from avatarmav.model import ModelConfig
-from avatarmav.reenact import Avatar
-from avatarmav.render import render_image
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.runconfig import RunConfig, TrainConfig
-from avatarmav.runfolder import load_avatar
-from avatarmav.train import Trainer
+from avatarmav.app.cli import main
+from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.render import render_image
+from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+from avatarmav.avatar.runfolder import load_avatar
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
+from avatarmav.core.dataset import load_dataset
+from avatarmav.core.errors import AvatarMavError, RunError
+from avatarmav.core.metrics import lpips_metric, lpips_unavailable, mse, psnr, ssim
+from avatarmav.use.evaluate import EvalConfig, evaluate_run
+from avatarmav.use.reenact import Avatar
 
 TINY_TRAIN = TrainConfig(
     iterations=60, rays_per_batch=128, samples_per_ray=16, resolution_schedule=((0, 24),), log_every=1000,
@@ -197,16 +197,14 @@ def test_eval_and_render_default_to_the_width_of_the_last_step(dataset, tmp_path
 
 def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, tmp_path, capsys):
     copy = shutil.copytree(run, tmp_path / "run")
-    parser = argparse.ArgumentParser()
-    add_eval_arguments(parser)
-    assert cmd_eval(parser.parse_args([str(copy), "--device", "cpu"])) == 0
+    assert main(["eval", str(copy), "--device", "cpu"]) == 0
     metrics, fidelity = capsys.readouterr().out.strip().splitlines()
     for fragment in ("PSNR", "SSIM", "MSE", "LPIPS", "3 held-out frames", "24 px", "ms/frame", str(copy / "eval")):
         assert fragment in metrics
     assert ("unavailable (" in metrics) == (evaluated["lpips"] is None)
     for fragment in ("Eyes: correlation", "blinks caught", "mouth: correlation", "landmark error", "no face found"):
         assert fragment in fidelity
-    assert cmd_eval(parser.parse_args([str(copy), "--device", "cpu", "--no-fidelity"])) == 0
+    assert main(["eval", str(copy), "--device", "cpu", "--no-fidelity"]) == 0
     assert len(capsys.readouterr().out.strip().splitlines()) == 1
     summary = json.loads((copy / "eval" / "summary.json").read_text())
     assert "eye_corr" not in summary and all(not r["eye_gt"] for r in read_rows(copy))

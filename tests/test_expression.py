@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from avatarmav.model import ModelConfig
-from avatarmav.render import render_image
-from avatarmav.synth import SynthConfig, render_scene, write_synthetic_dataset
-from avatarmav.runconfig import RunConfig, TrainConfig
-from avatarmav.train import Trainer
+from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.render import render_image
+from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+from avatarmav.avatar.synth import SynthConfig, render_scene, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
 
 SIZE = 48
 BLINK = 2  # the scene's coefficient that closes the eyes (synth.py)

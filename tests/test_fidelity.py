@@ -8,10 +8,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from avatarmav.facemesh import EYE_CORNERS, INNER_LIP_PAIRS, LEFT_SIDE, LID_PAIRS, MOUTH_CORNERS, RIGHT_SIDE
-from avatarmav.fidelity import FrameFidelity, fidelity_meter, compare, landmark_error_pct, summarise
-from avatarmav.facemesh import eye_openness, gaze, mouth_openness
-from avatarmav.talking import TalkingConfig, talking_frames, talking_motion
+from avatarmav.capture.talking import TalkingConfig, talking_frames, talking_motion
+from avatarmav.core.facemesh import (
+    EYE_CORNERS,
+    INNER_LIP_PAIRS,
+    LEFT_SIDE,
+    LID_PAIRS,
+    MOUTH_CORNERS,
+    RIGHT_SIDE,
+    eye_openness,
+    gaze,
+    mouth_openness,
+)
+from avatarmav.use.fidelity import FrameFidelity, compare, fidelity_meter, landmark_error_pct, summarise
 
 
 def face(eye_gap: float, mouth_gap: float) -> np.ndarray:

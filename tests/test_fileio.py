@@ -12,11 +12,21 @@ import numpy as np
 import pytest
 import torch
 
-from avatarmav import resources
-from avatarmav.errors import AvatarMavError, OutputError, ResourceError
-from avatarmav.fileio import (
-    MARKER_FILE, FolderKind, atomic_folder, atomic_path, check_output_folder, load_arrays, load_tensors,
-    mark_folder, read_json, remove_owned_folder, remove_stale_temporaries, require_writable,
+from avatarmav.core import resources
+from avatarmav.core.errors import AvatarMavError, OutputError, ResourceError
+from avatarmav.core.fileio import (
+    MARKER_FILE,
+    FolderKind,
+    atomic_folder,
+    atomic_path,
+    check_output_folder,
+    load_arrays,
+    load_tensors,
+    mark_folder,
+    read_json,
+    remove_owned_folder,
+    remove_stale_temporaries,
+    require_writable,
 )
 
 KIND = FolderKind("thing", ("data.json", "frames/*.png"))

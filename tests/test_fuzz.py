@@ -14,7 +14,6 @@ import shutil
 from pathlib import Path
 
 import pytest
-
 from helpers import assert_refused, cli, snapshot
 
 CASES_PER_FILE = 12

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from avatarmav.geometry import (
+from avatarmav.core.geometry import (
     FRONTAL_ROTATION,
     HeadPose,
     Intrinsics,

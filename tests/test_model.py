@@ -5,11 +5,11 @@ import itertools
 import pytest
 import torch
 
-import avatarmav.model.field as field_module
-from avatarmav.model import FAST, MOTION_KINDS, REFERENCE, AvatarField, Kernels, ModelConfig
-from avatarmav.model.encoding import encoded_dim, positional_encoding, reference_encoding
-from avatarmav.model.field import MLP, ConcatMotion, matmul_dtype
-from avatarmav.model.grids import grid_vertices, multi_distance_sample, sample_grid
+import avatarmav.avatar.model.field as field_module
+from avatarmav.avatar.model import FAST, MOTION_KINDS, REFERENCE, AvatarField, Kernels, ModelConfig
+from avatarmav.avatar.model.encoding import encoded_dim, positional_encoding, reference_encoding
+from avatarmav.avatar.model.field import MLP, ConcatMotion, matmul_dtype
+from avatarmav.avatar.model.grids import grid_vertices, multi_distance_sample, sample_grid
 
 SMALL = dict(appearance_resolution=8, motion_resolution=4, expression_dim=5)
 
@@ -283,10 +283,10 @@ def test_samples_named_by_ray_index_match_the_same_samples_in_ray_order(kernels,
     keep = torch.tensor([0, 3, 4, 9, 17, 18, 22, 31, 38])  # 9 of 40 samples: not a multiple of 4 blocks
     kept = points.reshape(-1, 3)[keep]
     offsets = field.warp(kept, theta)
-    rgb, density = field.shade(kept + offsets, dirs, theta, ray_index=keep // 5)
+    rgb, density = field.shade(kept, offsets, dirs, theta, ray_index=keep // 5)
     for a, b in ((dense.rgb[keep], rgb), (dense.density[keep], density), (dense.offsets[keep], offsets)):
         assert a.shape == b.shape and torch.allclose(a, b, atol=1e-5)
-    rgb, density = field.shade(kept[:0], dirs, theta, ray_index=keep[:0])
+    rgb, density = field.shade(kept[:0], offsets[:0], dirs, theta, ray_index=keep[:0])
     assert rgb.shape == (0, 3) and density.shape == (0,) and field.warp(kept[:0], theta).shape == (0, 3)
 
 
@@ -335,7 +335,7 @@ def test_sampling_a_large_grid_is_accurate_to_a_thousandth_of_a_cell():
 
 
 def test_the_sparse_lookup_of_many_channels_matches_3d_grid_sample():
-    from avatarmav.model import grids
+    from avatarmav.avatar.model import grids
 
     torch.manual_seed(5)
     grid = torch.randn(grids.SPARSE_FROM, 9, 5, 13, requires_grad=True)

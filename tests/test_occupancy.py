@@ -8,13 +8,13 @@ from dataclasses import replace
 import pytest
 import torch
 
-from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, pixel_grid
-from avatarmav.model import AvatarField, ModelConfig
-from avatarmav.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points
-from avatarmav.render import _query_samples, frame_rays, render_image, render_rays, render_rays_early_stop
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.runconfig import RunConfig, TrainConfig
-from avatarmav.train import Trainer
+from avatarmav.avatar.model import AvatarField, ModelConfig
+from avatarmav.avatar.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points
+from avatarmav.avatar.render import _query_samples, frame_rays, render_image, render_rays, render_rays_early_stop
+from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
+from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, pixel_grid
 
 BOX_MIN, BOX_MAX = torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0])
 
@@ -120,7 +120,7 @@ def _refreshed(field: AvatarField, thetas: torch.Tensor, cfg: OccupancyConfig = 
 
 def _density(field: AvatarField, points: torch.Tensor, dirs: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """``(P,)`` density of the field at ``(P, 3)`` sample points, each its own ray, motion applied."""
-    return field.shade(points + field.warp(points, theta), dirs, theta, ray_index=torch.arange(len(points)))[1]
+    return field.shade(points, field.warp(points, theta), dirs, theta, ray_index=torch.arange(len(points)))[1]
 
 
 def test_the_grid_holds_every_dense_point_of_every_training_expression():
@@ -202,9 +202,9 @@ def test_samples_warped_into_empty_appearance_are_not_shaded_and_the_rest_are_ex
             calls.append(("warp", len(points_can)))
             return field.warp(points_can, expression)
 
-        def shade(self, warped_can, *args, **kwargs):
-            calls.append(("shade", len(warped_can)))
-            return field.shade(warped_can, *args, **kwargs)
+        def shade(self, points_can, *args, **kwargs):
+            calls.append(("shade", len(points_can)))
+            return field.shade(points_can, *args, **kwargs)
 
     rgb, density, offset_lengths = _query_samples(Counted(), points, dirs, theta, grid)
     flat = points.reshape(-1, 3)
@@ -295,8 +295,8 @@ def test_a_fast_render_matches_the_reference_render(trained):
 
 
 def test_checkpoints_of_older_grid_layouts_load_conservatively():
-    from avatarmav.errors import RunError
-    from avatarmav.runfolder import load_model_state
+    from avatarmav.avatar.runfolder import load_model_state
+    from avatarmav.core.errors import RunError
 
     field = _shifting_field(shift=0.15)
     grid = _refreshed(field, torch.tensor([[1.0, 0.0]]))

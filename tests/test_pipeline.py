@@ -10,13 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from avatarmav import pipeline
-from avatarmav.cli import main
-from avatarmav.pipeline import STATE_FILE, find_shared_video
-from avatarmav.report import write_report
-from avatarmav.runfolder import read_metrics
-from avatarmav.train import Trainer
-from avatarmav.video import probe_video
+from avatarmav.app import pipeline
+from avatarmav.app.cli import main
+from avatarmav.app.pipeline import STATE_FILE, find_shared_video
+from avatarmav.app.report import write_report
+from avatarmav.avatar.runfolder import read_metrics
+from avatarmav.avatar.train import Trainer
+from avatarmav.core.video import probe_video
 
 # The shortened demo: a 2 s clip, 64 px crops, 30 iterations of 128 rays, 32 px videos.
 TINY = ["--seconds", "2", "--size", "64", "--iterations", "30", "--rays", "128", "--render-resolution", "32",

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from avatarmav.dataset import load_dataset
-from avatarmav.errors import AvatarMavError
-from avatarmav.model import ModelConfig
-from avatarmav.prepare import PrepareConfig, _check_fit, prepare_dataset
-from avatarmav.preprocess import PreprocessConfig
-from avatarmav.runconfig import PRESETS, RunConfig
-from avatarmav.train import Trainer
-from avatarmav.video import probe_video, read_frames, write_video
+from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.runconfig import PRESETS, RunConfig
+from avatarmav.avatar.train import Trainer
+from avatarmav.capture.prepare import PrepareConfig, _check_fit, prepare_dataset
+from avatarmav.capture.preprocess import PreprocessConfig
+from avatarmav.core.dataset import load_dataset
+from avatarmav.core.errors import AvatarMavError
+from avatarmav.core.video import probe_video, read_frames, write_video
 
 VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"
 needs_videos = pytest.mark.skipif(not VIDEOS.is_dir(), reason="../shared/data/videos not present")
@@ -117,7 +117,7 @@ def frames_of(name: str, count: int) -> list[np.ndarray]:
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "avatarmav.cli", "preprocess", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "avatarmav", "preprocess", *map(str, args)],
                           capture_output=True, text=True, timeout=300)
 
 

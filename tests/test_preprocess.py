@@ -11,12 +11,23 @@ import cv2
 import numpy as np
 import pytest
 
-from avatarmav.errors import PreprocessError
-from avatarmav.facemesh import CHIN, FOREHEAD
-from avatarmav.preprocess import (CropBox, FrameProcessor, FrameResult, PreprocessConfig,
-                                  detect_face, draw_overlay, find_head_crop, keep_head, make_face_detector, neck_cut,
-                                  robust_union, square_around)
-from avatarmav.video import read_frames
+from avatarmav.capture.preprocess import (
+    CropBox,
+    FrameProcessor,
+    FrameResult,
+    PreprocessConfig,
+    detect_face,
+    draw_overlay,
+    find_head_crop,
+    keep_head,
+    make_face_detector,
+    neck_cut,
+    robust_union,
+    square_around,
+)
+from avatarmav.core.errors import PreprocessError
+from avatarmav.core.facemesh import CHIN, FOREHEAD
+from avatarmav.core.video import read_frames
 
 VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"
 SIZE = 256

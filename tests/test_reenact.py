@@ -12,21 +12,33 @@ import pytest
 import torch
 from PIL import Image
 
-from avatarmav import reenact
-from avatarmav.dataset import TrackedDataset
-from avatarmav.errors import AvatarMavError
-from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
-from avatarmav.model import ModelConfig
-from avatarmav.reenact import (
-    FACE_MODEL_FILE, Avatar, DriveConfig, RenderConfig, add_render_arguments, cmd_render, driven_poses,
-    mean_pose, orbit_angles, render_driven, render_orbit, render_view, transfer_expressions, view_pose,
+from avatarmav.app.cli import build_parser, cmd_render
+from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.render import render_image
+from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+from avatarmav.avatar.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
+from avatarmav.capture.tracking import FaceModel, expression_signals
+from avatarmav.core.dataset import TrackedDataset
+from avatarmav.core.errors import AvatarMavError
+from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
+from avatarmav.core.video import probe_video
+from avatarmav.use import reenact
+from avatarmav.use.reenact import (
+    FACE_MODEL_FILE,
+    Avatar,
+    DriveConfig,
+    OrbitConfig,
+    ViewConfig,
+    driven_poses,
+    mean_pose,
+    orbit_angles,
+    render_driven,
+    render_orbit,
+    render_view,
+    transfer_expressions,
+    view_pose,
 )
-from avatarmav.render import render_image
-from avatarmav.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
-from avatarmav.tracking import FaceModel, expression_signals
-from avatarmav.runconfig import RunConfig, TrainConfig
-from avatarmav.train import Trainer
-from avatarmav.video import probe_video
 
 SIZE = 24
 EXPRESSION_DIM = 4  # only the four active coefficients of the scene (below)
@@ -121,10 +133,10 @@ def test_view_at_zero_angles_is_the_render_at_the_mean_pose(trained):
     intr = avatar.dataset.intrinsics_at(SIZE)
     expected = render_image(avatar.field, intr, avatar.mean_pose, torch.zeros(EXPRESSION_DIM), TRAIN.samples_per_ray,
                             grid=avatar.grid)
-    view = render_view(run, yaw=0.0, pitch=0.0, expression="neutral", device="cpu")
+    view = render_view(run, ViewConfig(yaw_degrees=0.0, pitch_degrees=0.0, expression="neutral", device="cpu"))
     assert view.shape == (SIZE, SIZE, 3)
     assert torch.allclose(view, expected["rgb"].clamp(0, 1))
-    assert not torch.allclose(render_view(run, yaw=30.0, pitch=0.0, device="cpu"), view, atol=0.05)
+    assert not torch.allclose(render_view(run, ViewConfig(yaw_degrees=30.0, device="cpu")), view, atol=0.05)
 
 
 def test_mean_pose_averages_rotations_and_translations():
@@ -152,7 +164,7 @@ def test_view_sign_convention():
 
 def test_orbit_writes_the_requested_frames(trained, tmp_path):
     _, run = trained
-    report = render_orbit(run, tmp_path / "orbit.mp4", RenderConfig(**CPU), expression=3, frames=8)
+    report = render_orbit(run, tmp_path / "orbit.mp4", OrbitConfig(**CPU, expression="3", views=8))
     info = probe_video(tmp_path / "orbit.mp4")
     assert report["frames"] == info.frame_count == 8
     assert (info.width, info.height, info.fps) == (SIZE, SIZE, SYNTH.fps)
@@ -297,16 +309,17 @@ def test_bad_arguments_give_clear_errors(trained, tmp_path):
     with pytest.raises(AvatarMavError, match="frames = 'some': Input should be 'eval' or 'all'"):
         render_driven(run, dataset, out, DriveConfig(frames="some", **CPU))
     with pytest.raises(AvatarMavError, match="must be a .mp4 file"):
-        render_orbit(run, tmp_path / "out.gif", RenderConfig(**CPU))
+        render_orbit(run, tmp_path / "out.gif", OrbitConfig(**CPU))
     with pytest.raises(AvatarMavError, match="neither 'neutral' nor a frame index"):
-        render_view(run, expression=99, device="cpu")
+        render_view(run, ViewConfig(expression="99", device="cpu"))
+    with pytest.raises(AvatarMavError, match="yaw_degrees = 400.0: Input should be less than or equal to 180"):
+        OrbitConfig(yaw_degrees=400.0)
     assert not out.exists()
 
 
 def parse(*argv) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    add_render_arguments(parser)
-    return parser.parse_args([str(a) for a in argv])
+    """``avatarmav render ARGV``'s arguments."""
+    return build_parser().parse_args(["render", *map(str, argv)])
 
 
 @pytest.mark.parametrize(
@@ -317,7 +330,7 @@ def parse(*argv) -> argparse.Namespace:
         (["--orbit", "--drive", "D"], "exactly one of"),
         (["--orbit", "--frames", "all", "--side-by-side"], "--frames, --side-by-side cannot be used with --orbit"),
         (["--drive", "D", "--yaw", "10", "--views", "5"], "--yaw, --views cannot be used with --drive"),
-        (["--orbit", "--expression", "smile"], "--expression must be 'neutral' or a frame index"),
+        (["--orbit", "--expression", "smile"], "--expression 'smile': String should match pattern"),
         (["--view", "--fidelity"], "--fidelity cannot be used with --view"),
     ],
 )
@@ -352,7 +365,7 @@ def test_command_renders_one_free_view(trained, tmp_path):
     out = tmp_path / "view.png"
     assert cmd_render(parse(run, "--view", "--yaw", 20, "--out", out, "--device", "cpu")) == 0
     image = np.asarray(Image.open(out))
-    expected = render_view(run, yaw=20.0, device="cpu")
+    expected = render_view(run, ViewConfig(yaw_degrees=20.0, device="cpu"))
     assert image.shape == tuple(expected.shape)
     assert np.abs(image.astype(int) - (expected.numpy() * 255).round().astype(int)).max() <= 1
     with pytest.raises(AvatarMavError, match="must be a .png"):

@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from avatarmav.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
-from avatarmav.model import AvatarField, ModelConfig
-from avatarmav.render import composite, frame_rays, render_image, render_rays, sample_along_rays
+from avatarmav.avatar.model import AvatarField, ModelConfig
+from avatarmav.avatar.render import composite, frame_rays, render_image, render_rays, sample_along_rays
+from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
 
 
 def reference_composite(rgb, density, deltas, background):

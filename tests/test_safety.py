@@ -1,5 +1,5 @@
 """What users share is untrusted and what they own is theirs (docs/safety.md): each case of issue 16, through
-the command line as a user meets it (in this process: ``avatarmav.cli.main``), one line and exit code 2."""
+the command line as a user meets it (in this process: ``avatarmav.app.cli.main``), one line and exit code 2."""
 
 from __future__ import annotations
 
@@ -14,20 +14,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from helpers import MODEL, SYNTH, TRAIN, assert_refused, cli, make_run, snapshot
 
-from avatarmav import resources
-from avatarmav.cli import main
-from avatarmav.errors import OutputError, RunError
-from avatarmav.fileio import MARKER_FILE
-from avatarmav.pipeline import Pipeline
-from avatarmav.report import write_report
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.runconfig import RunConfig
-from avatarmav.runfolder import read_metrics
-from avatarmav.train import Trainer
-from avatarmav.video import write_video
+from avatarmav.app.cli import main
+from avatarmav.app.pipeline import Pipeline
+from avatarmav.app.report import write_report
+from avatarmav.avatar.runconfig import RunConfig
+from avatarmav.avatar.runfolder import read_metrics
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.train import Trainer
+from avatarmav.core import resources
+from avatarmav.core.errors import OutputError, RunError
+from avatarmav.core.fileio import MARKER_FILE
+from avatarmav.core.video import write_video
+
 
 def commands_reading(run: Path, data: Path, out: Path) -> list[list]:
     """Every command that reads a run folder."""
@@ -148,9 +148,9 @@ def test_settings_beyond_the_machine_are_refused_with_the_figures(tiny_run, tmp_
     assert_refused(cli(capsys, "eval", run, "--samples", 10_000_000, "--device", "cpu"),
                    "rendering 16x16 px with 10000000 samples per ray needs about")
     assert snapshot(run) == before and not (run / "eval").exists()
-    assert_refused(cli(capsys, "synth", tmp_path / "big", "--size", 100000), "size = 100000", "4096")
+    assert_refused(cli(capsys, "synth", tmp_path / "big", "--size", 100000), "--size 100000", "4096")
     assert_refused(cli(capsys, "synth", tmp_path / "big", "--size", 4096, "--frames", 100000), "of memory")
-    assert_refused(cli(capsys, "preprocess", tmp_path / "v.mp4", tmp_path / "big", "--size", 100000), "size = 100000")
+    assert_refused(cli(capsys, "preprocess", tmp_path / "v.mp4", tmp_path / "big", "--size", 100000), "--size 100000")
     assert not (tmp_path / "big").exists()
 
 
@@ -195,7 +195,7 @@ def test_values_that_would_poison_training_are_refused(tiny_run, tmp_path, capsy
     (tmp_path / "v.mp4").write_bytes(b"x")
     for fov in ("180", "1000", "0.5"):
         assert_refused(cli(capsys, "preprocess", tmp_path / "v.mp4", tmp_path / "out", "--fov", fov),
-                       "fov_degrees")
+                       "--fov")
     config = json.loads((run / "config.json").read_text())
     config["preset"] = "gpu"
     (run / "config.json").write_text(json.dumps(config))
@@ -217,7 +217,7 @@ def test_non_finite_numbers_are_refused_by_the_parser(args, message, capsys):
 def test_angles_beyond_a_turn_are_refused(tiny_run, tmp_path, capsys):
     _, run = tiny_run
     assert_refused(cli(capsys, "render", run, "--view", "--yaw", 400, "--out", tmp_path / "x.png"),
-                   "yaw must be within +-180")
+                   "--yaw 400.0: Input should be less than or equal to 180")
 
 
 def test_a_loss_that_becomes_nan_stops_training_with_a_usable_checkpoint(pristine, tmp_path, monkeypatch, capsys):
@@ -271,7 +271,7 @@ def test_a_disk_that_fills_during_the_work_is_one_line(tmp_path, monkeypatch, ca
     def full(*args, **kwargs):
         raise OSError(28, "No space left on device", str(tmp_path / "out"))
 
-    monkeypatch.setattr("avatarmav.dataset.TrackedDataset.write_into", full)
+    monkeypatch.setattr("avatarmav.core.dataset.TrackedDataset.write_into", full)
     assert_refused(cli(capsys, "synth", tmp_path / "out", "--frames", 3, "--size", 16), "No space left on device")
     assert list(tmp_path.iterdir()) == []  # nothing half-written left
 

@@ -7,13 +7,22 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from avatarmav.errors import AvatarMavError
-from avatarmav.facemesh import CHIN, EYES, IRIS_START, LOWER_INNER_LIP, UPPER_INNER_LIP
-from avatarmav.talking import (
-    FaceFrame, TalkingConfig, TalkingMotion, animate_landmarks, astronaut, paint_mouth, still_landmarks, talking_frames,
-    talking_motion, warp_frame, write_talking_video,
+from avatarmav.capture.talking import (
+    FaceFrame,
+    TalkingConfig,
+    TalkingMotion,
+    animate_landmarks,
+    astronaut,
+    paint_mouth,
+    still_landmarks,
+    talking_frames,
+    talking_motion,
+    warp_frame,
+    write_talking_video,
 )
-from avatarmav.video import probe_video, read_frames
+from avatarmav.core.errors import AvatarMavError
+from avatarmav.core.facemesh import CHIN, EYES, IRIS_START, LOWER_INNER_LIP, UPPER_INNER_LIP
+from avatarmav.core.video import probe_video, read_frames
 
 STILL = TalkingMotion(*([np.zeros(1)] * 7))  # one frame, every curve at rest
 
@@ -160,7 +169,7 @@ def test_write_talking_video_refuses_an_empty_clip(tmp_path):
 
 def test_a_face_is_detected_in_every_frame_of_the_default_clip(tmp_path):
     """The demo's clip as written (mp4, 8 s): mediapipe's face detector and FaceMesh find the face in each frame."""
-    from avatarmav.preprocess import FrameProcessor, PreprocessConfig, detect_face, make_face_detector
+    from avatarmav.capture.preprocess import FrameProcessor, PreprocessConfig, detect_face, make_face_detector
 
     path = tmp_path / "clip.mp4"
     frames = write_talking_video(path, TalkingConfig(), progress=False)

@@ -5,14 +5,28 @@ import math
 import numpy as np
 import pytest
 
-from avatarmav.geometry import FRONTAL_ROTATION
-from avatarmav.facemesh import (
-    CHIN, EYES, FOREHEAD, LEFT_SIDE, LOWER_INNER_LIP, N_LANDMARKS, RIGHT_SIDE, UPPER_INNER_LIP,
-)
-from avatarmav.tracking import (
-    STABLE_LANDMARKS, FaceModel, TrackingConfig, crop_intrinsics, expression_signals, pca_basis, targeted_basis, track,
+from avatarmav.capture.tracking import (
+    STABLE_LANDMARKS,
+    FaceModel,
+    TrackingConfig,
+    crop_intrinsics,
+    expression_signals,
+    pca_basis,
+    targeted_basis,
+    track,
     umeyama,
 )
+from avatarmav.core.facemesh import (
+    CHIN,
+    EYES,
+    FOREHEAD,
+    LEFT_SIDE,
+    LOWER_INNER_LIP,
+    N_LANDMARKS,
+    RIGHT_SIDE,
+    UPPER_INNER_LIP,
+)
+from avatarmav.core.geometry import FRONTAL_ROTATION
 
 SIZE = 256
 
@@ -182,8 +196,8 @@ def test_pca_basis_rebuilds_the_deformations_and_pads_missing_components_with_ze
 
 
 def test_head_box_holds_the_matted_head():
-    from avatarmav.synth import SynthConfig, make_synthetic_dataset
-    from avatarmav.tracking import head_box
+    from avatarmav.avatar.synth import SynthConfig, make_synthetic_dataset
+    from avatarmav.capture.tracking import head_box
 
     ds = make_synthetic_dataset(SynthConfig(frames=6, size=48, samples=48), progress=False)
     lo, hi = head_box(ds.images[..., 3].numpy(), ds.rotations.numpy(), ds.translations.numpy(), ds.intrinsics)

@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from avatarmav.model import ModelConfig
-from avatarmav.synth import SynthConfig, write_synthetic_dataset
-from avatarmav.runconfig import RunConfig, TrainConfig
-from avatarmav.runfolder import CHECKPOINT_FILE, METRICS_FILE, load_avatar
-from avatarmav.train import CLEAN_MOMENTS_EVERY, Trainer, zero_vanishing_moments
+from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+from avatarmav.avatar.runfolder import CHECKPOINT_FILE, METRICS_FILE, load_avatar
+from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.train import CLEAN_MOMENTS_EVERY, Trainer, zero_vanishing_moments
 
 # Stated threshold: 150 iterations of 256 rays on a 32 px synthetic head reach at least 20 dB held-out PSNR
 # (measured: about 23 dB; the untrained fog scores about 12 dB).
@@ -111,7 +111,7 @@ def test_resume_drops_metrics_written_after_the_checkpoint(synth_dataset, tmp_pa
 
 @pytest.mark.parametrize("box_scale", [0.6, 0.05])  # many pixels hit the box; a few (the whole-frame path)
 def test_training_rays_are_drawn_uniformly_among_the_pixels_that_see_the_box(synth_dataset, tmp_path, box_scale):
-    from avatarmav.render import frame_rays
+    from avatarmav.avatar.render import frame_rays
 
     trainer = make_trainer(synth_dataset, tmp_path / "run", SMALL_TRAIN)
     model, ds = trainer.model, trainer.dataset
@@ -130,7 +130,7 @@ def test_training_rays_are_drawn_uniformly_among_the_pixels_that_see_the_box(syn
 
 
 def test_a_frame_whose_rays_miss_the_box_is_a_clear_error(synth_dataset, tmp_path):
-    from avatarmav.errors import DatasetError
+    from avatarmav.core.errors import DatasetError
 
     trainer = make_trainer(synth_dataset, tmp_path / "run", SMALL_TRAIN)
     trainer.model.bbox_min += 100.0  # far behind the camera's view

@@ -8,8 +8,8 @@ import av
 import numpy as np
 import pytest
 
-from avatarmav.errors import VideoError
-from avatarmav.video import (
+from avatarmav.core.errors import VideoError
+from avatarmav.core.video import (
     VideoInfo,
     apply_rotation,
     normalize_rotation,

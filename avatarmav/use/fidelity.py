@@ -1,7 +1,7 @@
 """Expression fidelity: does a render blink, open its mouth and place the face's features where its reference does.
 
 PSNR hides a blink (a few hundred pixels of a frame); these measures do not. mediapipe's face mesh
-(:class:`~avatarmav.facemesh.Landmarker`, each image on its own; :func:`fidelity_meter`) runs on every rendered
+(:class:`~avatarmav.core.facemesh.Landmarker`, each image on its own; :func:`fidelity_meter`) runs on every rendered
 frame and on its reference (the ground truth, or the driving frame), both at the same size. Per frame:
 
 - eye openness: the lid gap over the eye's width (corner to corner), three gaps per eye, both eyes averaged;
@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .facemesh import LEFT_SIDE, RIGHT_SIDE, Landmarker, eye_openness, mouth_openness
+from ..core.facemesh import LEFT_SIDE, RIGHT_SIDE, Landmarker, eye_openness, mouth_openness
 
 CLOSED_SHARE = 0.5  # an eye is closed below this share of the reference's median openness
 

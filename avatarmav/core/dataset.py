@@ -385,7 +385,7 @@ def fingerprint(meta_bytes: bytes) -> str:
 
 def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
     """Read and validate a tracked dataset folder. Raises :class:`DatasetError` on any problem, and
-    :class:`~avatarmav.errors.ResourceError` when its frames do not fit in memory."""
+    :class:`~avatarmav.core.errors.ResourceError` when its frames do not fit in memory."""
     root = Path(path)
     meta, meta_bytes = _read_meta(root)
     parsed = _parse_meta(meta, root)

@@ -16,7 +16,6 @@ import torch
 
 from .errors import ConfigError, ResourceError, RunError
 
-
 DEVICES = "cpu, cuda, cuda:N or auto"
 
 

@@ -28,13 +28,13 @@ import torch
 from pydantic import with_config
 from typing_extensions import NotRequired, TypedDict
 
-from .dataset import TrackedDataset, load_dataset
-from .errors import DatasetError, RunError
-from .fileio import FolderKind, atomic_path, first_line, load_tensors, mark_folder, read_file, write_json
+from ..core.dataset import TrackedDataset, load_dataset
+from ..core.errors import DatasetError, RunError
+from ..core.fileio import FolderKind, atomic_path, first_line, load_tensors, mark_folder, read_file, write_json
+from ..core.validation import STRICT, NonNegativeFloat, PositiveInt, differences, parse_json
 from .model import AvatarField
 from .model.occupancy import OccupancyGrid
 from .runconfig import RunConfig
-from .validation import STRICT, NonNegativeFloat, PositiveInt, differences, parse_json
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"

@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from pydantic import Field
 
-from ..validation import NonNegativeInt, PositiveInt, Probability, config
+from ...core.validation import NonNegativeInt, PositiveInt, Probability, config
 
 CHUNK = 65536  # points per pass when the grid is refreshed
 

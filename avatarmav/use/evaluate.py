@@ -10,7 +10,6 @@ landmarks). Results go to ``RUN/eval/``:
 
 from __future__ import annotations
 
-import argparse
 import csv
 import time
 from contextlib import nullcontext
@@ -22,18 +21,17 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from .argtypes import add_rendering_options
-from .dataset import TrackedDataset
-from .errors import AvatarMavError, RunError
+from ..avatar.render import CHUNK, render_image, require_render_memory, to_uint8
+from ..avatar.runconfig import RunConfig
+from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE, load_run
+from ..core.dataset import TrackedDataset
+from ..core.errors import AvatarMavError, RunError
+from ..core.fileio import atomic_path, require_writable, write_json
+from ..core.metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
+from ..core.resources import resolve_device
+from ..core.validation import PositiveInt, config
 from .fidelity import FIELDS as FIDELITY_FIELDS
-from .fidelity import fidelity_meter, summarise, summary_line
-from .fileio import atomic_path, require_writable, write_json
-from .metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
-from .render import CHUNK, render_image, require_render_memory, to_uint8
-from .resources import resolve_device
-from .runconfig import RunConfig
-from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE, load_run
-from .validation import PositiveInt, config
+from .fidelity import fidelity_meter, summarise
 
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
 
@@ -42,12 +40,14 @@ ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
 class EvalConfig:
     """Settings of ``avatarmav eval``; ``None`` means "as the run was trained"."""
 
-    resolution: PositiveInt | None = None  # image width; default: the run's final training resolution
-    samples: PositiveInt | None = None  # samples per ray; default: the run's samples_per_ray
-    device: str = "auto"
+    resolution: PositiveInt | None = None  # image width in pixels; None: the run's final training width
+    samples: PositiveInt | None = None  # samples per ray; None: the run's
+    device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
     grid_frames: PositiveInt = 4  # rows of comparison.png
     chunk: PositiveInt = CHUNK  # rays per rendering pass
-    fidelity: bool = True  # measure eyes, mouth and landmarks with mediapipe's face mesh (fidelity.py)
+    # the expression fidelity measures: eyes, mouth and landmarks by mediapipe's face mesh on each render and
+    # its ground truth (fidelity.py)
+    fidelity: bool = True
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -158,29 +158,3 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     write_comparison(out / COMPARISON_FILE, pairs)
     write_json(out / SUMMARY_FILE, summary)
     return summary
-
-
-# ---------------------------------------------------------------------------------------------- command line
-
-
-def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``avatarmav eval`` (values are checked by :func:`evaluate_run`)."""
-    parser.add_argument("run", metavar="RUN", help="trained run folder (its config.json names the dataset)")
-    add_rendering_options(parser)
-    parser.add_argument("--no-fidelity", action="store_true", help="skip the expression fidelity measures (eyes, "
-                        "mouth, landmarks by mediapipe's face mesh on each render and its ground truth)")
-
-
-def cmd_eval(args: argparse.Namespace) -> int:
-    cfg = EvalConfig(resolution=args.resolution, samples=args.samples, device=args.device,
-                     fidelity=not args.no_fidelity)
-    s = evaluate_run(Path(args.run), cfg)
-    lpips_text = f"{s['lpips']:.4f}" if s["lpips"] is not None else f"unavailable ({s['lpips_unavailable']})"
-    print(
-        f"PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}, MSE {s['mse']:.5f}, LPIPS {lpips_text} on {s['frames']} "
-        f"held-out frames at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
-        f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE})"
-    )
-    if "eye_corr" in s:
-        print(summary_line(s))
-    return 0

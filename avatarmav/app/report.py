@@ -24,14 +24,23 @@ from PIL import Image
 from pydantic import ConfigDict, with_config
 from typing_extensions import NotRequired, TypedDict
 
-from .dataset import CONTACT_SHEET_FILE, OVERLAY_FILE, PREPROCESS_REPORT_FILE, TrackedDataset, load_dataset
-from .errors import AvatarMavError, DatasetError, RunError, VideoError
-from .fidelity import FIELDS as FIDELITY_FIELDS
-from .fileio import atomic_path, check_output_file, read_file
+from ..avatar.runfolder import (
+    COMPARISON_FILE,
+    EVAL_DIR,
+    FRAMES_FILE,
+    RENDER_INDEX,
+    RENDERS_DIR,
+    REPORT_FILE,
+    SUMMARY_FILE,
+    load_run_config,
+    read_metrics,
+)
+from ..core.dataset import CONTACT_SHEET_FILE, OVERLAY_FILE, PREPROCESS_REPORT_FILE, TrackedDataset, load_dataset
+from ..core.errors import AvatarMavError, DatasetError, RunError, VideoError
+from ..core.fileio import atomic_path, check_output_file, read_file
+from ..core.validation import STRICT, parse_json
+from ..use.fidelity import FIELDS as FIDELITY_FIELDS
 from .pipelinefolder import stage_timings
-from .runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE, SUMMARY_FILE
-from .runfolder import load_run_config, read_metrics
-from .validation import STRICT, parse_json
 
 STILLS = 6
 STILL_HEIGHT = 192
@@ -148,7 +157,7 @@ def _frame_columns(path: Path, problems: list[str]) -> dict[str, list[float | No
 
 def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray]:
     """The original video frames behind dataset frames ``picks``, or [] when the video is not readable."""
-    from .video import read_frames
+    from ..core.video import read_frames
 
     source = dataset.extra.get("source")
     frames = source.get("frames") if isinstance(source, dict) else None

@@ -33,11 +33,11 @@ import numpy as np
 import torch
 from pydantic import Field
 
-from .errors import DatasetError
-from .facemesh import CHIN, FOREHEAD, LEFT_SIDE, N_LANDMARKS, RIGHT_SIDE, eye_openness, gaze, mouth_openness
-from .fileio import load_arrays
-from .geometry import Intrinsics, axis_angle_to_matrix
-from .validation import FieldOfView, NonNegativeFloat, NonNegativeInt, PositiveFloat, config
+from ..core.errors import DatasetError
+from ..core.facemesh import CHIN, FOREHEAD, LEFT_SIDE, N_LANDMARKS, RIGHT_SIDE, eye_openness, gaze, mouth_openness
+from ..core.fileio import load_arrays
+from ..core.geometry import Intrinsics, axis_angle_to_matrix
+from ..core.validation import FieldOfView, NonNegativeFloat, NonNegativeInt, PositiveFloat, config
 
 # Landmarks of mediapipe's face mesh that hardly move with expression: forehead, nose bridge and tip, temples,
 # outer face sides, outer eye corners.
@@ -53,7 +53,7 @@ class TrackingConfig:
     """Settings of the tracker; ``fov_degrees`` is the horizontal field of view of the square crop."""
 
     expression_dim: Annotated[int, Field(ge=1, le=256)] = 32
-    fov_degrees: FieldOfView = 20.0
+    fov_degrees: FieldOfView = 20.0  # horizontal field of view of the head crop, degrees, 1 to 90 (20: a portrait lens)
     iterations: NonNegativeInt = 300
     learning_rate: Annotated[float, Field(gt=0, le=1)] = 0.01
     smoothness: NonNegativeFloat = 1.0  # scales the temporal second-difference penalties below

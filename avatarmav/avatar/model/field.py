@@ -27,10 +27,20 @@ import torch.nn as nn
 import torch.nn.functional as F
 from pydantic import Field
 
-from ..validation import config
+from ...core.validation import config
 from .encoding import encoded_dim, positional_encoding, reference_encoding
-from .grids import (INTERPOLATIONS, LAYOUTS, Interpolation, Layout, grid_vertices, inside_box, multi_distance_sample,
-                    normalise_points, sample_blocks, sample_grid)
+from .grids import (
+    INTERPOLATIONS,
+    LAYOUTS,
+    Interpolation,
+    Layout,
+    grid_vertices,
+    inside_box,
+    multi_distance_sample,
+    normalise_points,
+    sample_blocks,
+    sample_grid,
+)
 
 MotionKind = Literal["concat", "sum", "mlp", "direct", "none"]
 MOTION_KINDS: tuple[str, ...] = ("concat", "sum", "mlp", "direct", "none")
@@ -79,6 +89,7 @@ GridCells = Annotated[int, Field(ge=1, le=512)]  # cells per axis of a voxel gri
 class ModelConfig:
     """Model hyper-parameters; defaults are the paper's (section 4.1). Resolutions count cells per axis."""
 
+    # concat (the paper), sum (the authors' code), or an ablation: mlp, direct, none (no decoupling)
     motion: MotionKind = "concat"
     expression_dim: Annotated[int, Field(ge=1, le=1024)] = 32
     appearance_channels: Width = 4
@@ -94,7 +105,9 @@ class ModelConfig:
     sum_offset_scale: Annotated[float, Field(gt=0, le=100)] = 0.1  # "sum" scales f_d's output (the authors' code)
     density_shift: Annotated[float, Field(ge=-100, le=100)] = -1.0  # sigma = softplus(raw + shift): thin fog at start
     occupancy_resolution: GridCells = 64  # cells per axis of the empty-space-skipping grid (occupancy.py)
-    mlp_precision: Precision = "auto"  # the MLPs' matrix products (matmul_dtype)
+    # the MLPs' matrix products: auto (bfloat16 on a CPU with bfloat16 instructions, AVX512-BF16 or AMX, float32
+    # elsewhere), float32 or bfloat16 (docs/model.md, "Performance notes")
+    mlp_precision: Precision = "auto"
 
     def __post_init__(self) -> None:
         for cells in (self.appearance_resolution, self.motion_resolution):
@@ -322,7 +335,8 @@ class AvatarField(nn.Module):
     renderer calls in turn (render.py; an occupancy grid may skip samples before each):
 
     - :meth:`warp`: the motion field's offsets ``dx(x, theta)`` at sample points ``x``;
-    - :meth:`shade`: colour and density of the canonical appearance at the warped points ``x + dx``.
+    - :meth:`shade`: colour and density of the canonical appearance at the warped points ``x + dx`` (given as
+      ``x`` and ``dx``: the field adds them in its grids' coordinates).
 
     ``kernels``: how both compute (:class:`Kernels`; :data:`REFERENCE` is the plain version).
     """
@@ -358,7 +372,7 @@ class AvatarField(nn.Module):
         ``(R, 3)`` unit view directions, ``(E,)`` the frame's theta -> ``P = R * S`` outputs in ray-major order."""
         points = points_can.reshape(-1, 3)
         offsets = self.warp(points, expression)
-        rgb, density = self.shade(points + offsets, dirs_can, expression)
+        rgb, density = self.shade(points, offsets, dirs_can, expression)
         return FieldOutput(rgb=rgb, density=density, offsets=offsets)
 
     def warp(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
@@ -371,17 +385,19 @@ class AvatarField(nn.Module):
         offsets = self.motion(points_norm, expression, self.kernels)  # (B, 3, N)
         return offsets.transpose(1, 2).reshape(-1, 3)[: points_can.shape[0]]
 
-    def shade(self, warped_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+    def shade(self, points_can: torch.Tensor, offsets: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
               ray_index: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Colour ``(P, 3)`` and density ``(P,)`` at ``(P, 3)`` warped canonical points seen along the ``(R, 3)``
-        directions of their rays: the ray of each sample is ``ray_index`` ``(P,)``, or without it the samples are
-        ``P / R`` per ray in ray-major order (their direction enters ``F_a`` once per ray, without gathering).
-        Nothing exists outside the canonical box (zero density)."""
-        n = warped_can.shape[0]
+        """Colour ``(P, 3)`` and density ``(P,)`` at ``(P, 3)`` canonical points moved by ``(P, 3)`` offsets, seen
+        along the ``(R, 3)`` directions of their rays: the ray of each sample is ``ray_index`` ``(P,)``, or without
+        it the samples are ``P / R`` per ray in ray-major order (their direction enters ``F_a`` once per ray,
+        without gathering). Nothing exists outside the canonical box (zero density)."""
+        n = points_can.shape[0]
         if n == 0:
-            return warped_can.new_zeros(0, 3), warped_can.new_zeros(0)
-        blocks = sample_blocks(warped_can.device, self.kernels.layout)
-        warped_norm = normalise_points(warped_can, self.bbox_min, self.bbox_max)
+            return points_can.new_zeros(0, 3), points_can.new_zeros(0)
+        blocks = sample_blocks(points_can.device, self.kernels.layout)
+        # Offsets are canonical units; the grids are sampled in normalised box coordinates.
+        warped_norm = normalise_points(points_can, self.bbox_min, self.bbox_max) + offsets * (
+            2.0 / (self.bbox_max - self.bbox_min))
         if ray_index is None:  # whole rays in each block, with their directions
             n_rays = dirs_can.shape[0]
             points = _in_blocks(warped_norm.view(n_rays, -1, 3), blocks).view(blocks, -1, 3)
@@ -413,7 +429,7 @@ class AvatarField(nn.Module):
                            expression: torch.Tensor) -> torch.Tensor:
         """``(P,)`` density of the canonical appearance at ``(P, 3)`` points (no motion applied), each seen
         along its own ``(P, 3)`` direction, for one expression."""
-        return self.shade(points_can, dirs_can, expression)[1]
+        return self.shade(points_can, torch.zeros_like(points_can), dirs_can, expression)[1]
 
 
 def _in_blocks(values: torch.Tensor, blocks: int) -> torch.Tensor:

@@ -12,10 +12,10 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from .errors import RunError
+from ..core.errors import RunError
+from ..core.validation import Fraction, NonNegativeFloat, NonNegativeInt, PositiveInt, Seed, config, parse_json
 from .model import ModelConfig
 from .model.occupancy import OccupancyConfig
-from .validation import Fraction, NonNegativeFloat, NonNegativeInt, PositiveInt, Seed, config, parse_json
 
 LearningRate = Annotated[float, Field(gt=0, le=10)]
 TrainWidth = Annotated[int, Field(ge=1, le=8192)]
@@ -25,9 +25,9 @@ TrainWidth = Annotated[int, Field(ge=1, le=8192)]
 class TrainConfig:
     """Optimisation settings. Defaults are the paper's recipe (section 4.1): the ``paper`` preset."""
 
-    iterations: Annotated[int, Field(ge=1, le=10**8)] = 10_000
+    iterations: Annotated[int, Field(ge=1, le=10**8)] = 10_000  # total iterations
     rays_per_batch: PositiveInt = 4096  # rays of one frame per iteration
-    samples_per_ray: PositiveInt = 64
+    samples_per_ray: PositiveInt = 64  # samples per ray
     ray_chunk: PositiveInt | None = None  # rays per forward/backward pass; None: 1024 on a CPU, the batch on a GPU
     lr_grid: LearningRate = 1e-2
     lr_mlp: LearningRate = 1e-3
@@ -46,9 +46,9 @@ class TrainConfig:
     # expressions (a blink, a wide-open mouth) more often; 0: every training frame equally often
     rare_frames: NonNegativeFloat = 0.0
     preview_every: PositiveInt = 1000
-    checkpoint_every: PositiveInt = 500
+    checkpoint_every: PositiveInt = 500  # iterations between checkpoints (also every checkpoint_minutes and on stop)
     checkpoint_minutes: Annotated[float, Field(gt=0, le=1e6)] = 2.0  # also checkpoint at least this often
-    seed: Seed = 0
+    seed: Seed = 0  # random seed
     # empty-space skipping (model/occupancy.py); None: every sample is evaluated (the plain version)
     occupancy: OccupancyConfig | None = field(default_factory=OccupancyConfig)
 
@@ -80,6 +80,7 @@ PRESETS: dict[str, TrainConfig] = {
     ),
 }
 Preset = Literal[tuple(PRESETS)]
+DEFAULT_PRESET = "paper"  # of `avatarmav train` (`avatarmav run` picks by the device: app/pipeline.py)
 
 # The model each preset uses (--motion may name another variant). `paper`: the paper's. `cpu`: the authors'
 # code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
@@ -96,6 +97,8 @@ class RunConfig:
     """Everything a run was made from; saved as ``config.json`` in the run folder."""
 
     dataset: Annotated[str, Field(min_length=1)]
+    # paper: the paper's recipe, 10k iterations of 4096 rays; cpu: 1500 iterations of 1024 rays at 256 px for a
+    # laptop CPU
     preset: Preset
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)

@@ -22,11 +22,11 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from .geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
+from ..core.geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
+from ..core.resources import require_memory
 from .model import AvatarField
 from .model.field import sample_bytes
 from .model.occupancy import OccupancyGrid
-from .resources import require_memory
 
 SEGMENT = 16  # samples per ray evaluated together by the early-stopping renderer
 CHUNK = 8192  # rays per pass of a full-image render
@@ -39,8 +39,9 @@ class Field(Protocol):
     """What the renderer needs of a field (``model.AvatarField`` is one): its canonical box and two stages.
 
     ``warp(points_can (P, 3), expression (E,)) -> (P, 3)`` canonical offsets ``dx``;
-    ``shade(warped_can (P, 3), dirs_can (R, 3), expression (E,), ray_index (P,) | None) -> (rgb (P, 3),
-    density (P,))`` at the warped points ``x + dx`` (without ``ray_index``: ``P / R`` samples per ray, in order).
+    ``shade(points_can (P, 3), offsets (P, 3), dirs_can (R, 3), expression (E,), ray_index (P,) | None) ->
+    (rgb (P, 3), density (P,))`` at the warped points ``x + dx`` (without ``ray_index``: ``P / R`` samples per
+    ray, in order). ``x`` and ``dx`` come apart, so that a field adds them in its own coordinates.
     """
 
     bbox_min: torch.Tensor
@@ -48,7 +49,7 @@ class Field(Protocol):
 
     def warp(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor: ...
 
-    def shade(self, warped_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+    def shade(self, points_can: torch.Tensor, offsets: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
               ray_index: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
@@ -154,15 +155,15 @@ def _query_samples(
     flat = points.reshape(-1, 3)
     if grid is None or not grid.active:
         offsets = field.warp(flat, expression)
-        rgb, density = field.shade(flat + offsets, dirs, expression)
+        rgb, density = field.shade(flat, offsets, dirs, expression)
         return (rgb.view(n_rays, n_samples, 3), density.view(n_rays, n_samples),
                 offsets.norm(dim=-1).view(n_rays, n_samples))
     warped = grid.query(flat).nonzero().squeeze(-1)  # skip 1: the sampling space
-    offsets = field.warp(flat[warped], expression)
-    moved = flat[warped] + offsets
-    lands = grid.query_appearance(moved.detach()).nonzero().squeeze(-1)  # skip 2: the appearance space
+    points_kept = flat[warped]
+    offsets = field.warp(points_kept, expression)
+    lands = grid.query_appearance(points_kept + offsets.detach()).nonzero().squeeze(-1)  # skip 2: appearance
     shaded = warped[lands]
-    rgb, density = field.shade(moved[lands], dirs, expression, ray_index=shaded // n_samples)
+    rgb, density = field.shade(points_kept[lands], offsets[lands], dirs, expression, ray_index=shaded // n_samples)
 
     def dense(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         full = values.new_zeros(n_rays * n_samples, *values.shape[1:]).index_copy(0, index, values)
@@ -288,7 +289,7 @@ def to_uint8(image: torch.Tensor) -> np.ndarray:
 
 def render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = CHUNK) -> int:
     """Bytes :func:`render_image` needs for one image: its pixels' rays and results, and a chunk's sample
-    distances with a segment of samples through the field (:func:`~avatarmav.model.field.sample_bytes`)."""
+    distances with a segment of samples through the field (:func:`~avatarmav.avatar.model.field.sample_bytes`)."""
     pixels = intr.width * intr.height
     rays = min(chunk, pixels)
     per_ray = n_samples * DISTANCE_BYTES + min(SEGMENT, n_samples) * sample_bytes(field.cfg)

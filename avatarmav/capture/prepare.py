@@ -24,18 +24,25 @@ import torch
 from pydantic import Field
 from tqdm import tqdm
 
-from .dataset import (
-    CONTACT_SHEET_FILE, DATASET_FOLDER, DEFAULT_EVAL_FRACTION, FACE_MODEL_FILE, LANDMARKS_FILE, OVERLAY_FILE,
-    PREPROCESS_REPORT_FILE, TrackedDataset, focus_boxes,
+from ..core.dataset import (
+    CONTACT_SHEET_FILE,
+    DATASET_FOLDER,
+    DEFAULT_EVAL_FRACTION,
+    FACE_MODEL_FILE,
+    LANDMARKS_FILE,
+    OVERLAY_FILE,
+    PREPROCESS_REPORT_FILE,
+    TrackedDataset,
+    focus_boxes,
 )
-from .errors import PreprocessError
-from .fileio import atomic_folder, check_output_folder, write_json
-from .geometry import project
+from ..core.errors import PreprocessError
+from ..core.fileio import atomic_folder, check_output_folder, write_json
+from ..core.geometry import project
+from ..core.resources import require_memory, require_space
+from ..core.validation import Fraction, config
+from ..core.video import VideoInfo, probe_video, read_frames, write_video
 from .preprocess import FrameProcessor, PreprocessConfig, draw_overlay, find_head_crop, require_enough_frames
-from .resources import require_memory, require_space
 from .tracking import TrackingConfig, head_box, track
-from .validation import Fraction, config
-from .video import VideoInfo, probe_video, read_frames, write_video
 
 # Upper bounds per frame and pixel of the crop. In memory: the RGBA frame kept until tracking is done, the
 # dataset's copy of it, its alpha and the overlay being drawn (mt_wojtek, 400 frames at 512 px: 1.49 GB peak,
@@ -54,8 +61,8 @@ class PrepareConfig:
 
     image: PreprocessConfig = field(default_factory=PreprocessConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    eval_fraction: Fraction = DEFAULT_EVAL_FRACTION
-    overlay_video: bool = True
+    eval_fraction: Fraction = DEFAULT_EVAL_FRACTION  # share of frames at the end held out for evaluation
+    overlay_video: bool = True  # write overlay.mp4 (landmarks and model fit on every frame)
     contact_sheet_frames: Annotated[int, Field(ge=1, le=64)] = 12
 
 

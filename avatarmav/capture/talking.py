@@ -29,15 +29,22 @@ from pydantic import Field
 from scipy.interpolate import RBFInterpolator
 from tqdm import tqdm
 
-from .errors import AvatarMavError
-from .facemesh import (
-    BROWS, CHIN, EYES, FOREHEAD, IRIS_START, LOWER_INNER_LIP, LOWER_OUTER_LIP, MOUTH_CORNERS, UPPER_INNER_LIP,
-    UPPER_OUTER_LIP, Landmarker,
+from ..core.errors import AvatarMavError
+from ..core.facemesh import (
+    BROWS,
+    CHIN,
+    EYES,
+    FOREHEAD,
+    IRIS_START,
+    LOWER_INNER_LIP,
+    LOWER_OUTER_LIP,
+    MOUTH_CORNERS,
+    UPPER_INNER_LIP,
+    UPPER_OUTER_LIP,
+    Landmarker,
 )
-from .validation import PositiveInt, Seed, config
-from .video import write_video
-
-
+from ..core.validation import PositiveInt, Seed, config
+from ..core.video import write_video
 
 FaceShare = Annotated[float, Field(ge=0, le=0.5)]  # of the face's height
 Turn = Annotated[float, Field(ge=0, le=30)]  # degrees: farther, the warp of a photograph tears
@@ -47,8 +54,8 @@ Turn = Annotated[float, Field(ge=0, le=30)]  # degrees: farther, the warp of a p
 class TalkingConfig:
     """Settings of the built-in clip. Amplitudes are in face heights (forehead to chin) or degrees."""
 
-    seed: Seed = 0
-    seconds: Annotated[float, Field(gt=0, le=600)] = 8.0  # at most 10 minutes: a portrait clip
+    seed: Seed = 0  # motion seed: the same seed gives the same clip
+    seconds: Annotated[float, Field(gt=0, le=600)] = 8.0  # length, seconds (at most 10 minutes: a portrait clip)
     fps: Annotated[float, Field(gt=0, le=120)] = 25.0
     jaw_drop: FaceShare = 0.12  # at a fully open mouth
     brow_lift: FaceShare = 0.06

@@ -9,7 +9,6 @@ or Ctrl-C skips the finished stages and continues training from the last checkpo
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from collections.abc import Callable
@@ -19,22 +18,29 @@ from typing import Annotated
 
 from pydantic import Field
 
-from .argtypes import add_device_option, positive_float, positive_int
-from .dataset import DEFAULT_EVAL_FRACTION
-from .errors import AvatarMavError, OutputError
-from .fileio import check_output_folder, folder_kind, mark_folder, read_json, remove_owned_folder, write_json
-from .model.field import MotionKind
+from ..avatar.model.field import MotionKind
+from ..avatar.runconfig import Preset, RunConfig
+from ..avatar.runfolder import CONFIG_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE
+from ..avatar.train import Trainer
+from ..capture.prepare import PrepareConfig, prepare_dataset
+from ..capture.preprocess import PreprocessConfig
+from ..capture.talking import TalkingConfig, write_talking_video
+from ..core.dataset import DEFAULT_EVAL_FRACTION
+from ..core.errors import AvatarMavError, OutputError
+from ..core.fileio import check_output_folder, folder_kind, mark_folder, read_json, remove_owned_folder, write_json
+from ..core.resources import resolve_device
+from ..core.validation import ImageSide, PositiveFloat, PositiveInt, Seed, config, differences
+from ..core.video import check_video_file
 from .pipelinefolder import (
-    DATA_DIR, DRIVER_DIR, DRIVER_VIDEO, INPUT_VIDEO, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state,
+    DATA_DIR,
+    DRIVER_DIR,
+    DRIVER_VIDEO,
+    INPUT_VIDEO,
+    PIPELINE_FOLDER,
+    RUN_DIR,
+    STATE_FILE,
+    read_state,
 )
-from .prepare import PrepareConfig, prepare_dataset
-from .preprocess import PreprocessConfig
-from .runfolder import CONFIG_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE
-from .resources import resolve_device
-from .runconfig import Preset, RunConfig
-from .train import Trainer
-from .validation import ImageSide, PositiveFloat, PositiveInt, Seed, config, differences
-from .video import check_video_file
 
 CPU_RENDER_WIDTH = 128  # default width of the rendered videos on a CPU: a frame costs seconds there
 SHARED_VIDEOS = Path("shared") / "data" / "videos"
@@ -53,27 +59,28 @@ class PipelineConfig:
 
     size: ImageSide = 512  # side of the head crop, px (preprocess --size)
     max_frames: PositiveInt | None = None  # use at most this many frames of the video
-    preset: Preset | None = None  # None: 'cpu' on a CPU, 'paper' on a GPU
-    motion: MotionKind | None = None
-    iterations: PositiveInt | None = None
-    rays: PositiveInt | None = None
+    preset: Preset | None = None  # training recipe; None: cpu on a CPU, paper on a GPU
+    motion: MotionKind | None = None  # motion model; None: the preset's
+    iterations: PositiveInt | None = None  # training iterations; None: the preset's
+    rays: PositiveInt | None = None  # rays per training iteration; None: the preset's
     max_minutes: PositiveFloat | None = None  # training budget, minutes
-    render_resolution: PositiveInt | None = None  # None: 128 px on a CPU, the training width on a GPU
-    samples: PositiveInt | None = None
-    self_frames: PositiveInt | None = None  # re-render at most this many held-out frames
-    orbit_views: PositiveInt = 48
+    # width of the rendered videos, px; None: CPU_RENDER_WIDTH on a CPU, the training width on a GPU
+    render_resolution: PositiveInt | None = None
+    samples: PositiveInt | None = None  # samples per ray when rendering; None: the run's
+    self_frames: PositiveInt | None = None  # re-render at most this many held-out frames; None: all
+    orbit_views: PositiveInt = 48  # frames of the yaw sweep
     orbit_yaw: Annotated[float, Field(ge=0, le=180)] = 20.0  # the clips turn less than 10 degrees: farther views blur
-    drive_video: str | None = None  # another video to drive the avatar with
+    drive_video: str | None = None  # also render the avatar driven by this video's expressions
     drive_frames: PositiveInt = 75  # frames of the driving video used
-    device: str = "auto"
+    device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
 
 
 @config
 class DemoConfig:
     """Settings of ``avatarmav demo``: the built-in clip and the pipeline run on it."""
 
-    seed: Seed = 0
-    seconds: Annotated[float, Field(gt=0, le=600)] = 8.0
+    seed: Seed = TalkingConfig.seed  # motion seed of the clip
+    seconds: Annotated[float, Field(gt=0, le=600)] = TalkingConfig.seconds  # length of the clip, seconds
     pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(size=256, max_minutes=8.0))
 
 
@@ -189,8 +196,8 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
 
     ``driver_name`` names the driving video in the report (default: its file name).
     """
-    from .evaluate import EvalConfig, evaluate_run
-    from .reenact import DriveConfig, RenderConfig, render_driven, render_orbit
+    from ..use.evaluate import EvalConfig, evaluate_run
+    from ..use.reenact import DriveConfig, OrbitConfig, render_driven, render_orbit
     from .report import write_report
 
     run_dir, renders = pipe.run_dir, pipe.run_dir / RENDERS_DIR
@@ -208,8 +215,8 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
                       DriveConfig(**common, side_by_side=True, max_frames=cfg.self_frames))))
     pipe.stage("render orbit", lambda: _record_render(
         run_dir, "orbit.mp4", f"Yaw sweep of +-{cfg.orbit_yaw:g} degrees, neutral expression",
-        render_orbit(run_dir, renders / "orbit.mp4", RenderConfig(**common), yaw_degrees=cfg.orbit_yaw,
-                     pitch_degrees=0.0, frames=cfg.orbit_views)))
+        render_orbit(run_dir, renders / "orbit.mp4", OrbitConfig(**common, yaw_degrees=cfg.orbit_yaw,
+                                                                 pitch_degrees=0.0, views=cfg.orbit_views))))
     if driver_video is not None:
         pipe.stage("render driven", lambda: _record_render(
             run_dir, "driven.mp4", f"Driven by {driver_name or driver_video.name}: driver | avatar",
@@ -253,7 +260,6 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), overwrite: bool = False,
     ``driver``: ``"auto"`` (a shared video when found, else the second synthetic motion), a video path, or None
     (the second synthetic motion).
     """
-    from .talking import TalkingConfig, write_talking_video
 
     out = Path(out)
     driver = find_shared_video() if driver == "auto" else driver
@@ -270,65 +276,3 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), overwrite: bool = False,
         pipe.stage("make the driver clip", lambda: {"frames": write_talking_video(
             driver, TalkingConfig(seed=cfg.seed + 1, seconds=cfg.pipeline.drive_frames / TalkingConfig.fps))})
     return run_stages(pipe, video, cfg.pipeline, Path(driver), name)
-
-
-# ---------------------------------------------------------------------------------------------- command line
-
-
-def add_pipeline_arguments(parser: argparse.ArgumentParser, defaults: PipelineConfig) -> None:
-    """The options ``avatarmav run`` and ``avatarmav demo`` share; defaults shown from ``defaults``."""
-    from .model import MOTION_KINDS
-    from .runconfig import PRESETS
-
-    budget = f"{defaults.max_minutes:g}" if defaults.max_minutes else "none"
-    parser.add_argument("--size", type=positive_int, default=defaults.size,
-                        help=f"side of the head crop, px (default: {defaults.size})")
-    parser.add_argument("--max-frames", type=positive_int, help="use at most this many frames of the video")
-    parser.add_argument("--preset", choices=sorted(PRESETS), help="training recipe (default: cpu on a CPU, paper "
-                        "on a GPU)")
-    parser.add_argument("--motion", choices=MOTION_KINDS, help="motion model (default: the preset's)")
-    parser.add_argument("--iterations", type=positive_int, help="training iterations (default: the preset's)")
-    parser.add_argument("--rays", type=positive_int, help="rays per iteration (default: the preset's)")
-    parser.add_argument("--max-minutes", type=positive_float, default=defaults.max_minutes,
-                        help=f"training budget in minutes (default: {budget})")
-    parser.add_argument("--render-resolution", type=positive_int, help=f"width of the rendered videos, px "
-                        f"(default: {CPU_RENDER_WIDTH} on a CPU, the training width on a GPU)")
-    parser.add_argument("--samples", type=positive_int, help="samples per ray when rendering (default: the run's)")
-    parser.add_argument("--self-frames", type=positive_int, help="re-render at most this many held-out frames "
-                        "(default: all)")
-    parser.add_argument("--orbit-views", type=positive_int, default=defaults.orbit_views,
-                        help=f"frames of the yaw sweep (default: {defaults.orbit_views})")
-    parser.add_argument("--drive-frames", type=positive_int, default=defaults.drive_frames,
-                        help=f"frames of the driving video to use (default: {defaults.drive_frames})")
-    add_device_option(parser)
-    parser.add_argument("--overwrite", action="store_true", help="start again in OUT, deleting what a previous "
-                        "run or demo left there (without it, the same command continues an unfinished OUT); an OUT "
-                        "holding anything else, or the video, is kept and the command refused (docs/safety.md)")
-
-
-def pipeline_config(args: argparse.Namespace, drive_video: str | None = None) -> PipelineConfig:
-    return PipelineConfig(
-        size=args.size, max_frames=args.max_frames, preset=args.preset, motion=args.motion,
-        iterations=args.iterations, rays=args.rays, max_minutes=args.max_minutes,
-        render_resolution=args.render_resolution, samples=args.samples, self_frames=args.self_frames,
-        orbit_views=args.orbit_views, drive_frames=args.drive_frames, device=args.device, drive_video=drive_video,
-    )
-
-
-def _finished(out: Path, summary: dict, started: float) -> int:
-    print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames. "
-          f"Open {out / REPORT_FILE} ({time.perf_counter() - started:.0f} s in this call)")
-    return 0
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    started = time.perf_counter()
-    cfg = pipeline_config(args, args.drive)
-    return _finished(Path(args.out), run_pipeline(Path(args.video), Path(args.out), cfg, args.overwrite), started)
-
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    started = time.perf_counter()
-    driver = {"auto": "auto", "synthetic": None}.get(args.drive, args.drive)
-    cfg = DemoConfig(seed=args.seed, seconds=args.seconds, pipeline=pipeline_config(args))
-    return _finished(Path(args.out), run_demo(Path(args.out), cfg, args.overwrite, driver), started)

@@ -22,12 +22,12 @@ import torch
 from pydantic import Field
 from tqdm import tqdm
 
-from .dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION, TrackedDataset, clip_boxes
-from .fileio import check_output_folder
-from .geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid, project
+from ..core.dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION, TrackedDataset, clip_boxes
+from ..core.fileio import check_output_folder
+from ..core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid, project
+from ..core.resources import require_memory, require_space
+from ..core.validation import FieldOfView, Fraction, ImageSide, Seed, config
 from .render import render_pixels
-from .resources import require_memory, require_space
-from .validation import FieldOfView, Fraction, ImageSide, Seed, config
 
 BBOX_MIN = (-1.2, -1.3, -1.2)
 BBOX_MAX = (1.2, 1.3, 1.2)
@@ -41,7 +41,7 @@ Degrees = Annotated[float, Field(ge=0, le=60)]
 class SynthConfig:
     """Settings of ``avatarmav synth``."""
 
-    frames: Annotated[int, Field(ge=1, le=100_000)] = 100
+    frames: Annotated[int, Field(ge=1, le=100_000)] = 100  # number of frames
     size: ImageSide = 128  # square image side, pixels
     expression_dim: Annotated[int, Field(ge=ACTIVE_COEFFICIENTS, le=1024)] = 32
     fov_degrees: FieldOfView = 30.0
@@ -51,7 +51,7 @@ class SynthConfig:
     max_pitch_degrees: Degrees = 10.0
     samples: Annotated[int, Field(ge=1, le=4096)] = 128  # ray-marching samples per ray for the ground truth
     fps: Annotated[float, Field(gt=0, le=1000)] = 25.0
-    seed: Seed = 0
+    seed: Seed = 0  # motion seed
     eval_fraction: Fraction = DEFAULT_EVAL_FRACTION
 
 
@@ -155,9 +155,9 @@ class AnalyticHead:
     def warp(self, points_can: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
         return torch.zeros_like(points_can)
 
-    def shade(self, warped_can: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
+    def shade(self, points_can: torch.Tensor, offsets: torch.Tensor, dirs_can: torch.Tensor, expression: torch.Tensor,
               ray_index: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        density, colour = scene_density_colour(warped_can, expression)
+        density, colour = scene_density_colour(points_can + offsets, expression)
         return colour, density
 
 

@@ -20,34 +20,33 @@ training resolution unless told otherwise (never above the dataset's own), with 
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, Literal
+from typing import Annotated, Iterable, Iterator, Literal
 
 import cv2
 import numpy as np
 import torch
 from PIL import Image
+from pydantic import Field
 from tqdm import tqdm
 
-from .argtypes import add_rendering_options, finite_float, positive_int
-from .dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
-from .errors import AvatarMavError, OutputError, RunError
-from .fidelity import fidelity_meter, summarise, summary_line
-from .fileio import atomic_path, check_output_file, require_writable
-from .geometry import HeadPose, Intrinsics, axis_angle_to_matrix
-from .model import AvatarField
-from .model.occupancy import OccupancyGrid
-from .render import render_image, require_render_memory, to_uint8
-from .resources import resolve_device
-from .runconfig import RunConfig
-from .runfolder import load_run
-from .tracking import FaceModel, expression_signals
-from .validation import PositiveInt, config
-from .video import write_video
+from ..avatar.model import AvatarField
+from ..avatar.model.occupancy import OccupancyGrid
+from ..avatar.render import render_image, require_render_memory, to_uint8
+from ..avatar.runconfig import RunConfig
+from ..avatar.runfolder import load_run
+from ..capture.tracking import FaceModel, expression_signals
+from ..core.dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
+from ..core.errors import AvatarMavError, OutputError, RunError
+from ..core.fileio import check_output_file, require_writable
+from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix
+from ..core.resources import resolve_device
+from ..core.validation import PositiveInt, config
+from ..core.video import write_video
+from .fidelity import fidelity_meter, summarise
 
 # Weight of the prior that keeps a transferred expression among the avatar's own (transfer_expressions),
 # relative to the mean squared norm of the avatar's basis vectors.
@@ -65,10 +64,10 @@ TRANSFER_CHUNK = 128  # driver frames fitted together: each holds E_a stepped sh
 class RenderConfig:
     """Settings shared by every render: output size, quality, device, extra PNGs."""
 
-    resolution: PositiveInt | None = None  # output width; None: the run's final training width
-    samples: PositiveInt | None = None  # samples per ray; None: the run's training samples
-    device: str = "auto"
-    png_dir: Path | None = None  # also write every frame as PNG here
+    resolution: PositiveInt | None = None  # image width in pixels; None: the run's final training width
+    samples: PositiveInt | None = None  # samples per ray; None: the run's
+    device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
+    png_dir: Path | None = None  # also write every frame as a PNG into this folder
     progress: bool = True
 
 
@@ -76,12 +75,39 @@ class RenderConfig:
 class DriveConfig(RenderConfig):
     """Settings of :func:`render_driven`."""
 
-    frames: Literal["eval", "all"] | None = None  # None: "eval" for self reenactment, "all" for another driver
-    head_motion: bool | None = None  # None: True for self reenactment (own poses), False for another driver
-    side_by_side: bool = False  # the driver's ground-truth frame on the left, resized to the render's size
+    # the driver's held-out frames or all of them; None: eval for self reenactment, all for another driver
+    frames: Literal["eval", "all"] | None = None
+    # apply the driver's head motion; None: yes for self reenactment, no (the avatar's mean pose) for another
+    head_motion: bool | None = None
+    side_by_side: bool = False  # the driver's frame on the left, resized to the render's size
     max_frames: PositiveInt | None = None  # render only the first this many of the selected frames
-    # measure how the render's eyes and mouth follow the driver's (fidelity.py), after the video is written
+    # measure how the render's eyes and mouth follow the driver's (docs/evaluation.md, "Expression fidelity")
     fidelity: bool = False
+
+
+Angle = Annotated[float, Field(ge=-180, le=180)]  # degrees: beyond a half turn the views repeat
+# an expression: 'neutral' (all coefficients zero) or a frame index of the avatar's dataset
+ExpressionName = Annotated[str, Field(pattern=r"^(neutral|[0-9]+)$")]
+
+
+@config
+class ViewConfig(RenderConfig):
+    """Settings of :func:`render_view`: one image from a free camera about the canonical origin, relative to
+    the avatar's mean pose (:func:`view_pose`)."""
+
+    yaw_degrees: Angle = 0.0  # yaw, degrees; positive shows the head's left side
+    pitch_degrees: Annotated[float, Field(ge=-90, le=90)] = 0.0  # pitch, degrees; positive looks from above
+    expression: ExpressionName = "neutral"  # 'neutral' or a frame index of the avatar's dataset
+
+
+@config
+class OrbitConfig(ViewConfig):
+    """Settings of :func:`render_orbit`: a loop of views sweeping around the head at one expression
+    (:func:`orbit_angles`)."""
+
+    yaw_degrees: Angle = 30.0  # yaw amplitude of the sweep, degrees
+    pitch_degrees: Annotated[float, Field(ge=-90, le=90)] = 10.0  # pitch amplitude of the nod, degrees
+    views: PositiveInt = 60  # frames of the loop
 
 
 # ---------------------------------------------------------------------------------------------- poses
@@ -163,7 +189,7 @@ def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.n
     neutral, ``d = driver.shape(theta) - driver.neutral``, scaled by the ratio of the face sizes (about 1: both
     models are in head units normalised by the face width): ``||B^T theta_a - d||^2`` with the avatar's basis
     ``B`` ``(E_a, 478 * 3)``. (2) The eyes' and the mouth's openness and the gaze
-    (:func:`~avatarmav.tracking.expression_signals`, ratios that compare across faces): the driver's change
+    (:func:`~avatarmav.capture.tracking.expression_signals`, ratios that compare across faces): the driver's change
     from its neutral is added to the avatar's neutral's, kept within the range the avatar's own video shows,
     and matched with the weight :data:`SIGNAL_WEIGHT` (relative to the landmark motion of a unit coefficient,
     at the avatar's neutral), by :data:`TRANSFER_STEPS` Gauss-Newton steps (:func:`_fit_frames`).
@@ -220,7 +246,7 @@ def _fit_frames(avatar: FaceModel, basis: np.ndarray, gram: np.ndarray, prior: t
 
 
 def _signals_and_jacobian(model: FaceModel, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`~avatarmav.tracking.expression_signals` of ``model.shape(theta)`` for ``(N, E)`` coefficients,
+    """:func:`~avatarmav.capture.tracking.expression_signals` of ``model.shape(theta)`` for ``(N, E)`` coefficients,
     ``(N, S)``, and their derivatives by each coefficient, ``(N, E, S)`` (forward differences)."""
     shapes = model.shape(theta)  # (N, 478, 3)
     signals = expression_signals(shapes)
@@ -278,8 +304,11 @@ class Avatar:
         return intr
 
     def expression(self, spec: str | int | torch.Tensor | None) -> torch.Tensor:
-        """``(E,)`` expression: None or ``"neutral"`` (zeros), a frame index of the avatar's dataset, or theta."""
+        """``(E,)`` expression: None or ``"neutral"`` (zeros), a frame index of the avatar's dataset (an int or
+        its digits), or theta."""
         dim = self.dataset.expression_dim
+        if isinstance(spec, str) and spec.isdigit():
+            spec = int(spec)
         if isinstance(spec, torch.Tensor):
             if spec.shape != (dim,):
                 raise AvatarMavError(f"an expression has {dim} coefficients, got shape {list(spec.shape)}")
@@ -328,12 +357,6 @@ def _write_frames(
             "out": str(out_path)}
 
 
-def _check_angles(yaw: float, pitch: float) -> None:
-    """Yaw within a half turn each way, pitch within a quarter (beyond, the views repeat or flip over)."""
-    if not (math.isfinite(yaw) and abs(yaw) <= 180 and math.isfinite(pitch) and abs(pitch) <= 90):
-        raise AvatarMavError(f"yaw must be within +-180 and pitch within +-90 degrees, got {yaw:g} and {pitch:g}")
-
-
 # ---------------------------------------------------------------------------------------------- driving
 
 
@@ -375,7 +398,7 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
 
     Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``, ``expressions`` (``own``, ``face models`` or
     ``passed through``) and ``head_motion``; with ``cfg.fidelity`` also ``fidelity``, the sequence measures
-    of :func:`~avatarmav.fidelity.summarise` of every render against its driving frame (another person's
+    of :func:`~avatarmav.use.fidelity.summarise` of every render against its driving frame (another person's
     landmarks are not the avatar's: the landmark error is left out then).
     """
     out_path = check_output_file(out_path, ".mp4")
@@ -415,7 +438,7 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
 
 
 def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool = True) -> dict:
-    """:func:`~avatarmav.fidelity.summarise` of ``(render, reference)`` uint8 image pairs; without
+    """:func:`~avatarmav.use.fidelity.summarise` of ``(render, reference)`` uint8 image pairs; without
     ``landmarks`` the landmark error is left out (a reference of another person)."""
     with fidelity_meter() as measure:
         measured = [measure(render, reference) for render, reference in pairs]
@@ -428,36 +451,25 @@ def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool
 # ---------------------------------------------------------------------------------------------- novel views
 
 
-def render_view(
-    run_dir: Path, yaw: float = 0.0, pitch: float = 0.0, expression: str | int | torch.Tensor | None = None,
-    resolution: int | None = None, device: str = "auto", samples: int | None = None,
-) -> torch.Tensor:
-    """``(H, W, 3)`` render from a free camera: yaw and pitch in degrees about the canonical origin, relative
-    to the mean pose (:func:`view_pose`); expression as :meth:`Avatar.expression`."""
-    _check_angles(yaw, pitch)
-    avatar = Avatar.load(run_dir, device, samples, progress=False)
-    pose = view_pose(avatar.mean_pose, yaw, pitch)
-    return avatar.render(avatar.intrinsics(resolution), pose, avatar.expression(expression))
+def render_view(run_dir: Path, cfg: ViewConfig = ViewConfig()) -> torch.Tensor:
+    """``(H, W, 3)`` render from a free camera (:class:`ViewConfig`)."""
+    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, progress=False)
+    pose = view_pose(avatar.mean_pose, cfg.yaw_degrees, cfg.pitch_degrees)
+    return avatar.render(avatar.intrinsics(cfg.resolution), pose, avatar.expression(cfg.expression))
 
 
-def render_orbit(
-    run_dir: Path, out_path: Path, cfg: RenderConfig = RenderConfig(), expression: str | int | None = None,
-    yaw_degrees: float = 30.0, pitch_degrees: float = 10.0, frames: int = 60,
-) -> dict:
-    """An mp4 of ``frames`` views sweeping around the head (:func:`orbit_angles`) at one expression, at the
+def render_orbit(run_dir: Path, out_path: Path, cfg: OrbitConfig = OrbitConfig()) -> dict:
+    """An mp4 of ``cfg.views`` views sweeping around the head (:func:`orbit_angles`) at one expression, at the
     avatar dataset's fps. Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``."""
     out_path = check_output_file(out_path, ".mp4")
-    if frames < 1:
-        raise AvatarMavError(f"an orbit needs at least one frame, got {frames}")
-    _check_angles(yaw_degrees, pitch_degrees)
     avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
-    theta = avatar.expression(expression)
+    theta = avatar.expression(cfg.expression)
     views = (
         (k, to_uint8(avatar.render(intr, view_pose(avatar.mean_pose, yaw, pitch), theta)))
-        for k, (yaw, pitch) in enumerate(orbit_angles(frames, yaw_degrees, pitch_degrees))
+        for k, (yaw, pitch) in enumerate(orbit_angles(cfg.views, cfg.yaw_degrees, cfg.pitch_degrees))
     )
-    return _write_frames(views, frames, out_path, avatar.dataset.fps, cfg)
+    return _write_frames(views, cfg.views, out_path, avatar.dataset.fps, cfg)
 
 
 def time_render(
@@ -478,95 +490,3 @@ def time_render(
             avatar.render(intr, avatar.mean_pose, theta)  # returns on the CPU: GPU work has finished
         timings[width] = round(1000 * (time.perf_counter() - start) / frames, 1)
     return timings
-
-
-# ---------------------------------------------------------------------------------------------- command line
-
-DRIVE_ONLY = ("frames", "head_motion", "side_by_side", "max_frames", "fidelity")
-ORBIT_ONLY = ("yaw", "pitch", "expression", "views")
-VIEW_ONLY = ("yaw", "pitch", "expression")  # --view: one free-camera image
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def add_render_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``avatarmav render``; drive-only and orbit-only options default to None so that
-    :func:`cmd_render` can tell which were given."""
-    parser.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
-    parser.add_argument("--drive", metavar="DATASET", help="tracked dataset to drive the avatar with (the run's "
-                        "own dataset: self reenactment)")
-    parser.add_argument("--orbit", action="store_true", help="render a camera sweep around the head instead")
-    parser.add_argument("--view", action="store_true", help="render one image from a free camera at --yaw and "
-                        "--pitch degrees (default 0: the mean pose) instead; --out must be a .png")
-    parser.add_argument("--out", required=True, metavar="OUT.mp4", help="video to write (a .png with --view)")
-    parser.add_argument("--frames", choices=("eval", "all"), help="with --drive: the held-out frames or all "
-                        "(default: eval for self reenactment, all for another dataset)")
-    parser.add_argument("--head-motion", action=argparse.BooleanOptionalAction, help="with --drive: apply the "
-                        "driver's head motion (default for self reenactment) or keep the avatar's mean pose")
-    parser.add_argument("--side-by-side", action="store_true", default=None, help="with --drive: the driver's "
-                        "frame on the left")
-    parser.add_argument("--max-frames", type=positive_int, help="with --drive: render only the first N of "
-                        "those frames")
-    parser.add_argument("--fidelity", action="store_true", default=None, help="with --drive: measure how the "
-                        "render's eyes and mouth follow the driver's (docs/evaluation.md, 'Expression fidelity')")
-    parser.add_argument("--yaw", type=finite_float, help="with --orbit: yaw amplitude (default: 30), with --view: yaw "
-                        "(default: 0), degrees; positive shows the head's left side")
-    parser.add_argument("--pitch", type=finite_float, help="with --orbit: pitch amplitude (default: 10), with --view: "
-                        "pitch (default: 0), degrees; positive looks from above")
-    parser.add_argument("--expression", help="with --orbit or --view: 'neutral' (default) or a frame index of the "
-                        "avatar's dataset")
-    parser.add_argument("--views", type=positive_int, help="with --orbit: number of frames (default: 60)")
-    parser.add_argument("--png-dir", metavar="DIR", help="also write every frame as a PNG into DIR")
-    add_rendering_options(parser)
-
-
-def _cmd_view(args: argparse.Namespace) -> int:
-    out = check_output_file(Path(args.out), ".png")
-    if args.png_dir is not None:
-        raise AvatarMavError("--png-dir cannot be used with --view (--out is the PNG)")
-    image = render_view(Path(args.run), args.yaw or 0.0, args.pitch or 0.0, _orbit_expression(args.expression),
-                        args.resolution, args.device, args.samples)
-    with atomic_path(out) as tmp:
-        Image.fromarray(to_uint8(image)).save(tmp, format="PNG")
-    print(f"wrote {out} ({image.shape[1]}x{image.shape[0]} px, yaw {args.yaw or 0.0:g}, pitch {args.pitch or 0.0:g})")
-    return 0
-
-
-def _orbit_expression(text: str | None) -> str | int | None:
-    if text is None or text == "neutral":
-        return text
-    if text.isdigit():
-        return int(text)
-    raise AvatarMavError(f"--expression must be 'neutral' or a frame index, got {text!r}")
-
-
-def cmd_render(args: argparse.Namespace) -> int:
-    modes = [flag for flag, on in (("--drive", args.drive is not None), ("--orbit", args.orbit), ("--view", args.view))
-             if on]
-    if len(modes) != 1:
-        raise AvatarMavError("give exactly one of --drive DATASET, --orbit and --view")
-    allowed = {"--drive": DRIVE_ONLY, "--orbit": ORBIT_ONLY, "--view": VIEW_ONLY}[modes[0]]
-    given = [_flag(name) for name in DRIVE_ONLY + ORBIT_ONLY if name not in allowed and getattr(args, name) is not None]
-    if given:
-        raise AvatarMavError(f"{', '.join(given)} cannot be used with {modes[0]}")
-    if args.view:
-        return _cmd_view(args)
-    common = {"resolution": args.resolution, "samples": args.samples, "device": args.device,
-              "png_dir": None if args.png_dir is None else Path(args.png_dir)}
-    if args.orbit:
-        report = render_orbit(
-            Path(args.run), Path(args.out), RenderConfig(**common), expression=_orbit_expression(args.expression),
-            yaw_degrees=30.0 if args.yaw is None else args.yaw,
-            pitch_degrees=10.0 if args.pitch is None else args.pitch, frames=args.views or 60,
-        )
-    else:
-        cfg = DriveConfig(**common, frames=args.frames, head_motion=args.head_motion,
-                          side_by_side=bool(args.side_by_side), max_frames=args.max_frames,
-                          fidelity=bool(args.fidelity))
-        report = render_driven(Path(args.run), Path(args.drive), Path(args.out), cfg)
-    print(f"wrote {report['frames']} frames to {report['out']} ({report['ms_per_frame']:.0f} ms per frame)")
-    if "fidelity" in report:
-        print(summary_line(report["fidelity"]))
-    return 0

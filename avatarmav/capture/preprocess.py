@@ -25,11 +25,9 @@ import cv2
 import numpy as np
 from pydantic import Field
 
-from .errors import PreprocessError
-from .facemesh import CHIN, FOREHEAD, JAW_ANGLES, quiet_native_logs
-from .validation import ImageSide, NonNegativeInt, PositiveInt, Probability, config
-
-
+from ..core.errors import PreprocessError
+from ..core.facemesh import CHIN, FOREHEAD, JAW_ANGLES, quiet_native_logs
+from ..core.validation import ImageSide, NonNegativeInt, PositiveInt, Probability, config
 
 Growth = Annotated[float, Field(ge=0, le=10)]  # of a face's height or width
 Share = Annotated[float, Field(ge=0, le=1)]  # of the crop side, or of the matte's range
@@ -62,11 +60,11 @@ class PreprocessConfig:
     ``min_face_frames``: fewer frames with a face than this is an error.
     """
 
-    size: ImageSide = 512
-    start: NonNegativeInt = 0
-    stop: PositiveInt | None = None
-    stride: PositiveInt = 1
-    max_frames: PositiveInt | None = None
+    size: ImageSide = 512  # side of the square head crop, px
+    start: NonNegativeInt = 0  # first frame to use
+    stop: PositiveInt | None = None  # frame to stop before; None: the end
+    stride: PositiveInt = 1  # use every N-th frame
+    max_frames: PositiveInt | None = None  # use at most this many frames
     detect_width: Annotated[int, Field(ge=64, le=4096)] = 640
     min_detection_confidence: Probability = 0.5
     head_top: Growth = 0.6

@@ -1,6 +1,6 @@
 """Training an avatar on a tracked dataset (paper section 3.2 and 4.1), resumable and crash-safe.
 
-What it trains from is a :class:`~avatarmav.runconfig.RunConfig`; what it writes (config, checkpoints, metrics,
+What it trains from is a :class:`~avatarmav.avatar.runconfig.RunConfig`; what it writes (config, checkpoints, metrics,
 previews) goes into a run folder through runfolder.py, which also reads it back, checked, for a resume.
 """
 
@@ -17,22 +17,34 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from .dataset import TrackedDataset, load_dataset
-from .errors import DatasetError, RunError
-from .fileio import atomic_path, check_output_folder, first_line
-from .geometry import pixel_grid
-from .metrics import mse, psnr, spread
+from ..core.dataset import TrackedDataset, load_dataset
+from ..core.errors import DatasetError, RunError
+from ..core.fileio import atomic_path, check_output_folder, first_line
+from ..core.geometry import pixel_grid
+from ..core.metrics import mse, psnr, spread
+from ..core.resources import require_memory, require_space
 from .model import AvatarField
 from .model.field import sample_bytes, state_bytes
 from .model.occupancy import CHUNK as REFRESH_CHUNK
 from .model.occupancy import OccupancyGrid, grid_bytes
 from .render import Rays, frame_rays, render_pixels, render_rays, to_uint8
-from .resources import require_memory, require_space
 from .runconfig import RunConfig, TrainConfig
 from .runfolder import (
-    CHECKPOINT_FILE, CONFIG_FILE, PREVIEWS_DIR, RUN_FOLDER, append_metrics, check_expression_dim,
-    create_run_folder, load_checkpoint, load_model_state, load_run_config, load_run_dataset, read_metrics,
-    rewrite_metrics, save_checkpoint, write_run_config,
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    PREVIEWS_DIR,
+    RUN_FOLDER,
+    append_metrics,
+    check_expression_dim,
+    create_run_folder,
+    load_checkpoint,
+    load_model_state,
+    load_run_config,
+    load_run_dataset,
+    read_metrics,
+    rewrite_metrics,
+    save_checkpoint,
+    write_run_config,
 )
 
 
@@ -90,7 +102,7 @@ def ray_chunk(cfg: TrainConfig, device: torch.device) -> int:
 
 def training_memory(config: RunConfig, dataset: TrackedDataset, device: torch.device) -> tuple[int, int]:
     """Bytes training needs besides the loaded dataset: ``(on the device, in RAM)``. On the device: a pass of
-    ray samples (:func:`~avatarmav.model.field.sample_bytes`, with nothing skipped, as in the first steps) or
+    ray samples (:func:`~avatarmav.avatar.model.field.sample_bytes`, with nothing skipped, as in the first steps) or
     an occupancy refresh, the parameters with their gradients and Adam's moments, the grid buffers and a
     batch's rays; in RAM: the dataset's frames resized to the training widths."""
     cfg = config.train

@@ -4,7 +4,7 @@ Stage configs are dataclasses made with :func:`config`: pydantic checks every fi
 the command line, from code, by ``dataclasses.replace``) and when one is read from a file
 (:func:`parse_json`). Types are strict (``"2"`` is not a number, ``true`` is not 1), floats must be finite,
 bounds are declared on the fields (``Annotated[int, Field(ge=1)]``), unknown keys are refused, and cross-field
-rules live in ``__post_init__``. A failure is a :class:`~avatarmav.errors.ConfigError` naming the field, the
+rules live in ``__post_init__``. A failure is a :class:`~avatarmav.core.errors.ConfigError` naming the field, the
 value and the rule. What the tracked dataset holds is checked by its loader (dataset.py) in the same spirit.
 """
 

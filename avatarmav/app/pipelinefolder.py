@@ -19,11 +19,11 @@ from pathlib import Path
 from pydantic import with_config
 from typing_extensions import TypedDict
 
-from .dataset import DATASET_FOLDER
-from .errors import AvatarMavError
-from .fileio import FolderKind, read_file
-from .runfolder import REPORT_FILE, RUN_FOLDER
-from .validation import STRICT, NonNegativeFloat, parse_json
+from ..avatar.runfolder import REPORT_FILE, RUN_FOLDER
+from ..core.dataset import DATASET_FOLDER
+from ..core.errors import AvatarMavError
+from ..core.fileio import FolderKind, read_file
+from ..core.validation import STRICT, NonNegativeFloat, parse_json
 
 STATE_FILE = "pipeline.json"
 INPUT_VIDEO, DRIVER_VIDEO = "input.mp4", "driver.mp4"  # the demo's clips

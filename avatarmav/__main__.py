@@ -1,0 +1,7 @@
+"""``python -m avatarmav``: the command line (app/cli.py)."""
+
+import sys
+
+from .app.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""The app around the stages: the command line, the one-command pipeline and the report."""

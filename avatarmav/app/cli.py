@@ -1,0 +1,380 @@
+"""The ``avatarmav`` command line. Each subcommand is one stage; stages talk through files (docs/).
+
+The flags of the stages' settings are generated from their config dataclasses (options.py): a flag's help is
+its field's comment, its default the config's, and the config checks its value. What no config holds (the
+folders, ``--overwrite``, ``--resume``, ``--max-minutes``) is written here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from .. import __version__
+from ..avatar.model import ModelConfig
+from ..avatar.runconfig import DEFAULT_PRESET, RunConfig, TrainConfig
+from ..avatar.synth import SynthConfig
+from ..capture.prepare import PrepareConfig
+from ..capture.preprocess import PreprocessConfig
+from ..capture.talking import TalkingConfig
+from ..capture.tracking import TrackingConfig
+from ..core.errors import AvatarMavError
+from ..core.fileio import check_output_file
+from ..use.evaluate import EvalConfig
+from ..use.reenact import DriveConfig, OrbitConfig, RenderConfig, ViewConfig
+from .options import ConfigOptions, positive_float
+from .pipeline import CPU_RENDER_WIDTH, DemoConfig, PipelineConfig
+
+EXIT_USER_ERROR = 2
+OVERWRITE_HELP = ("replace OUT if avatarmav made it as a dataset; a folder holding anything else (the input video "
+                  "too) is kept and the command refused (docs/safety.md)")
+OUT_OF_MEMORY = "out of memory: lower --samples, --rays or --resolution, or use a machine with more memory"
+
+# ---------------------------------------------------------------------------------------------- the flags
+SYNTH = ConfigOptions(SynthConfig, ("frames", "size", "seed"))
+CLIP = ConfigOptions(TalkingConfig, ("seed", "seconds"))
+IMAGE = ConfigOptions(PreprocessConfig, ("size", "start", "stop", "stride", "max_frames"))
+TRACKING = ConfigOptions(TrackingConfig, ("fov_degrees",), flags={"fov_degrees": "--fov"})
+PREPARE = ConfigOptions(PrepareConfig, ("eval_fraction", "overlay_video"))
+PRESET = ConfigOptions(RunConfig, ("preset",), defaults={"preset": DEFAULT_PRESET})
+MODEL = ConfigOptions(ModelConfig, ("motion", "mlp_precision"), flags={"mlp_precision": "--precision"},
+                      defaults={"motion": "the preset's"})
+TRAIN = ConfigOptions(
+    TrainConfig, ("iterations", "rays_per_batch", "samples_per_ray", "seed", "checkpoint_every"),
+    flags={"rays_per_batch": "--rays", "samples_per_ray": "--samples"},
+    defaults={"iterations": "the preset's; with --resume, extends the run", "rays_per_batch": "the preset's",
+              "samples_per_ray": "the preset's", "checkpoint_every": "the preset's"},
+)
+DEVICE = ConfigOptions(RenderConfig, ("device",))
+EVAL = ConfigOptions(EvalConfig, ("resolution", "samples", "device", "fidelity"))
+RENDER = ConfigOptions(RenderConfig, ("resolution", "samples", "device", "png_dir"))
+DRIVE = ConfigOptions(DriveConfig, ("frames", "head_motion", "side_by_side", "max_frames", "fidelity"))
+ANGLES = {"yaw_degrees": "--yaw", "pitch_degrees": "--pitch"}
+ORBIT = ConfigOptions(OrbitConfig, ("yaw_degrees", "pitch_degrees", "expression", "views"), flags=ANGLES, defaults={
+    name: f"{getattr(OrbitConfig, name):g} with --orbit, {getattr(ViewConfig, name):g} with --view" for name in ANGLES})
+VIEW = ConfigOptions(ViewConfig, ("yaw_degrees", "pitch_degrees", "expression"), flags=ANGLES)
+PIPELINE_FIELDS = ("size", "max_frames", "preset", "motion", "iterations", "rays", "max_minutes", "render_resolution",
+                   "samples", "self_frames", "orbit_views", "drive_frames", "device")
+RENDER_WIDTH = {"render_resolution": f"{CPU_RENDER_WIDTH} on a CPU, the training width on a GPU"}
+RUN = ConfigOptions(PipelineConfig, (*PIPELINE_FIELDS, "drive_video"), flags={"drive_video": "--drive"},
+                    defaults=RENDER_WIDTH)
+DEMO = ConfigOptions(DemoConfig, ("seed", "seconds"))
+DEMO_PIPELINE = ConfigOptions(PipelineConfig, PIPELINE_FIELDS, defaults=RENDER_WIDTH, base=DemoConfig().pipeline)
+
+
+# ---------------------------------------------------------------------------------------------- the commands
+def cmd_synth(args: argparse.Namespace) -> int:
+    from ..avatar.synth import write_synthetic_dataset
+
+    cfg = SYNTH.build(args)
+    write_synthetic_dataset(cfg, Path(args.out), overwrite=args.overwrite)
+    print(f"wrote a synthetic dataset of {cfg.frames} frames at {cfg.size}x{cfg.size} px to {args.out}")
+    return 0
+
+
+def cmd_clip(args: argparse.Namespace) -> int:
+    from ..capture.talking import write_talking_video
+
+    cfg = CLIP.build(args)
+    frames = write_talking_video(check_output_file(Path(args.out), ".mp4"), cfg)
+    print(f"wrote {frames} frames ({cfg.seconds:g} s at {cfg.fps:g} fps) to {args.out}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    print(f"wrote {write_report(Path(args.run), Path(args.out) if args.out else None)}")
+    return 0
+
+
+def cmd_preprocess(args: argparse.Namespace) -> int:
+    from ..capture.prepare import prepare_dataset
+
+    cfg = PREPARE.build(args, image=IMAGE.build(args), tracking=TRACKING.build(args))
+    report = prepare_dataset(Path(args.video), Path(args.out), cfg, overwrite=args.overwrite)
+    err = report["reprojection_px"]
+    print(
+        f"wrote {report['frames_kept']} of {report['frames_in']} frames to {args.out} in "
+        f"{report['seconds']['total']:.1f} s; reprojection error median {err['median']:.2f} px, "
+        f"95th percentile {err['p95']:.2f} px. Check {args.out}/contact_sheet.png"
+    )
+    if report["dropped"]:
+        print(f"dropped {len(report['dropped'])} frame(s) without a usable face: see {args.out}/report.json")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from ..avatar.train import Trainer
+    from ..core.errors import ConfigError
+    from ..core.resources import resolve_device
+
+    device = resolve_device(DEVICE.build(args).device)
+    preset, model, train = PRESET.given(args), MODEL.given(args), TRAIN.given(args)
+    iterations = train.pop("iterations", None)
+    if args.resume:
+        given = [option.flag(name) for option, values in ((PRESET, preset), (MODEL, model), (TRAIN, train))
+                 for name in values]
+        if given:
+            raise AvatarMavError(f"--resume continues a run with its saved settings; drop {', '.join(given)}")
+        if args.dataset is not None:
+            raise AvatarMavError("--resume takes only the RUN folder: the dataset is read from its config.json")
+        trainer = Trainer.resume(Path(args.run), device, iterations=iterations)
+        print(f"resuming {args.run} at step {trainer.step}")
+    else:
+        if args.dataset is None:
+            raise AvatarMavError("give a DATASET folder to train on (or --resume to continue a run)")
+        try:
+            config = RunConfig.from_preset(Path(args.dataset), preset.get("preset", DEFAULT_PRESET),
+                                           model.get("motion"), model.get("mlp_precision"), iterations=iterations,
+                                           **train)
+        except ConfigError as exc:
+            raise ConfigError(TRAIN.rename(str(exc), [*train, "iterations"])) from None
+        trainer = Trainer.create(Path(args.dataset), Path(args.run), config, device)
+    reason = trainer.train(max_minutes=args.max_minutes)
+    messages = {
+        "done": f"finished {trainer.step} iterations",
+        "budget": f"stopped at the {args.max_minutes}-minute budget after step {trainer.step}; continue with --resume",
+        "interrupted": f"interrupted at step {trainer.step}; continue with --resume",
+    }
+    print(f"{messages[reason]}. Run folder: {args.run}")
+    return 130 if reason == "interrupted" else 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE
+    from ..use.evaluate import evaluate_run
+    from ..use.fidelity import summary_line
+
+    s = evaluate_run(Path(args.run), EVAL.build(args))
+    lpips_text = f"{s['lpips']:.4f}" if s["lpips"] is not None else f"unavailable ({s['lpips_unavailable']})"
+    print(
+        f"PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}, MSE {s['mse']:.5f}, LPIPS {lpips_text} on {s['frames']} "
+        f"held-out frames at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
+        f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE})"
+    )
+    if "eye_corr" in s:
+        print(summary_line(s))
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from ..use.fidelity import summary_line
+    from ..use.reenact import render_driven, render_orbit
+
+    modes = [flag for flag, on in (("--drive", args.drive is not None), ("--orbit", args.orbit), ("--view", args.view))
+             if on]
+    if len(modes) != 1:
+        raise AvatarMavError("give exactly one of --drive DATASET, --orbit and --view")
+    mode = modes[0]
+    allowed = {"--drive": DRIVE, "--orbit": ORBIT, "--view": VIEW}[mode]
+    given = [option.flag(name) for option in (DRIVE, ORBIT) for name in option.given(args)
+             if name not in allowed.given(args)]
+    if given:
+        raise AvatarMavError(f"{', '.join(dict.fromkeys(given))} cannot be used with {mode}")
+    render = RENDER.given(args)
+    if mode == "--view":
+        return _render_view(args, render)
+    if mode == "--orbit":
+        report = render_orbit(Path(args.run), Path(args.out), ORBIT.build(args, **render))
+    else:
+        report = render_driven(Path(args.run), Path(args.drive), Path(args.out), DRIVE.build(args, **render))
+    print(f"wrote {report['frames']} frames to {report['out']} ({report['ms_per_frame']:.0f} ms per frame)")
+    if "fidelity" in report:
+        print(summary_line(report["fidelity"]))
+    return 0
+
+
+def _render_view(args: argparse.Namespace, render: dict) -> int:
+    from PIL import Image
+
+    from ..avatar.render import to_uint8
+    from ..core.fileio import atomic_path
+    from ..use.reenact import render_view
+
+    out = check_output_file(Path(args.out), ".png")
+    if "png_dir" in render:
+        raise AvatarMavError("--png-dir cannot be used with --view (--out is the PNG)")
+    cfg = VIEW.build(args, **render)
+    image = render_view(Path(args.run), cfg)
+    with atomic_path(out) as tmp:
+        Image.fromarray(to_uint8(image)).save(tmp, format="PNG")
+    print(f"wrote {out} ({image.shape[1]}x{image.shape[0]} px, yaw {cfg.yaw_degrees:g}, pitch {cfg.pitch_degrees:g})")
+    return 0
+
+
+def _finished(out: Path, summary: dict, started: float) -> int:
+    from ..avatar.runfolder import REPORT_FILE
+
+    print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames. "
+          f"Open {out / REPORT_FILE} ({time.perf_counter() - started:.0f} s in this call)")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .pipeline import run_pipeline
+
+    started = time.perf_counter()
+    return _finished(Path(args.out), run_pipeline(Path(args.video), Path(args.out), RUN.build(args), args.overwrite),
+                     started)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .pipeline import run_demo
+
+    started = time.perf_counter()
+    driver = {"auto": "auto", "synthetic": None}.get(args.drive, args.drive)
+    cfg = DEMO.build(args, pipeline=DEMO_PIPELINE.build(args))
+    return _finished(Path(args.out), run_demo(Path(args.out), cfg, args.overwrite, driver), started)
+
+
+# ---------------------------------------------------------------------------------------------- the parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="avatarmav",
+        description="Fast 3D head avatars from a monocular portrait video (AvatarMAV: motion-aware neural voxels).",
+        epilog="typical use:\n"
+        "  avatarmav demo demo                           # the whole tool on a built-in clip: open demo/report.html\n"
+        "  avatarmav run my_video.mp4 my_avatar          # the same on your own video\n"
+        "or stage by stage:\n"
+        "  avatarmav preprocess my_video.mp4 my_data     # video -> tracked dataset (check my_data/contact_sheet.png)\n"
+        "  avatarmav train my_data my_run --preset cpu   # about 2 minutes on 2 CPU cores\n"
+        "  avatarmav eval my_run                         # PSNR / SSIM on the held-out frames\n"
+        "  avatarmav render my_run --orbit --out orbit.mp4\n"
+        "'avatarmav COMMAND --help' explains each command.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"avatarmav {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    def command(name: str, func, help: str, description: str, *options: ConfigOptions) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=description)
+        p.set_defaults(func=func)
+        for option in options:
+            option.add_to(p)
+        return p
+
+    p = command("demo", cmd_demo, "the whole tool on a built-in talking clip, no input needed (start here)",
+                "Make a talking clip of scikit-image's astronaut photograph, preprocess it, train an avatar (cpu "
+                "preset: at most 8 minutes of training on a CPU), evaluate it, render a self reenactment, a yaw sweep "
+                "and the avatar driven by a second motion, and write OUT/report.html. About 5 minutes on 2 CPU "
+                "cores. Run the same command again to continue after a stop (docs/pipeline.md).", DEMO, DEMO_PIPELINE)
+    p.add_argument("out", metavar="OUT", help="folder to create")
+    p.add_argument("--drive", default="auto", metavar="VIDEO", help="video whose expressions drive the avatar: a "
+                   "path, 'synthetic' (a second synthetic motion) or 'auto' (default: a video of "
+                   "../shared/data/videos when there is one, else synthetic)")
+    _add_pipeline_overwrite(p)
+
+    p = command("run", cmd_run, "your video -> avatar, evaluation, rendered videos and an HTML report, in one command",
+                "preprocess + train + eval + render + report into OUT: OUT/data (tracked dataset), OUT/run (the "
+                "avatar, eval/ and renders/), OUT/report.html with the timings of every stage. Run the same command "
+                "again to continue after a stop (docs/pipeline.md).", RUN)
+    p.add_argument("video", metavar="VIDEO", help="portrait video (mp4, mov, webm, ...)")
+    p.add_argument("out", metavar="OUT", help="folder to create")
+    _add_pipeline_overwrite(p)
+
+    p = command("synth", cmd_synth, "write a synthetic tracked dataset with known ground truth",
+                "Render a small analytic head whose jaw, brows, eyes and cheeks move with the first four expression "
+                "coefficients, from a fixed camera, into the tracked-dataset format (docs/dataset-format.md).", SYNTH)
+    p.add_argument("out", metavar="OUT", help="dataset folder to create")
+    p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
+
+    p = command("preprocess", cmd_preprocess,
+                "turn a portrait video into a tracked dataset (offline, no face-model licence)",
+                "Decode VIDEO, crop the head, matte it (background and body removed, white background), detect 478 "
+                "face landmarks, build a person-specific face model and track head pose and 32 expression "
+                "coefficients per frame. OUT gets the tracked dataset plus report.json, contact_sheet.png and "
+                "overlay.mp4 for a check at a glance (docs/preprocessing.md). OUT appears only once complete.",
+                IMAGE, TRACKING, PREPARE)
+    p.add_argument("video", metavar="VIDEO", help="input video (mp4, mov, avi, webm, ...)")
+    p.add_argument("out", metavar="OUT", help="dataset folder to create")
+    p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
+
+    p = command("train", cmd_train, "train an avatar on a tracked dataset",
+                "Train motion-aware neural voxels on a tracked dataset. The run folder keeps config.json, "
+                "checkpoint.pt, metrics.jsonl and previews/; training can be stopped at any time and continued with "
+                "--resume (docs/training.md).", PRESET, MODEL, TRAIN, DEVICE)
+    p.add_argument("dataset", metavar="DATASET", nargs="?", help="tracked dataset folder (omit with --resume)")
+    p.add_argument("run", metavar="RUN", help="run folder to create (or to continue with --resume)")
+    p.add_argument("--max-minutes", type=positive_float, metavar="X",
+                   help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
+
+    p = command("eval", cmd_eval, "score a trained run on its dataset's held-out frames (PSNR, SSIM, MSE, LPIPS)",
+                "Render every held-out frame of RUN's dataset and write RUN/eval/: frames.csv, summary.json and "
+                "comparison.png (ground truth | render | error map). LPIPS is reported only when its network "
+                "weights are already on the machine (nothing is downloaded). See docs/evaluation.md.", EVAL)
+    p.add_argument("run", metavar="RUN", help="trained run folder (its config.json names the dataset)")
+
+    p = command("render", cmd_render,
+                "render a trained avatar driven by a tracked sequence, or orbiting around the head",
+                "--drive DATASET: render RUN along a tracked sequence: its own held-out frames (self reenactment) or "
+                "another person's preprocessed video (cross-identity: expressions transferred through the two face "
+                "models, head motion optional). --orbit: a yaw/pitch sweep around the head at one expression. "
+                "--view: one image from a free camera. Options marked 'with --drive' or 'with --orbit' belong to that "
+                "mode. See docs/rendering.md.", RENDER)
+    p.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
+    p.add_argument("--drive", metavar="DATASET", help="tracked dataset to drive the avatar with (the run's own "
+                   "dataset: self reenactment)")
+    p.add_argument("--orbit", action="store_true", help="render a camera sweep around the head instead")
+    p.add_argument("--view", action="store_true", help="render one image from a free camera at --yaw and --pitch "
+                   "instead; --out must be a .png")
+    p.add_argument("--out", required=True, metavar="OUT.mp4", help="video to write (a .png with --view)")
+    for title, options in (("with --drive", DRIVE), ("with --orbit or --view", ORBIT)):
+        options.add_to(p.add_argument_group(title))
+
+    p = command("report", cmd_report, "write a self-contained HTML report of a run",
+                "One HTML file with everything known about RUN: input stills, matte and tracking overlay, the "
+                "training curve (PSNR against seconds), the eval table and comparison grid, and the videos in "
+                "RUN/renders/, all embedded (docs/pipeline.md).")
+    p.add_argument("run", metavar="RUN", help="run folder")
+    p.add_argument("--out", metavar="REPORT.html", help="file to write (default: RUN/report.html)")
+
+    p = command("clip", cmd_clip, "write the built-in talking-astronaut clip (the demo's input) as an mp4",
+                "Animate scikit-image's astronaut photograph (public domain) into a talking clip by landmark-driven "
+                "warping: speech-like mouth, blinks, brow raises, a smile, small head turns and nods. The same seed "
+                "gives the same clip.", CLIP)
+    p.add_argument("out", metavar="OUT.mp4", help="video to write")
+    return parser
+
+
+def _add_pipeline_overwrite(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--overwrite", action="store_true", help="start again in OUT, deleting what a previous run or "
+                   "demo left there (without it, the same command continues an unfinished OUT); an OUT holding "
+                   "anything else, or the video, is kept and the command refused (docs/safety.md)")
+
+
+def _error(message: str) -> int:
+    print(f"avatarmav: error: {message}", file=sys.stderr)
+    return EXIT_USER_ERROR
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except AvatarMavError as exc:
+        print(f"avatarmav: error: {exc}", file=sys.stderr)
+        return getattr(exc, "exit_code", EXIT_USER_ERROR)
+    except KeyboardInterrupt:
+        print("avatarmav: interrupted", file=sys.stderr)
+        return 130
+    # What the machine refuses while the work runs (the checks before it estimate, they cannot foresee all):
+    # the work written so far is kept (atomic writes), and the user gets one line, not a traceback.
+    except OSError as exc:
+        where = f": {exc.filename}" if exc.filename else ""
+        return _error(f"{exc.strerror or exc}{where}")
+    except (MemoryError, torch.OutOfMemoryError):
+        return _error(OUT_OF_MEMORY)
+    except RuntimeError as exc:
+        if "can't allocate memory" not in str(exc):  # PyTorch's CPU allocator; anything else is a bug: show it
+            raise
+        return _error(OUT_OF_MEMORY)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Use an avatar: evaluation, reenactment and novel views, expression fidelity."""
