@@ -49,7 +49,7 @@ from avatarmav.core.metrics import mse, psnr
 
 ROOT = Path(__file__).resolve().parents[1]
 VIDEO = ROOT.parent / "shared" / "data" / "videos" / "mt_wojtek.mp4"
-NEVER = 10**9
+NEVER = 10**8  # steps: more than any budget reaches (the most TrainConfig takes)
 # The plain reference: the reference kernels, in blocks per CPU thread as the core issue's version had them.
 PLAIN = replace(REFERENCE, layout="auto")
 # each preset's motion variant (avatarmav.avatar.runconfig.PRESET_MODELS), with 16^3 motion grids in both versions
@@ -69,7 +69,7 @@ def prepare(dataset: Path | None, tmp: Path) -> Path:
 def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: torch.device, variant: str) -> Trainer:
     plain = variant == "plain"
     train = replace(PRESETS[preset], iterations=NEVER, eval_every=NEVER, preview_every=NEVER,
-                    checkpoint_every=NEVER, checkpoint_minutes=NEVER, resolution_schedule=((0, 256),),
+                    checkpoint_every=NEVER, checkpoint_minutes=1e6, resolution_schedule=((0, 256),),
                     occupancy=None if plain else OccupancyConfig())
     model = ModelConfig(motion=motion, mlp_precision="float32" if plain else "auto")
     config = RunConfig(dataset=str(dataset), preset=preset, model=model, train=train)

@@ -60,9 +60,9 @@ class Kernels:
 
     ``layout``: ``auto`` puts the samples in one block per CPU thread (PyTorch's CPU ``grid_sample``
     parallelises over blocks only), ``flat`` in one block. ``interpolation``: :data:`~.grids.INTERPOLATIONS`.
-    ``mlp``: ``fast`` adds the inputs a ray or a frame shares as biases, runs the products in the model's
-    ``mlp_precision`` and encodes by the double-angle formulas; ``reference`` concatenates every sample's
-    encoded inputs and runs ``nn.Linear`` in float32.
+    ``mlp``: ``fast`` runs the products in the model's ``mlp_precision``, padded to reused sizes, encodes by the
+    double-angle formulas into the products' input and gathers a sample's ray part by index as table rows;
+    ``reference`` is the same function in float32 with PyTorch's plain operations and autograd.
     """
 
     layout: Layout = "auto"
@@ -226,21 +226,23 @@ class MLP(nn.Module):
 
     def reference(self, x: torch.Tensor, ray_input: torch.Tensor | None = None, cond: torch.Tensor | None = None,
                   ray_index: torch.Tensor | None = None) -> torch.Tensor:
-        """:meth:`forward` written plainly, in float32: every sample's encoded input, its ray's and the
-        frame's concatenated, through ``nn.Linear`` layers."""
+        """:meth:`forward` written plainly, in float32 with PyTorch's own autograd (the core issue's MLP): the
+        first layer's product split by its inputs, the part of a ray's (or the frame's) shared input computed
+        once and added to each of its samples."""
+        first, d, r = self.layers[0], self.in_dim, self.ray_dim
         blocks, _, n = x.shape
-        inputs = [reference_encoding(x.float(), self.n_freqs)]
-        if ray_input is not None:
-            rays = reference_encoding(ray_input.float(), self.n_freqs)
-            if ray_index is not None:
-                rays = rays[0][:, ray_index.reshape(-1)].view(-1, blocks, n).transpose(0, 1)
-            inputs.append(rays.repeat_interleave(n // rays.shape[2], dim=2))
+        h = torch.matmul(first.weight[:, :d], reference_encoding(x.float(), self.n_freqs)) + first.bias[:, None]
         if cond is not None:
-            inputs.append(cond.float()[None, :, None].expand(blocks, -1, n))
-        h = torch.cat(inputs, dim=1).transpose(1, 2)
-        for i, layer in enumerate(self.layers):
-            h = layer(h if i == 0 else torch.relu(h))
-        return h.transpose(1, 2).to(x.dtype)
+            h = h + (first.weight[:, d + r :] @ cond.float())[:, None]
+        if ray_input is not None:
+            per_ray = torch.matmul(first.weight[:, d : d + r], reference_encoding(ray_input.float(), self.n_freqs))
+            if ray_index is not None:
+                h = h + per_ray[0][:, ray_index.reshape(-1)].view(-1, blocks, n).transpose(0, 1)
+            else:
+                h = h + per_ray.repeat_interleave(n // per_ray.shape[2], dim=2)
+        for layer in self.layers[1:]:
+            h = torch.matmul(layer.weight, torch.relu(h)) + layer.bias[:, None]
+        return h.to(x.dtype)
 
 
 def _bucket(n: int) -> int:
