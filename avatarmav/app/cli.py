@@ -25,6 +25,7 @@ from ..capture.tracking import TrackingConfig
 from ..core.errors import AvatarMavError
 from ..core.fileio import check_output_file
 from ..use.evaluate import EvalConfig
+from ..use.export import ExportConfig
 from ..use.reenact import DriveConfig, OrbitConfig, RenderConfig, ViewConfig
 from .options import ConfigOptions, positive_float
 from .pipeline import CPU_RENDER_WIDTH, DemoConfig, PipelineConfig
@@ -63,6 +64,7 @@ RENDER_WIDTH = {"render_resolution": f"{CPU_RENDER_WIDTH} on a CPU, the training
 RUN = ConfigOptions(PipelineConfig, (*PIPELINE_FIELDS, "drive_video"), flags={"drive_video": "--drive"},
                     defaults=RENDER_WIDTH)
 DEMO = ConfigOptions(DemoConfig, ("seed", "seconds"))
+EXPORT = ConfigOptions(ExportConfig)
 DEMO_PIPELINE = ConfigOptions(PipelineConfig, PIPELINE_FIELDS, defaults=RENDER_WIDTH, base=DemoConfig().pipeline)
 
 
@@ -207,6 +209,15 @@ def _render_view(args: argparse.Namespace, render: dict) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from ..core.resources import format_bytes
+    from ..use.export import export_avatar
+
+    report = export_avatar(Path(args.run), Path(args.out), EXPORT.build(args), overwrite=args.overwrite)
+    print(f"wrote {report['out']} ({format_bytes(report['bytes'])}) in {report['seconds']:.1f} s")
+    return 0
+
+
 def _finished(out: Path, summary: dict, started: float) -> int:
     from ..avatar.runfolder import REPORT_FILE
 
@@ -326,6 +337,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="OUT.mp4", help="video to write (a .png with --view)")
     for title, options in (("with --drive", DRIVE), ("with --orbit or --view", ORBIT)):
         options.add_to(p.add_argument_group(title))
+
+    p = command("export", cmd_export, "write a trained avatar as the files a web page reads",
+                "Write RUN's avatar into OUT as avatar.json (what a page needs to know: the model's settings, the "
+                "camera, the mean pose) and avatar.bin (the tensors: voxel grids quantised per channel, MLP weights, "
+                "the occupancy grid as bits), for the browser viewer (docs/export-format.md).", EXPORT)
+    p.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
+    p.add_argument("out", metavar="OUT", help="folder to create")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if avatarmav exported an avatar there")
 
     p = command("report", cmd_report, "write a self-contained HTML report of a run",
                 "One HTML file with everything known about RUN: input stills, matte and tracking overlay, the "

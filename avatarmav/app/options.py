@@ -84,7 +84,7 @@ def _kind(hint: Any) -> tuple[Any, tuple | None]:
         elif origin in (Union, types.UnionType):
             hint = next(arg for arg in get_args(hint) if arg is not type(None))
         elif origin is Literal:
-            return str, get_args(hint)
+            return type(get_args(hint)[0]), get_args(hint)
         else:
             return hint, None
 
@@ -128,7 +128,7 @@ class ConfigOptions:
             if kind is bool:
                 parser.add_argument(self.flag(name), action=argparse.BooleanOptionalAction, **common)
             elif choices is not None:
-                parser.add_argument(self.flag(name), choices=choices, **common)
+                parser.add_argument(self.flag(name), choices=choices, type=kind, **common)
             elif kind in PARSERS:
                 parser.add_argument(self.flag(name), type=PARSERS[kind], metavar=_metavar(kind), **common)
             else:

@@ -1,0 +1,108 @@
+"""The avatar exported for a web page (use/export.py): read back, it renders what the run renders; what users
+share is checked; the ablations are refused."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from helpers import assert_refused, cli
+
+from avatarmav.app.cli import main
+from avatarmav.avatar.model import AvatarField, ModelConfig
+from avatarmav.avatar.model.occupancy import OccupancyGrid
+from avatarmav.avatar.render import render_image
+from avatarmav.avatar.runfolder import load_run
+from avatarmav.core.metrics import mse, psnr
+from avatarmav.use.export import (
+    MANIFEST_FILE,
+    TENSORS_FILE,
+    ExportConfig,
+    ExportError,
+    _pack,
+    export_avatar,
+    load_export,
+)
+
+CPU = torch.device("cpu")
+
+
+def renders(field, grid, dataset, frames=(0, 5, 11)) -> list[torch.Tensor]:
+    intr = dataset.intrinsics_at(16)
+    return [render_image(field, intr, dataset.pose(f), dataset.expressions[f], 8, grid=grid)["rgb"] for f in frames]
+
+
+@pytest.mark.parametrize("bits, at_least_db", [(16, 70.0), (8, 35.0)])
+def test_an_export_read_back_renders_what_the_run_renders(tiny_run, tmp_path, bits, at_least_db):
+    _, run = tiny_run
+    report = export_avatar(run, tmp_path / "web", ExportConfig(grid_bits=bits, device="cpu"), progress=False)
+    assert report["bytes"] == sum(p.stat().st_size for p in (tmp_path / "web").glob("avatar.*"))
+    trained, dataset = load_run(run, CPU, progress=False)
+    exported = load_export(tmp_path / "web")
+    manifest = exported.manifest
+    assert manifest.model == trained.config.model and manifest.samples_per_ray == trained.config.train.samples_per_ray
+    assert manifest.camera.width == 16 and manifest.tensors["appearance"].dtype == f"uint{bits}"
+    for original, read_back in zip(renders(trained.field, trained.grid, dataset),
+                                   renders(exported.field, exported.grid, dataset)):
+        assert psnr(mse(read_back, original)) >= at_least_db
+    assert not torch.equal(exported.field.appearance, trained.field.appearance)  # quantised, not copied
+
+
+def test_the_occupancy_grid_travels_as_bits():
+    field_grid = OccupancyGrid(8, torch.zeros(3), torch.ones(3))
+    field_grid.occupied.copy_(torch.rand(8, 8, 8, generator=torch.Generator().manual_seed(0)) > 0.7)
+    field = AvatarField(ModelConfig(motion="sum", expression_dim=2, appearance_resolution=8, motion_resolution=4,
+                                    occupancy_resolution=8), torch.zeros(3), torch.ones(3))
+    entries, blob = _pack(field, field_grid, 8)
+    entry = entries["occupancy.occupied"]
+    assert entry.dtype == "bits" and entry.length == 64 and len(blob) % 4 == 0
+    bits = np.unpackbits(np.frombuffer(blob[entry.offset : entry.offset + entry.length], np.uint8)).astype(bool)
+    assert np.array_equal(bits, field_grid.occupied.numpy().reshape(-1))
+
+
+def test_a_damaged_or_crafted_export_is_refused_with_one_line(tiny_run, tmp_path):
+    _, run = tiny_run
+    export_avatar(run, tmp_path / "web", ExportConfig(device="cpu"), progress=False)
+    manifest_path = tmp_path / "web" / MANIFEST_FILE
+    original = json.loads(manifest_path.read_text())
+
+    def refused(change, message):
+        data = json.loads(json.dumps(original))
+        change(data)
+        manifest_path.write_text(json.dumps(data))
+        with pytest.raises(ExportError, match=message):
+            load_export(tmp_path / "web")
+
+    refused(lambda d: d["tensors"]["appearance"].update(offset=10**8), "does not fit the file")
+    refused(lambda d: d["tensors"]["appearance"].update(shape=[1, 2, 3]), "has shape")
+    refused(lambda d: d["tensors"].pop("f_a.layers.0.weight"), "missing")
+    refused(lambda d: d["tensors"]["appearance"].update(low=None), "needs")
+    refused(lambda d: d.update(version=2), "version")
+    refused(lambda d: d["model"].update(motion="mlp"), "not one an export holds")
+    manifest_path.write_text(json.dumps(original))
+    (tmp_path / "web" / TENSORS_FILE).write_bytes(b"\0" * 10)
+    with pytest.raises(ExportError, match="does not fit the file"):
+        load_export(tmp_path / "web")
+
+
+def test_the_command_exports_and_refuses_an_ablation_and_a_foreign_folder(tiny_run, tmp_path, capsys):
+    _, run = tiny_run
+    assert main(["export", str(run), str(tmp_path / "web"), "--device", "cpu"]) == 0
+    assert "wrote" in capsys.readouterr().out and (tmp_path / "web" / MANIFEST_FILE).exists()
+    assert_refused(cli(capsys, "export", run, tmp_path / "web", "--device", "cpu"), "already exists")
+    assert cli(capsys, "export", run, tmp_path / "web", "--device", "cpu", "--overwrite")[0] == 0
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    assert_refused(cli(capsys, "export", run, other, "--device", "cpu", "--overwrite"), "not made by avatarmav")
+    assert (other / "notes.txt").exists()
+    with pytest.raises(SystemExit):  # argparse's own one-line refusal
+        main(["export", str(run), str(tmp_path / "web3"), "--grid-bits", "4"])
+    assert "invalid choice: 4 (choose from 8, 16)" in capsys.readouterr().err
+    config = json.loads((run / "config.json").read_text())
+    config["model"]["motion"] = "mlp"
+    (run / "config.json").write_text(json.dumps(config))
+    assert_refused(cli(capsys, "export", run, tmp_path / "web2", "--device", "cpu"), "--motion mlp, an ablation")
+    assert not (tmp_path / "web2").exists()
