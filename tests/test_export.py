@@ -4,6 +4,11 @@ share is checked; the ablations are refused."""
 from __future__ import annotations
 
 import json
+import re
+import signal
+import subprocess
+import sys
+import urllib.request
 
 import numpy as np
 import pytest
@@ -38,7 +43,7 @@ def renders(field, grid, dataset, frames=(0, 5, 11)) -> list[torch.Tensor]:
 def test_an_export_read_back_renders_what_the_run_renders(tiny_run, tmp_path, bits, at_least_db):
     _, run = tiny_run
     report = export_avatar(run, tmp_path / "web", ExportConfig(grid_bits=bits, device="cpu"), progress=False)
-    assert report["bytes"] == sum(p.stat().st_size for p in (tmp_path / "web").glob("avatar.*"))
+    assert report["bytes"] == sum(p.stat().st_size for p in (tmp_path / "web").iterdir() if p.name != ".avatarmav")
     trained, dataset = load_run(run, CPU, progress=False)
     exported = load_export(tmp_path / "web")
     manifest = exported.manifest
@@ -106,3 +111,27 @@ def test_the_command_exports_and_refuses_an_ablation_and_a_foreign_folder(tiny_r
     (run / "config.json").write_text(json.dumps(config))
     assert_refused(cli(capsys, "export", run, tmp_path / "web2", "--device", "cpu"), "--motion mlp, an ablation")
     assert not (tmp_path / "web2").exists()
+
+
+def test_single_file_export_holds_the_page_and_the_data(tiny_run, tmp_path, capsys):
+    _, run = tiny_run
+    out = tmp_path / "avatar.html"
+    assert main(["export", str(run), str(out), "--single-file", "--device", "cpu"]) == 0
+    page = out.read_text()
+    assert 'id="avatar-data"' in page and "class AvatarViewer" in page and 'src="viewer.js"' not in page
+    assert_refused(cli(capsys, "export", run, out, "--single-file", "--device", "cpu"), "already exists")
+    assert_refused(cli(capsys, "export", run, tmp_path / "avatar.htm", "--single-file"), ".html")
+
+
+def test_view_serves_the_export_on_this_machine_only(tiny_run):
+    _, run = tiny_run
+    server = subprocess.Popen([sys.executable, "-m", "avatarmav", "view", str(run), "--no-browser", "--device", "cpu"],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        url = re.search(r"http://127\.0\.0\.1:\d+/index\.html", server.stdout.readline())[0]
+        manifest = json.loads(urllib.request.urlopen(url.replace("index.html", MANIFEST_FILE), timeout=30).read())
+        assert manifest["format"] == "avatarmav-export"
+        assert b"AvatarViewer" in urllib.request.urlopen(url, timeout=30).read()
+    finally:
+        server.send_signal(signal.SIGINT)
+        assert server.wait(timeout=60) == 0

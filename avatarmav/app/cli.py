@@ -218,6 +218,18 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from ..use.export import export_avatar
+    from .serve import serve_folder
+
+    with tempfile.TemporaryDirectory(prefix="avatarmav-view-") as tmp:
+        export_avatar(Path(args.run), Path(tmp) / "web", EXPORT.build(args, single_file=False))
+        serve_folder(Path(tmp) / "web", args.port, open_browser=not args.no_browser)
+    return 0
+
+
 def _finished(out: Path, summary: dict, started: float) -> int:
     from ..avatar.runfolder import REPORT_FILE
 
@@ -345,6 +357,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
     p.add_argument("out", metavar="OUT", help="folder to create")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if avatarmav exported an avatar there")
+
+    p = command("view", cmd_view, "open a trained avatar in the browser (served on this machine only)",
+                "Export RUN into a temporary folder, serve it on 127.0.0.1 and open the viewer in the default "
+                "browser: orbit with the mouse, expression sliders, a resolution choice and an fps readout. Ctrl-C "
+                "stops the server (docs/export-format.md).", ConfigOptions(ExportConfig, ("grid_bits", "device")))
+    p.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
+    p.add_argument("--port", type=int, default=0, metavar="N", help="port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--no-browser", action="store_true", help="only serve it: print the address to open")
 
     p = command("report", cmd_report, "write a self-contained HTML report of a run",
                 "One HTML file with everything known about RUN: input stills, matte and tracking overlay, the "

@@ -10,6 +10,8 @@ the tests measure what the quantisation costs and hold the page to the same imag
 
 from __future__ import annotations
 
+import base64
+import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -23,17 +25,21 @@ from pydantic import Field
 from ..avatar.model import AvatarField, ModelConfig
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.runfolder import load_run, load_run_config
-from ..core.errors import AvatarMavError
-from ..core.fileio import FolderKind, atomic_path, check_output_folder, mark_folder, read_file, write_json
+from ..core.errors import AvatarMavError, OutputError
+from ..core.fileio import (FolderKind, atomic_path, check_output_file, check_output_folder, mark_folder, read_file,
+                           write_json)
+from ..core.geometry import HeadPose, Intrinsics
 from ..core.resources import resolve_device
 from ..core.validation import PositiveInt, config, parse_json
 from .reenact import dataset_mean_pose
 
 MANIFEST_FILE = "avatar.json"
 TENSORS_FILE = "avatar.bin"
+PAGE_FILES = ("index.html", "viewer.js")  # the viewer (use/web/), copied beside the avatar
+WEB = Path(__file__).parent / "web"
 FORMAT = "avatarmav-export"
 VERSION = 1
-EXPORT_FOLDER = FolderKind("export", (MANIFEST_FILE, TENSORS_FILE))
+EXPORT_FOLDER = FolderKind("export", (MANIFEST_FILE, TENSORS_FILE, *PAGE_FILES))
 # Motion models the page draws: the two presets' (paper: concat, cpu: sum). The ablations are refused.
 EXPORTABLE_MOTIONS = ("sum", "concat")
 GRIDS = ("appearance", "motion.basis", "motion.mean")  # quantised; every other tensor of the field is float32
@@ -50,6 +56,7 @@ class ExportConfig:
 
     # bits per voxel grid value: 8 (a quarter of float32) or 16 (half, for a check of what 8 bits cost)
     grid_bits: Literal[8, 16] = 8
+    single_file: bool = False  # one self-contained HTML file that works opened from disk, instead of a folder
     device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
 
 
@@ -109,37 +116,76 @@ class Manifest:
 
 
 # ---------------------------------------------------------------------------------------------- writing
-def export_avatar(run_dir: Path, out_dir: Path, cfg: ExportConfig = ExportConfig(), overwrite: bool = False,
+def export_avatar(run_dir: Path, out: Path, cfg: ExportConfig = ExportConfig(), overwrite: bool = False,
                   progress: bool = True) -> dict:
-    """Write the export of a run into ``out_dir``; returns ``bytes`` (of both files), ``seconds`` and ``out``."""
+    """Write the export of a run into the folder ``out`` (or, with ``cfg.single_file``, the HTML file ``out``);
+    returns ``bytes`` (of every file written), ``seconds`` and ``out``."""
     started = time.perf_counter()
     motion = load_run_config(Path(run_dir)).model.motion
     if motion not in EXPORTABLE_MOTIONS:
         raise ExportError(f"the browser viewer draws the {' and '.join(EXPORTABLE_MOTIONS)} motion models (the "
                           f"presets'); this run was trained with --motion {motion}, an ablation: train it with one "
                           "of those to view it in a browser")
-    check_output_folder(Path(out_dir), EXPORT_FOLDER, overwrite=overwrite)
+    if cfg.single_file:
+        out = check_output_file(Path(out), ".html")
+        if out.exists() and not overwrite:
+            raise OutputError(f"{out} already exists (pass --overwrite to replace it)")
+    else:
+        check_output_folder(Path(out), EXPORT_FOLDER, overwrite=overwrite)
     trained, dataset = load_run(Path(run_dir), resolve_device(cfg.device), progress)
-    width = trained.config.train.final_width(dataset.resolution)
-    tensors, blob = _pack(trained.field, trained.grid, cfg.grid_bits)
-    intr = dataset.intrinsics_at(width)
+    intr = dataset.intrinsics_at(trained.config.train.final_width(dataset.resolution))
     pose = dataset_mean_pose(dataset, dataset.train_indices)
+    manifest, blob = build_export(trained.field, trained.grid, intr, pose, trained.config.train.samples_per_ray,
+                                  float(dataset.fps), cfg.grid_bits)
+    size = (write_single_file if cfg.single_file else write_export)(Path(out), manifest, blob)
+    return {"bytes": size, "seconds": time.perf_counter() - started, "out": str(out)}
+
+
+def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose: HeadPose, samples_per_ray: int,
+                 fps: float, grid_bits: int = 8) -> tuple[Manifest, bytes]:
+    """The manifest and the tensors' bytes of a field and its occupancy grid, seen through ``intr`` from
+    ``pose``."""
+    if field.cfg.mlp_depth != 1 or field.cfg.interp_levels != 3:
+        raise ExportError("the browser viewer draws MLPs of one hidden layer and 3 interpolation levels (the "
+                          f"paper's); this avatar has {field.cfg.mlp_depth} and {field.cfg.interp_levels}")
+    tensors, blob = _pack(field, grid, grid_bits)
     manifest = Manifest(
-        format=FORMAT, version=VERSION, model=trained.config.model,
-        bbox_min=trained.field.bbox_min.tolist(), bbox_max=trained.field.bbox_max.tolist(),
+        format=FORMAT, version=VERSION, model=field.cfg,
+        bbox_min=field.bbox_min.tolist(), bbox_max=field.bbox_max.tolist(),
         camera=Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height),
         mean_pose=Pose(pose.rotation.tolist(), pose.translation.tolist(), float(pose.scale)),
-        samples_per_ray=trained.config.train.samples_per_ray, fps=float(dataset.fps),
-        occupancy_active=trained.grid.active, tensors=tensors,
+        samples_per_ray=samples_per_ray, fps=fps, occupancy_active=grid.active, tensors=tensors,
     )
-    out = Path(out_dir)
+    return manifest, blob
+
+
+def write_export(out: Path, manifest: Manifest, blob: bytes) -> int:
+    """The export as a folder (checked by the caller): the page, ``avatar.bin``, then ``avatar.json``; returns
+    the bytes written."""
     out.mkdir(parents=True, exist_ok=True)
     mark_folder(out, EXPORT_FOLDER)
+    for name in PAGE_FILES:
+        with atomic_path(out / name) as tmp:
+            tmp.write_bytes((WEB / name).read_bytes())
     with atomic_path(out / TENSORS_FILE) as tmp:
         tmp.write_bytes(blob)
     write_json(out / MANIFEST_FILE, asdict(manifest))  # last: a folder without it is not an export yet
-    return {"bytes": len(blob) + (out / MANIFEST_FILE).stat().st_size, "seconds": time.perf_counter() - started,
-            "out": str(out)}
+    return sum((out / name).stat().st_size for name in (MANIFEST_FILE, TENSORS_FILE, *PAGE_FILES))
+
+
+def write_single_file(out: Path, manifest: Manifest, blob: bytes) -> int:
+    """The export as one HTML file that works opened from disk: the viewer inlined, the manifest as JSON and
+    the tensors as base64 in script elements the page reads instead of fetching."""
+    page = (WEB / "index.html").read_text()
+    # "</" never occurs inside a script element's text: JSON may write it as "<\/", base64 has no "<"
+    manifest_json = json.dumps(asdict(manifest)).replace("</", "<\\/")
+    data = (f'<script type="application/json" id="avatar-manifest">{manifest_json}</script>\n'
+            f'<script type="text/plain" id="avatar-data">{base64.b64encode(blob).decode("ascii")}</script>\n')
+    viewer = (WEB / "viewer.js").read_text().replace("</", "<\\/")
+    page = page.replace('<script src="viewer.js"></script>', data + f"<script>\n{viewer}</script>")
+    with atomic_path(out) as tmp:
+        tmp.write_text(page)
+    return out.stat().st_size
 
 
 def _pack(field: AvatarField, grid: OccupancyGrid, bits: int) -> tuple[dict[str, TensorEntry], bytes]:
