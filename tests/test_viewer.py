@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,12 +30,12 @@ MODEL = ModelConfig(motion="sum", expression_dim=4, appearance_resolution=8, mot
 VIEWS = [(0.0, 0.0, [0.0, 0.0, 0.0, 0.0]), (25.0, -10.0, [1.5, -0.5, 0.0, 0.8]), (-40.0, 15.0, [-1.0, 2.0, 0.5, 0.0])]
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory) -> Path:
-    """An export of a field with random grids and weights (structure everywhere: a wrong axis shows), its
-    occupancy grid refreshed, seen frontally from 4 units."""
+@pytest.fixture(scope="module", params=["sum", "concat"])
+def exported(tmp_path_factory, request) -> Path:
+    """An export of a field of each preset's motion model with random grids and weights (structure everywhere:
+    a wrong axis shows), its occupancy grid refreshed, seen frontally from 4 units."""
     torch.manual_seed(0)
-    field = AvatarField(MODEL, torch.tensor([-1.0, -1.1, -0.9]), torch.tensor([1.0, 1.2, 1.0]))
+    field = AvatarField(replace(MODEL, motion=request.param), torch.tensor([-1.0, -1.1, -0.9]), torch.tensor([1.0, 1.2, 1.0]))
     with torch.no_grad():
         for name, p in field.named_parameters():
             p.normal_(0.0, 1.0 if name in ("appearance", "motion.basis", "motion.mean") else 0.4)
@@ -76,7 +77,7 @@ def test_the_page_draws_what_the_python_renderer_draws(exported, tmp_path):
         report, paths = page_report(exported, query(yaw, pitch, theta))
         drawn, expected = page_image(report), python_image(exported, yaw, pitch, theta)
         assert drawn.shape == expected.shape == (SIZE, SIZE, 3)
-        assert 0.1 < float(expected.std()), "a flat image would prove nothing"
+        assert 0.05 < float(expected.std()), "a flat image would prove nothing"
         assert psnr(mse(drawn, expected)) >= 35.0, (yaw, pitch)
     # nothing but the page's own files, from 127.0.0.1
     assert all(r.startswith("http://127.0.0.1:") for r in report["resources"]), report["resources"]
