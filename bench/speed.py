@@ -4,10 +4,11 @@
 
 *plain* is the reference kept in the package (``model.REFERENCE`` kernels, in blocks per CPU thread as the
 core issue's version had them; no occupancy grid, every sample rendered, the MLPs in float32); *fast* is the
-package's defaults. Each runs in its own worker process. Both workers make the same measurements on the preprocessed ``mt_wojtek.mp4`` (made here with ``avatarmav
-preprocess`` when ``--dataset`` is not given; the video comes from ../shared/data/videos), at 256 px. The
-training budgets run one version after the other; the timings of 2. and 3. alternate between the versions
-round by round (the other worker waits meanwhile), so that the machine's drift over minutes falls on both:
+package's defaults. Each runs in its own worker process. Both workers make the same measurements on the
+preprocessed ``mt_wojtek.mp4`` (made here with ``avatarmav preprocess`` when ``--dataset`` is not given; the
+video comes from ../shared/data/videos), at 256 px. The training budgets run one version after the other; the
+timings of 2. and 3. alternate between the versions round by round (the other worker waits meanwhile), so that
+the machine's drift over minutes falls on both:
 
 1. ``budgets``: the ``--preset`` recipe (``cpu``) trained from scratch; the held-out PSNR (``--eval-frames``
    evenly spaced held-out frames) when the training clock passes each budget in minutes (the clock stops while

@@ -35,7 +35,8 @@ def exported(tmp_path_factory, request) -> Path:
     """An export of a field of each preset's motion model with random grids and weights (structure everywhere:
     a wrong axis shows), its occupancy grid refreshed, seen frontally from 4 units."""
     torch.manual_seed(0)
-    field = AvatarField(replace(MODEL, motion=request.param), torch.tensor([-1.0, -1.1, -0.9]), torch.tensor([1.0, 1.2, 1.0]))
+    box_min, box_max = torch.tensor([-1.0, -1.1, -0.9]), torch.tensor([1.0, 1.2, 1.0])
+    field = AvatarField(replace(MODEL, motion=request.param), box_min, box_max)
     with torch.no_grad():
         for name, p in field.named_parameters():
             p.normal_(0.0, 1.0 if name in ("appearance", "motion.basis", "motion.mean") else 0.4)

@@ -22,6 +22,7 @@ from typing import Annotated, Any, Iterable, Literal, Union, get_args, get_origi
 
 from ..core.errors import ConfigError
 
+
 def finite_float(text: str) -> float:
     """A number for a flag; NaN and infinity are refused here, with a clear message."""
     try:

@@ -28,7 +28,7 @@ from ..capture.talking import TalkingConfig, write_talking_video
 from ..core.dataset import DEFAULT_EVAL_FRACTION
 from ..core.errors import AvatarMavError, OutputError
 from ..core.fileio import check_output_folder, folder_kind, mark_folder, read_json, remove_owned_folder, write_json
-from ..core.resources import resolve_device
+from ..core.resources import AUTO_DEVICE, resolve_device
 from ..core.validation import ImageSide, PositiveFloat, PositiveInt, Seed, config, differences
 from ..core.video import check_video_file
 from .pipelinefolder import (
@@ -57,7 +57,7 @@ class PipelineInterrupted(AvatarMavError):
 class PipelineConfig:
     """Settings of ``avatarmav run``; None means the stage's own default."""
 
-    size: ImageSide = 512  # side of the head crop, px (preprocess --size)
+    size: ImageSide = PreprocessConfig.size  # side of the head crop, px (preprocess --size)
     max_frames: PositiveInt | None = None  # use at most this many frames of the video
     preset: Preset | None = None  # training recipe; None: cpu on a CPU, paper on a GPU
     motion: MotionKind | None = None  # motion model; None: the preset's
@@ -72,7 +72,7 @@ class PipelineConfig:
     orbit_yaw: Annotated[float, Field(ge=0, le=180)] = 20.0  # the clips turn less than 10 degrees: farther views blur
     drive_video: str | None = None  # also render the avatar driven by this video's expressions
     drive_frames: PositiveInt = 75  # frames of the driving video used
-    device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
+    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
 
 
 @config

@@ -17,11 +17,12 @@ import torch
 from .errors import ConfigError, ResourceError, RunError
 
 DEVICES = "cpu, cuda, cuda:N or auto"
+AUTO_DEVICE = "auto"  # every stage's default: a GPU when present
 
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` (a GPU when present), ``cpu``, ``cuda`` or ``cuda:N``; ConfigError for anything else."""
-    if name == "auto":
+    if name == AUTO_DEVICE:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     kind, _, index = name.partition(":")
     if kind not in ("cpu", "cuda") or (index and not (kind == "cuda" and index.isdigit())):

@@ -28,7 +28,7 @@ from ..core.dataset import TrackedDataset
 from ..core.errors import AvatarMavError, RunError
 from ..core.fileio import atomic_path, require_writable, write_json
 from ..core.metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
-from ..core.resources import resolve_device
+from ..core.resources import AUTO_DEVICE, resolve_device
 from ..core.validation import PositiveInt, config
 from .fidelity import FIELDS as FIDELITY_FIELDS
 from .fidelity import fidelity_meter, summarise
@@ -42,7 +42,7 @@ class EvalConfig:
 
     resolution: PositiveInt | None = None  # image width in pixels; None: the run's final training width
     samples: PositiveInt | None = None  # samples per ray; None: the run's
-    device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
+    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
     grid_frames: PositiveInt = 4  # rows of comparison.png
     chunk: PositiveInt = CHUNK  # rays per rendering pass
     # the expression fidelity measures: eyes, mouth and landmarks by mediapipe's face mesh on each render and

@@ -26,10 +26,17 @@ from ..avatar.model import AvatarField, ModelConfig
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.runfolder import load_run, load_run_config
 from ..core.errors import AvatarMavError, OutputError
-from ..core.fileio import (FolderKind, atomic_path, check_output_file, check_output_folder, mark_folder, read_file,
-                           write_json)
+from ..core.fileio import (
+    FolderKind,
+    atomic_path,
+    check_output_file,
+    check_output_folder,
+    mark_folder,
+    read_file,
+    write_json,
+)
 from ..core.geometry import HeadPose, Intrinsics
-from ..core.resources import resolve_device
+from ..core.resources import AUTO_DEVICE, resolve_device
 from ..core.validation import PositiveInt, config, parse_json
 from .reenact import dataset_mean_pose
 
@@ -57,7 +64,7 @@ class ExportConfig:
     # bits per voxel grid value: 8 (a quarter of float32) or 16 (half, for a check of what 8 bits cost)
     grid_bits: Literal[8, 16] = 8
     single_file: bool = False  # one self-contained HTML file that works opened from disk, instead of a folder
-    device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
+    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
 
 
 Floats3 = Annotated[list[float], Field(min_length=3, max_length=3)]

@@ -43,7 +43,7 @@ from ..core.dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
 from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
 from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix
-from ..core.resources import resolve_device
+from ..core.resources import AUTO_DEVICE, resolve_device
 from ..core.validation import PositiveInt, config
 from ..core.video import write_video
 from .fidelity import fidelity_meter, summarise
@@ -66,7 +66,7 @@ class RenderConfig:
 
     resolution: PositiveInt | None = None  # image width in pixels; None: the run's final training width
     samples: PositiveInt | None = None  # samples per ray; None: the run's
-    device: str = "auto"  # cpu, cuda, cuda:N or auto (a GPU when present)
+    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
     png_dir: Path | None = None  # also write every frame as a PNG into this folder
     progress: bool = True
 
@@ -277,7 +277,7 @@ class Avatar:
     device: torch.device
 
     @staticmethod
-    def load(run_dir: Path, device: str = "auto", samples: int | None = None, progress: bool = True) -> "Avatar":
+    def load(run_dir: Path, device: str = AUTO_DEVICE, samples: int | None = None, progress: bool = True) -> "Avatar":
         dev = resolve_device(device)
         trained, dataset = load_run(Path(run_dir), dev, progress)
         pose = dataset_mean_pose(dataset, dataset.train_indices)
@@ -473,7 +473,7 @@ def render_orbit(run_dir: Path, out_path: Path, cfg: OrbitConfig = OrbitConfig()
 
 
 def time_render(
-    run_dir: Path, resolutions: Iterable[int] = (256, 512), frames: int = 2, device: str = "auto"
+    run_dir: Path, resolutions: Iterable[int] = (256, 512), frames: int = 2, device: str = AUTO_DEVICE
 ) -> dict[int, float]:
     """Milliseconds per rendered frame at each width (mean pose, neutral face), after one warm-up render.
 
