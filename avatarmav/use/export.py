@@ -198,9 +198,7 @@ def write_single_file(out: Path, manifest: Manifest, blob: bytes) -> int:
 def _pack(field: AvatarField, grid: OccupancyGrid, bits: int) -> tuple[dict[str, TensorEntry], bytes]:
     """The field's tensors (its box aside: in the manifest) and the grid's two masks, as entries and bytes."""
     entries, parts, offset = {}, [], 0
-    arrays = {name: value for name, value in field.state_dict().items() if name not in ("bbox_min", "bbox_max")}
-    arrays["occupancy.occupied"], arrays["occupancy.appearance"] = grid.occupied, grid.appearance
-    for name, tensor in arrays.items():
+    for name, tensor in _exported_tensors(field, grid).items():
         values = tensor.detach().cpu()
         low = high = None
         if values.dtype == torch.bool:
@@ -214,6 +212,13 @@ def _pack(field: AvatarField, grid: OccupancyGrid, bits: int) -> tuple[dict[str,
         parts += [data, b"\0" * pad]
         offset += len(data) + pad
     return entries, b"".join(parts)
+
+
+def _exported_tensors(field: AvatarField, grid: OccupancyGrid) -> dict[str, torch.Tensor]:
+    """What an export holds, by name: the field's state (its box aside: in the manifest) and the grid's masks."""
+    tensors = {name: value for name, value in field.state_dict().items() if name not in ("bbox_min", "bbox_max")}
+    tensors["occupancy.occupied"], tensors["occupancy.appearance"] = grid.occupied, grid.appearance
+    return tensors
 
 
 def _quantise(values: torch.Tensor, bits: int) -> tuple[bytes, list[float], list[float]]:
@@ -249,8 +254,7 @@ def load_export(folder: Path) -> ExportedAvatar:
     blob = read_file(folder / TENSORS_FILE, ExportError, max_bytes=MAX_TENSORS_BYTES)
     field = AvatarField(manifest.model, torch.tensor(manifest.bbox_min), torch.tensor(manifest.bbox_max))
     grid = OccupancyGrid(manifest.model.occupancy_resolution, field.bbox_min, field.bbox_max)
-    wanted = {name: value for name, value in field.state_dict().items() if name not in ("bbox_min", "bbox_max")}
-    wanted["occupancy.occupied"], wanted["occupancy.appearance"] = grid.occupied, grid.appearance
+    wanted = _exported_tensors(field, grid)
     if set(manifest.tensors) != set(wanted):
         missing, extra = sorted(set(wanted) - set(manifest.tensors)), sorted(set(manifest.tensors) - set(wanted))
         raise ExportError(f"{folder / MANIFEST_FILE} does not fit its model: missing {missing}, unexpected {extra}")

@@ -7,6 +7,7 @@
 
 const SEGMENT = 16;
 const MIN_TRANSMITTANCE = 1e-3;
+const WEIGHTS_WIDTH = 4096;  // texels per row of the MLP weights' texture
 
 // ------------------------------------------------------------------------------------------ reading an export
 function tensor(manifest, bin, name) {
@@ -79,7 +80,7 @@ uniform sampler2D weights;    // every MLP's matrices, row after row (texelFetch
 uniform int fdW0, fdB0, fdW1, fdB1, faW0, faB0, faW1, faB1, faWidth;  // offsets in 'weights'
 uniform float faBias[${H}];   // F_a's first bias with the frame's expression through its columns
 
-float wt(int i) { int w = textureSize(weights, 0).x; return texelFetch(weights, ivec2(i % w, i / w), 0).r; }
+float wt(int i) { return texelFetch(weights, ivec2(i % ${WEIGHTS_WIDTH}, i / ${WEIGHTS_WIDTH}), 0).r; }
 
 vec4 corners(sampler3D t, int n, int group, vec3 p) {  // trilinear, align_corners, zero outside: p in [-1, 1]
   vec3 q = (p + 1.0) * 0.5 * float(n - 1);
@@ -243,7 +244,6 @@ class AvatarViewer {
   constructor(canvas, manifest, bin) {
     const gl = canvas.getContext("webgl2", { preserveDrawingBuffer: true, antialias: false });
     if (!gl) throw new Error("this browser has no WebGL2");
-    if (!gl.getExtension("EXT_color_buffer_float")) { /* not needed: we draw to the canvas */ }
     this.gl = gl; this.canvas = canvas; this.m = manifest.model; this.manifest = manifest;
     const m = this.m;
     if (m.mlp_depth !== 1) throw new Error(`the viewer draws MLPs of one hidden layer, this avatar has ${m.mlp_depth}`);
@@ -332,13 +332,13 @@ in vec2 corner; void main() { gl_Position = vec4(corner, 0.0, 1.0); }`));
     gl.uniform1i(this.uniform("occupancyRes"), r);
     gl.uniform1i(this.uniform("occupancyActive"), manifest.occupancy_active ? 1 : 0);
     // every MLP matrix into one float texture, row-major, at known offsets
-    const fd = m.motion === "sum" ? "motion.f_d.layers" : "motion.f_d.layers";
+    const fd = "motion.f_d.layers";
     const parts = [[`${fd}.0.weight`, "fdW0"], [`${fd}.0.bias`, "fdB0"], [`${fd}.1.weight`, "fdW1"],
                    [`${fd}.1.bias`, "fdB1"], ["f_a.layers.0.weight", "faW0"], ["f_a.layers.0.bias", "faB0"],
                    ["f_a.layers.1.weight", "faW1"], ["f_a.layers.1.bias", "faB1"]];
     let total = 0;
     const loaded = parts.map(([name, uniform]) => { const t = get(name); const at = total; total += t.values.length; return [t, uniform, at]; });
-    const width = 4096, rows = Math.ceil(total / width), data = new Float32Array(width * rows);
+    const width = WEIGHTS_WIDTH, rows = Math.ceil(total / width), data = new Float32Array(width * rows);
     for (const [t, uniform, at] of loaded) { data.set(t.values, at); gl.uniform1i(this.uniform(uniform), at); }
     this.faW0 = loaded[4][0]; this.faB0 = loaded[5][0];
     gl.uniform1i(this.uniform("faWidth"), this.faW0.shape[1]);
@@ -370,14 +370,17 @@ in vec2 corner; void main() { gl_Position = vec4(corner, 0.0, 1.0); }`));
       grid = this.basis.values; channels = E * C;
       weights = []; for (let e = 0; e < E; e++) for (let c = 0; c < C; c++) weights.push(theta[e]);
     }
-    const groups = Math.ceil(channels / 4), sizes = [];
-    if (m.motion !== "sum" && this.motionLoaded) { /* the concat basis does not change: only its weights */ }
-    else for (let k = 0; k < 3; k++) {
-      const lv = level(grid, channels, n, k);
-      this.texture3d(3 + k, "mot" + k, lv.values, channels, lv.size, groups);
-      sizes.push(lv.size);
+    const groups = Math.ceil(channels / 4);
+    if (m.motion === "sum" || !this.motionLoaded) {  // the concat basis never changes: only its weights do
+      const sizes = [];
+      for (let k = 0; k < 3; k++) {
+        const lv = level(grid, channels, n, k);
+        this.texture3d(3 + k, "mot" + k, lv.values, channels, lv.size, groups);
+        sizes.push(lv.size);
+      }
+      gl.uniform1iv(this.uniform("motSize"), sizes);
+      this.motionLoaded = true;
     }
-    if (sizes.length) { gl.uniform1iv(this.uniform("motSize"), sizes); this.motionLoaded = true; }
     const padded = new Float32Array(groups * 4); padded.set(weights);
     gl.uniform1fv(this.uniform("motionWeights"), padded);
     const H = m.mlp_width, width = this.faW0.shape[1], first = width - E, bias = new Float32Array(H);
