@@ -26,6 +26,7 @@ from avatarmav.use.export import (
     TENSORS_FILE,
     ExportConfig,
     ExportError,
+    _exported_tensors,
     _pack,
     export_avatar,
     load_export,
@@ -60,7 +61,7 @@ def test_the_occupancy_grid_travels_as_bits():
     field_grid.occupied.copy_(torch.rand(8, 8, 8, generator=torch.Generator().manual_seed(0)) > 0.7)
     field = AvatarField(ModelConfig(motion="sum", expression_dim=2, appearance_resolution=8, motion_resolution=4,
                                     occupancy_resolution=8), torch.zeros(3), torch.ones(3))
-    entries, blob = _pack(field, field_grid, 8)
+    entries, blob = _pack(_exported_tensors(field, field_grid), 8)
     entry = entries["occupancy.occupied"]
     assert entry.dtype == "bits" and entry.length == 64 and len(blob) % 4 == 0
     bits = np.unpackbits(np.frombuffer(blob[entry.offset : entry.offset + entry.length], np.uint8)).astype(bool)
@@ -135,3 +136,32 @@ def test_view_serves_the_export_on_this_machine_only(tiny_run):
     finally:
         server.send_signal(signal.SIGINT)
         assert server.wait(timeout=60) == 0
+
+
+def test_export_with_a_driving_sequence_carries_its_poses_and_expressions(tiny_run, tmp_path):
+    """--drive with the run's own dataset: its held-out frames, their own poses and expressions, read back."""
+    data, run = tiny_run
+    export_avatar(run, tmp_path / "web", ExportConfig(device="cpu", drive=data), progress=False)
+    exported = load_export(tmp_path / "web")
+    dataset = load_run(run, CPU, progress=False)[1]
+    assert exported.manifest.drive.frames == len(dataset.eval_indices) and exported.manifest.drive.expressions == "own"
+    assert torch.equal(exported.drive_expressions, dataset.expressions[dataset.eval_indices])
+    for pose, i in zip(exported.drive_poses, dataset.eval_indices):
+        assert torch.allclose(pose.rotation, dataset.rotations[i]) and torch.allclose(pose.translation,
+                                                                                      dataset.translations[i])
+    assert exported.target is None and exported.manifest.face is None  # a synthetic dataset has no face model
+    manifest = json.loads((tmp_path / "web" / MANIFEST_FILE).read_text())
+    manifest["drive"]["frames"] += 1  # the tensors no longer fit what the manifest announces
+    (tmp_path / "web" / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(ExportError, match="has shape"):
+        load_export(tmp_path / "web")
+
+
+def test_webcam_driving_without_the_face_mesh_says_how_to_get_it(tiny_run, tmp_path, capsys, monkeypatch):
+    _, run = tiny_run
+    monkeypatch.setenv("AVATARMAV_FACE_MESH", str(tmp_path / "nothing"))
+    assert_refused(cli(capsys, "view", run, "--webcam", "--no-browser"), "avatarmav get-face-mesh")
+    bad = tmp_path / "package.tgz"
+    bad.write_bytes(b"not a tarball")
+    assert_refused(cli(capsys, "get-face-mesh", "--from", bad), "sha512 differs")
+    assert not (tmp_path / "nothing").exists()

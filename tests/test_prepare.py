@@ -16,7 +16,15 @@ from avatarmav.avatar.runconfig import PRESETS, RunConfig
 from avatarmav.avatar.train import Trainer
 from avatarmav.capture.prepare import PrepareConfig, _check_fit, prepare_dataset
 from avatarmav.capture.preprocess import PreprocessConfig
-from avatarmav.core.dataset import load_dataset
+from avatarmav.capture.tracking import (
+    FaceModel,
+    TrackingConfig,
+    align_rigidly,
+    canonical_frame,
+    crop_intrinsics,
+    expression_signals,
+)
+from avatarmav.core.dataset import FACE_MODEL_FILE, load_dataset
 from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.video import probe_video, read_frames, write_video
 
@@ -88,6 +96,23 @@ def test_head_poses_change_smoothly(wojtek):
     steps = [rotation_angle_deg(rot[i + 1], rot[i]) for i in range(len(rot) - 1)]
     assert max(steps) < 3.0  # degrees per frame at 25 fps
     assert np.abs(np.diff(trans, axis=0)).max() < 0.05 * np.abs(trans[:, 2]).mean()
+
+
+@needs_videos
+def test_the_face_models_eyes_and_mouth_open_as_the_landmarks_do(wojtek):
+    """The tracked shapes' openness follows the face mesh's own 3D landmarks (rigidly aligned, as in tracking
+    step 1): fitted to the 2D landmarks alone, the model traded head pitch for mouth opening, and its eyes'
+    and mouth's openness correlated 0.83 to 0.87 with the landmarks' on 60 frames of mt_wojtek."""
+    data = wojtek[0]
+    dataset, model = load_dataset(data, progress=False), FaceModel.load(data / FACE_MODEL_FILE)
+    intr = crop_intrinsics(dataset.resolution, TrackingConfig().fov_degrees)
+    detected = np.load(data / "landmarks.npz")["detected"].astype(np.float64) - np.array([intr.cx, intr.cy, 0.0])
+    aligned, mean_shape = align_rigidly(detected)
+    axes, origin, unit = canonical_frame(mean_shape)
+    mesh = expression_signals((aligned - origin) @ axes / unit)
+    fitted = expression_signals(model.shape(dataset.expressions.numpy().astype(np.float64)))
+    for k in range(3):  # the right eye, the left eye, the mouth
+        assert np.corrcoef(mesh[:, k], fitted[:, k])[0, 1] >= 0.95, k
 
 
 @needs_videos

@@ -4,69 +4,37 @@ expression. Skipped where Chromium is missing (.ci/run installs it)."""
 
 from __future__ import annotations
 
-import base64
 import json
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from webpage import SIZE, export_random_field, page_image, python_image
 
 from avatarmav.app.browser import chromium, page_report
-from avatarmav.avatar.model import AvatarField, ModelConfig, OccupancyConfig, OccupancyGrid
-from avatarmav.avatar.model.field import MLP
-from avatarmav.avatar.render import render_image
-from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
+from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, axis_angle_to_matrix
 from avatarmav.core.metrics import mse, psnr
-from avatarmav.use.export import MANIFEST_FILE, TENSORS_FILE, build_export, load_export, write_export, write_single_file
-from avatarmav.use.reenact import view_pose
+from avatarmav.use.export import MANIFEST_FILE, TENSORS_FILE, load_export, write_single_file
+from avatarmav.use.reenact import DrivingSequence
 
 pytestmark = pytest.mark.skipif(chromium() is None, reason="needs Debian's chromium (.ci/run installs it)")
-SIZE = 24
-MODEL = ModelConfig(motion="sum", expression_dim=4, appearance_resolution=8, motion_resolution=4,
-                    occupancy_resolution=8, mlp_width=16, mlp_precision="float32")
 VIEWS = [(0.0, 0.0, [0.0, 0.0, 0.0, 0.0]), (25.0, -10.0, [1.5, -0.5, 0.0, 0.8]), (-40.0, 15.0, [-1.0, 2.0, 0.5, 0.0])]
+# a driving sequence of three frames: the head turned and moved, the expression changing
+DRIVE_EXPRESSIONS = torch.tensor([[0.0, 0.0, 0.0, 0.0], [1.0, -1.0, 0.5, 0.0], [-0.5, 1.5, 0.0, 1.0]])
+TURNS = torch.tensor([[0.0, 0.3, 0.0], [0.1, 0.0, 0.0], [0.2, -0.3, 0.0]])  # axis-angle, from frontal
+DRIVE_POSES = [HeadPose(torch.tensor(FRONTAL_ROTATION) @ axis_angle_to_matrix(TURNS[k]),
+                        torch.tensor([0.1 * k, -0.05 * k, 4.0 + 0.2 * k]), 1.0) for k in range(3)]
 
 
 @pytest.fixture(scope="module", params=["sum", "concat"])
 def exported(tmp_path_factory, request) -> Path:
-    """An export of a field of each preset's motion model with random grids and weights (structure everywhere:
-    a wrong axis shows), its occupancy grid refreshed, seen frontally from 4 units."""
-    torch.manual_seed(0)
-    box_min, box_max = torch.tensor([-1.0, -1.1, -0.9]), torch.tensor([1.0, 1.2, 1.0])
-    field = AvatarField(replace(MODEL, motion=request.param), box_min, box_max)
-    with torch.no_grad():
-        for name, p in field.named_parameters():
-            p.normal_(0.0, 1.0 if name in ("appearance", "motion.basis", "motion.mean") else 0.4)
-    grid = OccupancyGrid(MODEL.occupancy_resolution, field.bbox_min, field.bbox_max)
-    grid.refresh(field.appearance_density, field.motion_offsets, torch.tensor([v[2] for v in VIEWS]),
-                 OccupancyConfig(), torch.Generator().manual_seed(1))
-    intr = Intrinsics(50.0, 50.0, SIZE / 2, SIZE / 2, SIZE, SIZE)
-    pose = HeadPose(torch.tensor(FRONTAL_ROTATION), torch.tensor([0.0, 0.0, 4.0]), 1.0)
-    out = tmp_path_factory.mktemp("viewer") / "web"
-    write_export(out, *build_export(field, grid, intr, pose, samples_per_ray=32, fps=25.0, grid_bits=16))
-    return out
-
-
-def page_image(report: dict) -> torch.Tensor:
-    assert not report["errors"], report["errors"]
-    rgba = np.frombuffer(base64.b64decode(report["rgba"]), np.uint8).reshape(report["height"], report["width"], 4)
-    return torch.from_numpy(rgba[..., :3].astype(np.float32) / 255.0)
-
-
-def python_image(folder: Path, yaw: float, pitch: float, theta: list[float]) -> torch.Tensor:
-    avatar = load_export(folder)
-    for module in avatar.field.modules():  # the page computes in float32
-        if isinstance(module, MLP):
-            module.precision = "float32"
-    m = avatar.manifest
-    mean = HeadPose(torch.tensor(m.mean_pose.rotation), torch.tensor(m.mean_pose.translation), m.mean_pose.scale)
-    cam = m.camera
-    intr = Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
-    return render_image(avatar.field, intr, view_pose(mean, yaw, pitch), torch.tensor(theta), m.samples_per_ray,
-                        grid=avatar.grid)["rgb"]
+    """An export of a random field of each preset's motion model, with a driving sequence of three frames."""
+    drive = DrivingSequence(driver=None, indices=[0, 1, 2], poses=DRIVE_POSES, expressions=DRIVE_EXPRESSIONS,
+                            mode="own", head_motion=True, own=True, fps=25.0)
+    expressions = torch.cat([torch.tensor([v[2] for v in VIEWS]), DRIVE_EXPRESSIONS])
+    return export_random_field(tmp_path_factory.mktemp("viewer") / "web", request.param, expressions, drive=drive)
 
 
 def query(yaw: float, pitch: float, theta: list[float]) -> str:
@@ -82,7 +50,8 @@ def test_the_page_draws_what_the_python_renderer_draws(exported, tmp_path):
         assert psnr(mse(drawn, expected)) >= 35.0, (yaw, pitch)
     # nothing but the page's own files, from 127.0.0.1
     assert all(r.startswith("http://127.0.0.1:") for r in report["resources"]), report["resources"]
-    assert {p.split("?")[0] for p in paths} <= {"/index.html", "/viewer.js", "/avatar.json", "/avatar.bin", "/report"}
+    assert {p.split("?")[0] for p in paths} <= {"/index.html", "/viewer.js", "/live.js", "/avatar.json", "/avatar.bin",
+                                                 "/report"}
 
 
 def test_a_wrong_export_fails_the_comparison(exported, tmp_path):
@@ -109,3 +78,19 @@ def test_the_single_file_page_draws_the_same_without_fetching_anything(exported,
     report, paths = page_report(single, query(yaw, pitch, theta))
     assert psnr(mse(page_image(report), python_image(exported, yaw, pitch, theta))) >= 35.0
     assert {p.split("?")[0] for p in paths} == {"/index.html", "/report"}
+
+
+def test_playback_draws_the_sequence_frame_as_the_python_renderer_does(exported):
+    """The scrub slider moved to frame 2: that frame's pose and expression, not another frame's."""
+    report, _ = page_report(exported, f"width={SIZE}&frame=2")
+    drawn = page_image(report)
+    frames = [python_image(exported, 0.0, 0.0, DRIVE_EXPRESSIONS[k], DRIVE_POSES[k]) for k in range(3)]
+    assert psnr(mse(drawn, frames[2])) >= 35.0
+    assert max(psnr(mse(drawn, frames[k])) for k in (0, 1)) < 30.0
+
+
+def test_moving_the_sliders_changes_the_image_as_the_python_renderer_does(exported):
+    report, _ = page_report(exported, f"width={SIZE}&slide=0:-1&slide=1:1.5")
+    drawn = page_image(report)
+    assert psnr(mse(drawn, python_image(exported, 0.0, 0.0, [-1.0, 1.5, 0.0, 0.0]))) >= 35.0
+    assert psnr(mse(drawn, python_image(exported, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0]))) < 30.0

@@ -1,6 +1,7 @@
 """The viewer page in a headless browser, for the tests and the benchmarks: Debian's Chromium with its software
 WebGL2 (SwiftShader) loads an export served on 127.0.0.1, draws one view (``?report=1``, see
-use/web/index.html) and posts what it drew back to the server."""
+use/web/index.html) and posts what it drew back to the server. A video file can stand in for the webcam
+(Chromium's fake camera plays a .y4m in a loop, core/video.py's ``write_y4m``)."""
 
 from __future__ import annotations
 
@@ -22,9 +23,10 @@ def chromium() -> str | None:
     return shutil.which("chromium")
 
 
-def page_report(folder: Path, query: str, timeout: float = 300.0) -> tuple[dict, list[str]]:
+def page_report(folder: Path, query: str, timeout: float = 300.0, camera: Path | None = None) -> tuple[dict, list[str]]:
     """What the page ``folder/index.html?query&report=1`` posts (``width``, ``height``, base64 ``rgba`` rows from
-    the top, ``errors``, ``resources``, ``ms_per_frame``), and every path the server was asked for."""
+    the top, ``errors``, ``resources``, ``ms_per_frame``, with ``&live`` the ``live`` frames), and every path the
+    server was asked for; ``camera``: a .y4m the page's webcam shows."""
     reports, paths = queue.Queue(), []
 
     class Handler(http.server.SimpleHTTPRequestHandler):
@@ -43,7 +45,9 @@ def page_report(folder: Path, query: str, timeout: float = 300.0) -> tuple[dict,
     threading.Thread(target=server.serve_forever, daemon=True).start()
     url = f"http://127.0.0.1:{server.server_port}/index.html?{query}&report=1"
     with tempfile.TemporaryDirectory(prefix="avatarmav-chromium-") as profile:
-        browser = subprocess.Popen([chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", url],
+        fake = [] if camera is None else ["--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
+                                          f"--use-file-for-fake-video-capture={camera}"]
+        browser = subprocess.Popen([chromium(), *CHROMIUM_FLAGS, *fake, f"--user-data-dir={profile}", url],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             return reports.get(timeout=timeout), paths

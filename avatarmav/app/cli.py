@@ -65,6 +65,7 @@ RUN = ConfigOptions(PipelineConfig, (*PIPELINE_FIELDS, "drive_video"), flags={"d
                     defaults=RENDER_WIDTH)
 DEMO = ConfigOptions(DemoConfig, ("seed", "seconds"))
 EXPORT = ConfigOptions(ExportConfig)
+VIEW_EXPORT = ConfigOptions(ExportConfig, ("grid_bits", "drive", "drive_frames", "drive_head_motion", "device"))
 DEMO_PIPELINE = ConfigOptions(PipelineConfig, PIPELINE_FIELDS, defaults=RENDER_WIDTH, base=DemoConfig().pipeline)
 
 
@@ -219,14 +220,28 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    import shutil
     import tempfile
 
     from ..use.export import export_avatar
     from .serve import serve_folder
+    from .webcam import require_assets
 
+    assets = require_assets() if args.webcam else None  # before the export: a missing face mesh fails at once
     with tempfile.TemporaryDirectory(prefix="avatarmav-view-") as tmp:
-        export_avatar(Path(args.run), Path(tmp) / "web", EXPORT.build(args, single_file=False))
-        serve_folder(Path(tmp) / "web", args.port, open_browser=not args.no_browser)
+        web = Path(tmp) / "web"
+        export_avatar(Path(args.run), web, VIEW_EXPORT.build(args, single_file=False))
+        if assets:
+            shutil.copytree(assets, web / "face_mesh")
+        serve_folder(web, args.port, open_browser=not args.no_browser, query="webcam=1" if assets else "")
+    return 0
+
+
+def cmd_get_face_mesh(args: argparse.Namespace) -> int:
+    from .webcam import PACKAGE, VERSION, install
+
+    folder = install(Path(args.tarball) if args.tarball else None)
+    print(f"{PACKAGE} {VERSION} is in {folder}: `avatarmav view RUN --webcam` serves it with the viewer")
     return 0
 
 
@@ -360,11 +375,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("view", cmd_view, "open a trained avatar in the browser (served on this machine only)",
                 "Export RUN into a temporary folder, serve it on 127.0.0.1 and open the viewer in the default "
-                "browser: orbit with the mouse, expression sliders, a resolution choice and an fps readout. Ctrl-C "
-                "stops the server (docs/export-format.md).", ConfigOptions(ExportConfig, ("grid_bits", "device")))
+                "browser: orbit, zoom and pan with the mouse or touch, expression sliders, a driving sequence to "
+                "play (--drive), live driving from the webcam (--webcam), a resolution choice and an fps readout. "
+                "Ctrl-C stops the server (docs/export-format.md).", VIEW_EXPORT)
     p.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
     p.add_argument("--port", type=int, default=0, metavar="N", help="port on 127.0.0.1 (default: a free one)")
     p.add_argument("--no-browser", action="store_true", help="only serve it: print the address to open")
+    p.add_argument("--webcam", action="store_true", help="drive the avatar from the webcam: serves mediapipe's face "
+                   "mesh for the web beside the page (get it once with `avatarmav get-face-mesh`)")
+
+    p = command("get-face-mesh", cmd_get_face_mesh, "fetch mediapipe's face mesh for the web once (live driving)",
+                "Fetch the npm package @mediapipe/face_mesh (Apache-2.0, about 16 MB, its wasm and model inside) "
+                "from the npm registry, check it against the registry's published sha512 and keep the files the "
+                "page loads in ~/.cache/avatarmav (or $AVATARMAV_FACE_MESH). `avatarmav view RUN --webcam` serves "
+                "them on 127.0.0.1; the page fetches nothing from anywhere else.")
+    p.add_argument("--from", dest="tarball", metavar="FILE.tgz", help="install from the package's tarball instead "
+                   "(`npm pack @mediapipe/face_mesh@VERSION` on a machine with network)")
 
     p = command("report", cmd_report, "write a self-contained HTML report of a run",
                 "One HTML file with everything known about RUN: input stills, matte and tracking overlay, the "

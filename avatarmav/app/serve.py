@@ -16,12 +16,12 @@ class QuietHandler(http.server.SimpleHTTPRequestHandler):
         pass
 
 
-def serve_folder(folder: Path, port: int, open_browser: bool) -> None:
-    """Serve ``folder`` on 127.0.0.1 (``port`` 0: a free one) until Ctrl-C; print its address, and open it in
-    the default browser with ``open_browser``."""
+def serve_folder(folder: Path, port: int, open_browser: bool, query: str = "") -> None:
+    """Serve ``folder`` on 127.0.0.1 (``port`` 0: a free one) until Ctrl-C; print its page's address (with
+    ``query``), and open it in the default browser with ``open_browser``."""
     handler = functools.partial(QuietHandler, directory=str(folder))
     with http.server.ThreadingHTTPServer(("127.0.0.1", port), handler) as server:
-        url = f"http://127.0.0.1:{server.server_port}/index.html"
+        url = f"http://127.0.0.1:{server.server_port}/index.html" + (f"?{query}" if query else "")
         print(f"serving the avatar at {url} (this machine only); Ctrl-C stops", flush=True)
         if open_browser:
             webbrowser.open(url)

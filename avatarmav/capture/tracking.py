@@ -13,7 +13,8 @@ transferred onto this avatar.
    divided by ``FACE_HALF_WIDTH``.
 3. Expression basis: PCA of the aligned deformations from the neutral (mean) shape.
 4. Joint refinement by perspective reprojection: poses, coefficients, basis and neutral fitted to the 2D
-   landmarks with a fixed pinhole camera, a robust loss and temporal smoothness.
+   landmarks with a fixed pinhole camera, a robust loss and temporal smoothness, the shapes held near the
+   aligned 3D landmarks of step 1 (``mesh_weight``).
 5. Coefficients re-decomposed (:func:`targeted_basis`): the first five are the openness of each eye, the
    mouth's openness and the gaze, measured on the fitted shapes, at unit variance; the rest is a PCA of what
    they leave, its first coefficient of unit variance and the others scaled by importance, a standard
@@ -59,6 +60,10 @@ class TrackingConfig:
     smoothness: NonNegativeFloat = 1.0  # scales the temporal second-difference penalties below
     basis_regulariser: NonNegativeFloat = 10.0  # keeps the refined basis and neutral close to their PCA start
     huber_px: PositiveFloat = 2.0  # robust loss: errors beyond this many pixels count linearly
+    # weight of mediapipe's own 3D mesh (rigidly aligned) as a target of the model's shapes, per pixel of error
+    # relative to the 2D reprojection's: it fixes what 2D landmarks leave free (depth; head pitch against the
+    # mouth's and the eyes' opening)
+    mesh_weight: NonNegativeFloat = 0.05
     # the final decomposition: eyes, mouth and gaze first (targeted_basis), or one PCA of the face (pca_basis)
     basis: Literal["targeted", "pca"] = "targeted"
 
@@ -263,27 +268,36 @@ def track(landmarks_px: np.ndarray, size: int, cfg: TrackingConfig = TrackingCon
     for p in params.values():
         p.requires_grad_(True)
     neutral0, basis0 = torch.from_numpy(neutral), torch.from_numpy(basis)
+    mesh = torch.from_numpy(canonical)
     optimizer = torch.optim.Adam(params.values(), lr=cfg.learning_rate)
 
     def rotations() -> torch.Tensor:
         return rot0_t @ axis_angle_to_matrix(params["rotation"])
 
-    def reproject() -> torch.Tensor:
-        shapes = params["neutral"] + torch.einsum("ne,evc->nvc", params["coeffs"], params["basis"])
-        return _project(intr, shapes @ rotations().transpose(1, 2) + params["translation"][:, None])
+    def shapes() -> torch.Tensor:
+        return params["neutral"] + torch.einsum("ne,evc->nvc", params["coeffs"], params["basis"])
+
+    def reproject(canonical_shapes: torch.Tensor) -> torch.Tensor:
+        return _project(intr, canonical_shapes @ rotations().transpose(1, 2) + params["translation"][:, None])
+
+    def huber(residual: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.huber_loss(residual, torch.zeros_like(residual), delta=cfg.huber_px)
 
     for _ in range(cfg.iterations):
-        residual = reproject() - target
-        data = torch.nn.functional.huber_loss(residual, torch.zeros_like(residual), delta=cfg.huber_px)
+        fitted_shapes = shapes()
+        data = huber(reproject(fitted_shapes) - target)
+        # The 2D landmarks leave depth free: without the 3D mesh the refined shapes moved 7x more along z than
+        # mediapipe's mesh does, and traded head pitch for mouth opening (docs/preprocessing.md).
+        mesh_term = huber((fitted_shapes - mesh) * unit)  # head units -> pixels of the crop
         smooth = sum(w * _second_difference(params[k]).square().sum(-1).mean() for k, w in SMOOTHNESS_WEIGHTS.items())
         prior = (params["basis"] - basis0).square().mean() + (params["neutral"] - neutral0).square().mean()
-        loss = data + cfg.smoothness * smooth + cfg.basis_regulariser * prior
+        loss = data + cfg.mesh_weight * mesh_term + cfg.smoothness * smooth + cfg.basis_regulariser * prior
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
 
     with torch.no_grad():
-        projected = reproject().numpy()
+        projected = reproject(shapes()).numpy()
         rot = rotations().numpy()
         trans = params["translation"].numpy().copy()
         fitted = np.einsum("ne,evc->nvc", params["coeffs"].numpy(), params["basis"].numpy())

@@ -267,21 +267,31 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> i
     Odd widths/heights are padded by one pixel. Returns the number of frames written; raises ``ValueError``
     when ``frames`` is empty (no file is created) or frames are malformed.
     """
+    # faststart moves the index to the front, so players can start before the whole file is there.
+    return _encode(Path(path), frames, fps, "mp4", _write_codec(), {"movflags": "+faststart"})
+
+
+def write_y4m(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> int:
+    """Write frames as uncompressed YUV4MPEG2 (4:2:0), what Chromium's fake camera plays
+    (``--use-file-for-fake-video-capture``); otherwise as :func:`write_video`."""
+    return _encode(Path(path), frames, fps, "yuv4mpegpipe", "wrapped_avframe", {})
+
+
+def _encode(path: Path, frames: Iterable[np.ndarray], fps: float, container_format: str, codec: str,
+            options: dict) -> int:
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
     frames = iter(frames)
     first = next(frames, None)
     if first is None:
-        raise ValueError("write_video needs at least one frame")
+        raise ValueError("writing a video needs at least one frame")
     first = np.asarray(first)
     size = first.shape[:2]
     padded = _even_frame(first, size)
-    # atomic_path's temporary name ends in .tmp, so the container format must be named. faststart moves the
-    # index to the front, so players can start before the whole file is there.
-    options = {"movflags": "+faststart"}
-    with atomic_path(Path(path)) as tmp, av.open(str(tmp), "w", format="mp4", options=options) as container:
+    # atomic_path's temporary name ends in .tmp, so the container format must be named.
+    with atomic_path(path) as tmp, av.open(str(tmp), "w", format=container_format, options=options) as container:
         # Small denominators keep the time base valid for MPEG-4 (<= 65535) while 29.97 stays exact.
-        stream = container.add_stream(_write_codec(), rate=Fraction(fps).limit_denominator(1001))
+        stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
         stream.height, stream.width = padded.shape[:2]
         stream.pix_fmt = "yuv420p"
         count = 0

@@ -24,8 +24,10 @@ from pydantic import Field
 
 from ..avatar.model import AvatarField, ModelConfig
 from ..avatar.model.occupancy import OccupancyGrid
-from ..avatar.runfolder import load_run, load_run_config
+from ..avatar.runfolder import load_run_config
+from ..capture.tracking import STABLE_LANDMARKS, FaceModel
 from ..core.errors import AvatarMavError, OutputError
+from ..core.facemesh import EYE_CORNERS, INNER_LIP_PAIRS, IRIS_CENTRES, LID_PAIRS, MOUTH_CORNERS, N_LANDMARKS
 from ..core.fileio import (
     FolderKind,
     atomic_path,
@@ -36,13 +38,14 @@ from ..core.fileio import (
     write_json,
 )
 from ..core.geometry import HeadPose, Intrinsics
-from ..core.resources import AUTO_DEVICE, resolve_device
+from ..core.resources import AUTO_DEVICE
 from ..core.validation import PositiveInt, config, parse_json
-from .reenact import dataset_mean_pose
+from .reenact import SIGNAL_STEP, TRANSFER_STEPS, Avatar, DrivingSequence, TransferTarget, driving_sequence
 
 MANIFEST_FILE = "avatar.json"
 TENSORS_FILE = "avatar.bin"
-PAGE_FILES = ("index.html", "viewer.js")  # the viewer (use/web/), copied beside the avatar
+SCRIPTS = ("viewer.js", "live.js")  # the viewer's scripts (use/web/)
+PAGE_FILES = ("index.html", *SCRIPTS)  # the viewer, copied beside the avatar
 WEB = Path(__file__).parent / "web"
 FORMAT = "avatarmav-export"
 VERSION = 1
@@ -64,6 +67,13 @@ class ExportConfig:
     # bits per voxel grid value: 8 (a quarter of float32) or 16 (half, for a check of what 8 bits cost)
     grid_bits: Literal[8, 16] = 8
     single_file: bool = False  # one self-contained HTML file that works opened from disk, instead of a folder
+    # a tracked dataset the page plays: the run's own (its held-out frames with their poses and expressions) or
+    # another person's (its motion transferred as render --drive does)
+    drive: Path | None = None
+    # the driver's held-out frames or all of them; None: eval for the run's own dataset, all for another
+    drive_frames: Literal["eval", "all"] | None = None
+    # play the driver's head motion; None: yes for the run's own dataset, no (the mean pose) for another
+    drive_head_motion: bool | None = None
     device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
 
 
@@ -106,6 +116,38 @@ class Pose:
 
 
 @config
+class DriveInfo:
+    """The driving sequence the page plays (tensors ``drive.*``): its frames, their rate, how its expressions
+    were obtained (reenact.DrivingSequence) and whether the head moves."""
+
+    frames: PositiveInt
+    fps: Annotated[float, Field(gt=0, le=1000)]
+    expressions: Literal["own", "face models", "passed through"]
+    head_motion: bool
+
+
+Landmark = Annotated[int, Field(ge=0, lt=N_LANDMARKS)]
+Pairs = list[Annotated[list[Landmark], Field(min_length=2, max_length=2)]]
+
+
+@config
+class FaceInfo:
+    """What live driving reads besides the tensors ``face.*`` and ``transfer.*`` (use/live.py): the face mesh's
+    landmarks the alignment and the openness signals use (capture/tracking.py, core/facemesh.py) and the
+    transfer's settings (use/reenact.py)."""
+
+    stable: Annotated[list[Landmark], Field(min_length=3)]
+    lid_pairs: Annotated[list[Pairs], Field(min_length=2, max_length=2)]  # per eye, (upper, lower) lid points
+    eye_corners: Annotated[Pairs, Field(min_length=2, max_length=2)]
+    iris_centres: Annotated[list[Landmark], Field(min_length=2, max_length=2)]
+    inner_lip_pairs: Pairs
+    mouth_corners: Annotated[list[Landmark], Field(min_length=2, max_length=2)]
+    signal_weight: Annotated[float, Field(ge=0)]
+    signal_step: Annotated[float, Field(gt=0)]
+    steps: Annotated[int, Field(ge=1, le=100)]
+
+
+@config
 class Manifest:
     """``avatar.json``."""
 
@@ -120,6 +162,8 @@ class Manifest:
     fps: Annotated[float, Field(gt=0, le=1000)]
     occupancy_active: bool
     tensors: dict[str, TensorEntry]
+    drive: DriveInfo | None = None  # with ``export --drive``
+    face: FaceInfo | None = None  # when the avatar's dataset has a face model: live driving
 
 
 # ---------------------------------------------------------------------------------------------- writing
@@ -139,29 +183,35 @@ def export_avatar(run_dir: Path, out: Path, cfg: ExportConfig = ExportConfig(), 
             raise OutputError(f"{out} already exists (pass --overwrite to replace it)")
     else:
         check_output_folder(Path(out), EXPORT_FOLDER, overwrite=overwrite)
-    trained, dataset = load_run(Path(run_dir), resolve_device(cfg.device), progress)
-    intr = dataset.intrinsics_at(trained.config.train.final_width(dataset.resolution))
-    pose = dataset_mean_pose(dataset, dataset.train_indices)
-    manifest, blob = build_export(trained.field, trained.grid, intr, pose, trained.config.train.samples_per_ray,
-                                  float(dataset.fps), cfg.grid_bits)
+    avatar = Avatar.load(Path(run_dir), cfg.device, progress=progress)
+    sequence = None if cfg.drive is None else driving_sequence(avatar, cfg.drive, cfg.drive_frames,
+                                                                cfg.drive_head_motion, progress=progress)
+    manifest, blob = build_export(avatar.field, avatar.grid, avatar.intrinsics(None), avatar.mean_pose,
+                                  avatar.samples, float(avatar.dataset.fps), cfg.grid_bits, sequence,
+                                  avatar.transfer_target())
     size = (write_single_file if cfg.single_file else write_export)(Path(out), manifest, blob)
     return {"bytes": size, "seconds": time.perf_counter() - started, "out": str(out)}
 
 
 def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose: HeadPose, samples_per_ray: int,
-                 fps: float, grid_bits: int = 8) -> tuple[Manifest, bytes]:
+                 fps: float, grid_bits: int = 8, drive: DrivingSequence | None = None,
+                 target: TransferTarget | None = None) -> tuple[Manifest, bytes]:
     """The manifest and the tensors' bytes of a field and its occupancy grid, seen through ``intr`` from
-    ``pose``."""
+    ``pose``; with a driving sequence to play, and with the avatar's transfer target for live driving."""
     if field.cfg.mlp_depth != 1 or field.cfg.interp_levels != 3:
         raise ExportError("the browser viewer draws MLPs of one hidden layer and 3 interpolation levels (the "
                           f"paper's); this avatar has {field.cfg.mlp_depth} and {field.cfg.interp_levels}")
-    tensors, blob = _pack(field, grid, grid_bits)
+    extras = {**(_drive_tensors(drive.poses, drive.expressions) if drive else {}),
+              **(_target_tensors(target) if target else {})}
+    tensors, blob = _pack({**_exported_tensors(field, grid), **extras}, grid_bits)
     manifest = Manifest(
         format=FORMAT, version=VERSION, model=field.cfg,
         bbox_min=field.bbox_min.tolist(), bbox_max=field.bbox_max.tolist(),
         camera=Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height),
         mean_pose=Pose(pose.rotation.tolist(), pose.translation.tolist(), float(pose.scale)),
         samples_per_ray=samples_per_ray, fps=fps, occupancy_active=grid.active, tensors=tensors,
+        drive=drive and DriveInfo(len(drive.indices), drive.fps, drive.mode, drive.head_motion),
+        face=target and _face_info(target),
     )
     return manifest, blob
 
@@ -188,17 +238,19 @@ def write_single_file(out: Path, manifest: Manifest, blob: bytes) -> int:
     manifest_json = json.dumps(asdict(manifest)).replace("</", "<\\/")
     data = (f'<script type="application/json" id="avatar-manifest">{manifest_json}</script>\n'
             f'<script type="text/plain" id="avatar-data">{base64.b64encode(blob).decode("ascii")}</script>\n')
-    viewer = (WEB / "viewer.js").read_text().replace("</", "<\\/")
-    page = page.replace('<script src="viewer.js"></script>', data + f"<script>\n{viewer}</script>")
+    page = page.replace('<script src="viewer.js"></script>', data + '<script src="viewer.js"></script>')
+    for name in SCRIPTS:
+        script = (WEB / name).read_text().replace("</", "<\\/")
+        page = page.replace(f'<script src="{name}"></script>', f"<script>\n{script}</script>")
     with atomic_path(out) as tmp:
         tmp.write_text(page)
     return out.stat().st_size
 
 
-def _pack(field: AvatarField, grid: OccupancyGrid, bits: int) -> tuple[dict[str, TensorEntry], bytes]:
-    """The field's tensors (its box aside: in the manifest) and the grid's two masks, as entries and bytes."""
+def _pack(tensors: dict[str, torch.Tensor], bits: int) -> tuple[dict[str, TensorEntry], bytes]:
+    """Tensors by name as entries and bytes: the grids quantised, masks as bits, the rest float32."""
     entries, parts, offset = {}, [], 0
-    for name, tensor in _exported_tensors(field, grid).items():
+    for name, tensor in tensors.items():
         values = tensor.detach().cpu()
         low = high = None
         if values.dtype == torch.bool:
@@ -221,6 +273,45 @@ def _exported_tensors(field: AvatarField, grid: OccupancyGrid) -> dict[str, torc
     return tensors
 
 
+def _drive_tensors(poses: list[HeadPose], expressions: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {"drive.rotations": torch.stack([p.rotation for p in poses]),
+            "drive.translations": torch.stack([p.translation for p in poses]),
+            "drive.scales": torch.tensor([float(p.scale) for p in poses]), "drive.expressions": expressions}
+
+
+TARGET_ARRAYS = ("mean", "prior", "neutral_signals", "signal_low", "signal_high", "low", "high")  # transfer.*
+
+
+def _target_tensors(target: TransferTarget) -> dict[str, torch.Tensor]:
+    arrays = {"face.neutral": target.model.neutral, "face.basis": target.model.basis,
+              **{f"transfer.{name}": getattr(target, name) for name in TARGET_ARRAYS}}
+    return {name: torch.from_numpy(np.asarray(value, np.float32)) for name, value in arrays.items()}
+
+
+def _face_info(target: TransferTarget) -> FaceInfo:
+    return FaceInfo(
+        stable=list(STABLE_LANDMARKS), lid_pairs=[[list(p) for p in eye] for eye in LID_PAIRS],
+        eye_corners=[list(c) for c in EYE_CORNERS], iris_centres=list(IRIS_CENTRES),
+        inner_lip_pairs=[list(p) for p in INNER_LIP_PAIRS], mouth_corners=list(MOUTH_CORNERS),
+        signal_weight=float(target.signal_weight), signal_step=SIGNAL_STEP, steps=TRANSFER_STEPS,
+    )
+
+
+def _extra_shapes(manifest: Manifest) -> dict[str, tuple[int, ...]]:
+    """The shapes of the driving sequence's and the transfer target's tensors the manifest announces."""
+    e, shapes = manifest.model.expression_dim, {}
+    if manifest.drive:
+        n = manifest.drive.frames
+        shapes |= {"drive.rotations": (n, 3, 3), "drive.translations": (n, 3), "drive.scales": (n,),
+                   "drive.expressions": (n, e)}
+    if manifest.face:
+        signals = (5,)
+        shapes |= {"face.neutral": (N_LANDMARKS, 3), "face.basis": (e, N_LANDMARKS, 3), "transfer.mean": (e,),
+                   "transfer.prior": (e, e), "transfer.neutral_signals": signals, "transfer.signal_low": signals,
+                   "transfer.signal_high": signals, "transfer.low": (e,), "transfer.high": (e,)}
+    return shapes
+
+
 def _quantise(values: torch.Tensor, bits: int) -> tuple[bytes, list[float], list[float]]:
     """Per index of the first dimension, ``(values - low) / (high - low)`` in ``2^bits - 1`` steps."""
     rows = values.reshape(values.shape[0], -1)
@@ -241,6 +332,9 @@ class ExportedAvatar:
     manifest: Manifest
     field: AvatarField
     grid: OccupancyGrid
+    drive_poses: list[HeadPose] | None = None  # the driving sequence, with export --drive
+    drive_expressions: torch.Tensor | None = None  # (N, E)
+    target: TransferTarget | None = None  # for live driving, when the avatar's dataset had a face model
 
 
 def load_export(folder: Path) -> ExportedAvatar:
@@ -254,19 +348,29 @@ def load_export(folder: Path) -> ExportedAvatar:
     blob = read_file(folder / TENSORS_FILE, ExportError, max_bytes=MAX_TENSORS_BYTES)
     field = AvatarField(manifest.model, torch.tensor(manifest.bbox_min), torch.tensor(manifest.bbox_max))
     grid = OccupancyGrid(manifest.model.occupancy_resolution, field.bbox_min, field.bbox_max)
-    wanted = _exported_tensors(field, grid)
+    wanted = {name: tuple(like.shape) for name, like in _exported_tensors(field, grid).items()}
+    wanted |= _extra_shapes(manifest)
     if set(manifest.tensors) != set(wanted):
         missing, extra = sorted(set(wanted) - set(manifest.tensors)), sorted(set(manifest.tensors) - set(wanted))
         raise ExportError(f"{folder / MANIFEST_FILE} does not fit its model: missing {missing}, unexpected {extra}")
-    state = {name: _unpack(name, manifest.tensors[name], blob, tuple(like.shape), folder)
-             for name, like in wanted.items()}
+    state = {name: _unpack(name, manifest.tensors[name], blob, shape, folder) for name, shape in wanted.items()}
     grid.occupied.copy_(state.pop("occupancy.occupied"))
     grid.appearance.copy_(state.pop("occupancy.appearance"))
     if manifest.occupancy_active:
         grid.updates.fill_(1)
         grid.active = True
+    extras = {name: state.pop(name) for name in _extra_shapes(manifest)}
     field.load_state_dict(state, strict=False)
-    return ExportedAvatar(manifest, field.eval(), grid)
+    avatar = ExportedAvatar(manifest, field.eval(), grid)
+    if manifest.drive:
+        avatar.drive_poses = [HeadPose(r, t, float(s)) for r, t, s in
+                              zip(extras["drive.rotations"], extras["drive.translations"], extras["drive.scales"])]
+        avatar.drive_expressions = extras["drive.expressions"]
+    if manifest.face:
+        model = FaceModel(extras["face.neutral"].numpy(), extras["face.basis"].numpy())
+        arrays = {name: extras[f"transfer.{name}"].double().numpy() for name in TARGET_ARRAYS}
+        avatar.target = TransferTarget(model=model, signal_weight=manifest.face.signal_weight, **arrays)
+    return avatar
 
 
 def _unpack(name: str, entry: TensorEntry, blob: bytes, shape: tuple[int, ...], folder: Path) -> torch.Tensor:

@@ -5,7 +5,7 @@ Driving (``render_driven``):
 - **Self reenactment**: the driver is the run's own dataset. Its frames (by default the held-out ones) are
   rendered with their own poses and expressions, the frames an evaluation compares with the ground truth.
 - **Another sequence**: expressions are transferred through the two face models when both datasets have a
-  ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`transfer_expressions`. When
+  ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`transfer_shapes`. When
   either has none (synthetic datasets), the coefficients are passed through unchanged, which needs equal
   expression dims: every synthetic dataset shares the same expression semantics (theta_0 jaw, theta_1 brows,
   theta_2 blink, theta_3 cheeks). The head stays at the avatar's mean pose unless ``head_motion``, which
@@ -48,12 +48,12 @@ from ..core.validation import PositiveInt, config
 from ..core.video import write_video
 from .fidelity import fidelity_meter, summarise
 
-# Weight of the prior that keeps a transferred expression among the avatar's own (transfer_expressions),
+# Weight of the prior that keeps a transferred expression among the avatar's own (transfer_shapes),
 # relative to the mean squared norm of the avatar's basis vectors.
 TRANSFER_PRIOR = 0.1
 COVARIANCE_FLOOR = 1e-2  # of the mean variance, added to the own coefficients' covariance (components never seen)
 # How much more a unit of eye or mouth openness or gaze weighs than the landmark motion a unit coefficient makes
-# (transfer_expressions): the openness is what a viewer compares, the rest of the face's motion follows it.
+# (transfer_shapes): the openness is what a viewer compares, the rest of the face's motion follows it.
 SIGNAL_WEIGHT = 10.0
 SIGNAL_STEP = 1e-3  # coefficient step of the openness's finite differences
 TRANSFER_STEPS = 3  # Gauss-Newton steps from the avatar's mean expression
@@ -180,45 +180,80 @@ def _face_size(neutral: np.ndarray) -> float:
     return float(np.sqrt(np.square(neutral - neutral.mean(0)).sum(-1).mean()))
 
 
+@dataclass
+class TransferTarget:
+    """The avatar's side of an expression transfer (:func:`transfer_shapes`), worked out once per avatar: its
+    face model; the prior's mean ``(E,)`` and weight ``(E, E)``; the weight of the openness signals; the
+    signals ``(5,)`` of its neutral and the range of its own video's signals ``(5,)`` and coefficients ``(E,)``.
+    What an export carries for live driving in the page (docs/export-format.md)."""
+
+    model: FaceModel
+    mean: np.ndarray
+    prior: np.ndarray
+    signal_weight: float
+    neutral_signals: np.ndarray
+    signal_low: np.ndarray
+    signal_high: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+
+    @staticmethod
+    def of(avatar: FaceModel, own: np.ndarray) -> "TransferTarget":
+        """The target of an avatar whose own coefficients over its video are ``own`` ``(T, E)``."""
+        basis = _flat_basis(avatar)
+        gram = basis @ basis.T
+        neutral_signals, jac = _signals_and_jacobian(avatar, np.zeros((1, len(basis))))  # at the neutral
+        own_signals = expression_signals(avatar.shape(own.astype(np.float64)))
+        mean, precision = _own_distribution(own)
+        return TransferTarget(
+            model=avatar, mean=mean, prior=TRANSFER_PRIOR * max(np.trace(gram) / len(gram), 1e-12) * precision,
+            signal_weight=SIGNAL_WEIGHT * np.trace(gram) / max(float(np.square(jac).sum()), 1e-12),
+            neutral_signals=neutral_signals[0], signal_low=own_signals.min(0), signal_high=own_signals.max(0),
+            low=own.min(0).astype(np.float64), high=own.max(0).astype(np.float64),
+        )
+
+
+def _flat_basis(model: FaceModel) -> np.ndarray:
+    return model.basis.reshape(model.basis.shape[0], -1).astype(np.float64)  # (E, 478 * 3)
+
+
 def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.ndarray,
                          own: np.ndarray) -> np.ndarray:
     """Map ``(N, E_d)`` coefficients of the driver's face model to ``(N, E_a)`` of the avatar's, whose own
-    coefficients over its video are ``own`` ``(T, E_a)``.
+    coefficients over its video are ``own`` ``(T, E_a)``: :func:`transfer_shapes` of the driver model's shapes."""
+    return transfer_shapes(TransferTarget.of(avatar, own), driver.neutral, driver.shape(expressions.astype(np.float64)))
 
-    One least-squares fit of three terms. (1) Each frame's landmark deformation from the driver's
-    neutral, ``d = driver.shape(theta) - driver.neutral``, scaled by the ratio of the face sizes (about 1: both
-    models are in head units normalised by the face width): ``||B^T theta_a - d||^2`` with the avatar's basis
-    ``B`` ``(E_a, 478 * 3)``. (2) The eyes' and the mouth's openness and the gaze
+
+def transfer_shapes(target: TransferTarget, driver_neutral: np.ndarray, driver_shapes: np.ndarray) -> np.ndarray:
+    """The avatar's ``(N, E_a)`` coefficients for ``(N, 478, 3)`` canonical landmark shapes of a driver whose
+    neutral shape is ``driver_neutral`` ``(478, 3)``.
+
+    One least-squares fit of three terms. (1) Each frame's landmark deformation from the driver's neutral,
+    ``d = shape - driver_neutral``, scaled by the ratio of the face sizes (about 1: both are in head units
+    normalised by the face width): ``||B^T theta_a - d||^2`` with the avatar's basis ``B`` ``(E_a, 478 * 3)``.
+    (2) The eyes' and the mouth's openness and the gaze
     (:func:`~avatarmav.capture.tracking.expression_signals`, ratios that compare across faces): the driver's change
     from its neutral is added to the avatar's neutral's, kept within the range the avatar's own video shows,
     and matched with the weight :data:`SIGNAL_WEIGHT` (relative to the landmark motion of a unit coefficient,
     at the avatar's neutral), by :data:`TRANSFER_STEPS` Gauss-Newton steps (:func:`_fit_frames`).
-    (3) A Gaussian prior from ``own``, ``TRANSFER_PRIOR`` times the mean squared norm of the basis vectors times
-    the squared Mahalanobis distance to the mean of ``own``: the avatar renders well only the combinations of
-    coefficients its video showed (a least-squares fit alone gave combinations 3x farther out than any training
-    frame, and blurred, squinting renders), and a component the video never moved stays at its mean.
-    Each coefficient is then clipped to the range of ``own``: further out is far from anything the avatar was
-    trained on.
+    (3) A Gaussian prior from the avatar's own coefficients, ``TRANSFER_PRIOR`` times the mean squared norm of
+    the basis vectors times the squared Mahalanobis distance to their mean: the avatar renders well only the
+    combinations of coefficients its video showed (a least-squares fit alone gave combinations 3x farther out
+    than any training frame, and blurred, squinting renders), and a component the video never moved stays at
+    its mean. Each coefficient is then clipped to the range of the avatar's own: further out is far from
+    anything the avatar was trained on.
     """
-    scale = _face_size(avatar.neutral) / _face_size(driver.neutral)
-    deform = scale * np.einsum("ne,evc->nvc", expressions.astype(np.float64), driver.basis)
-    deform = deform.reshape(len(expressions), -1)
-    basis = avatar.basis.reshape(avatar.basis.shape[0], -1).astype(np.float64)
-    neutral_signals, jac = _signals_and_jacobian(avatar, np.zeros((1, len(basis))))  # at the neutral
-    neutral_signals = neutral_signals[0]
-    own_signals = expression_signals(avatar.shape(own.astype(np.float64)))
-    driven = expression_signals(driver.shape(expressions.astype(np.float64)))
-    driven = driven - expression_signals(driver.neutral[None].astype(np.float64))[0]
-    wanted = np.clip(neutral_signals + driven, own_signals.min(0), own_signals.max(0))  # (N, 5)
-    gram = basis @ basis.T
-    mean, precision = _own_distribution(own)
-    prior = TRANSFER_PRIOR * max(np.trace(gram) / len(gram), 1e-12) * precision
-    weight = SIGNAL_WEIGHT * np.trace(gram) / max(float(np.square(jac).sum()), 1e-12)
+    driver_neutral = driver_neutral.astype(np.float64)
+    shapes = driver_shapes.astype(np.float64)
+    scale = _face_size(target.model.neutral) / _face_size(driver_neutral)
+    deform = (scale * (shapes - driver_neutral)).reshape(len(shapes), -1)
+    driven = expression_signals(shapes) - expression_signals(driver_neutral[None])[0]
+    wanted = np.clip(target.neutral_signals + driven, target.signal_low, target.signal_high)  # (N, 5)
     theta = np.concatenate([
-        _fit_frames(avatar, basis, gram, (mean, prior), weight, deform[part], wanted[part])
-        for part in np.array_split(np.arange(len(expressions)), max(1, -(-len(expressions) // TRANSFER_CHUNK)))
+        _fit_frames(target, deform[part], wanted[part])
+        for part in np.array_split(np.arange(len(shapes)), max(1, -(-len(shapes) // TRANSFER_CHUNK)))
     ])
-    return np.clip(theta, own.min(0), own.max(0))
+    return np.clip(theta, target.low, target.high)
 
 
 def _own_distribution(own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -230,18 +265,18 @@ def _own_distribution(own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return own.mean(0), np.linalg.inv(cov + floor * np.eye(len(cov)))
 
 
-def _fit_frames(avatar: FaceModel, basis: np.ndarray, gram: np.ndarray, prior: tuple[np.ndarray, np.ndarray],
-                weight: float, deform: np.ndarray, wanted: np.ndarray) -> np.ndarray:
-    """Gauss-Newton steps of :func:`transfer_expressions`' fit for ``(N, 478 * 3)`` deformations, ``(N, 5)``
-    wanted signals and the prior's ``(E,)`` mean and ``(E, E)`` weight: the openness is a ratio, linear only
-    near a shape."""
-    mean, precision = prior
-    theta = np.tile(mean, (len(deform), 1))
+def _fit_frames(target: TransferTarget, deform: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Gauss-Newton steps of :func:`transfer_shapes`' fit for ``(N, 478 * 3)`` deformations and ``(N, 5)``
+    wanted signals: the openness is a ratio, linear only near a shape."""
+    basis = _flat_basis(target.model)
+    gram = basis @ basis.T
+    theta = np.tile(target.mean, (len(deform), 1))
     for _ in range(TRANSFER_STEPS):
-        signals, jac = _signals_and_jacobian(avatar, theta)  # (N, 5), (N, E_a, 5)
-        normal = gram + precision + weight * jac @ jac.transpose(0, 2, 1)
-        rhs = (deform - theta @ basis) @ basis.T + weight * np.einsum("nes,ns->ne", jac, wanted - signals)
-        theta = theta + np.linalg.solve(normal, (rhs - (theta - mean) @ precision)[..., None])[..., 0]
+        signals, jac = _signals_and_jacobian(target.model, theta)  # (N, 5), (N, E_a, 5)
+        normal = gram + target.prior + target.signal_weight * jac @ jac.transpose(0, 2, 1)
+        rhs = (deform - theta @ basis) @ basis.T + target.signal_weight * np.einsum("nes,ns->ne", jac, wanted - signals)
+        step = rhs - (theta - target.mean) @ target.prior
+        theta = theta + np.linalg.solve(normal, step[..., None])[..., 0]
     return theta
 
 
@@ -321,6 +356,17 @@ class Avatar:
             f"expression {spec!r} is neither 'neutral' nor a frame index in 0..{self.dataset.num_frames - 1}"
         )
 
+    def transfer_target(self) -> TransferTarget | None:
+        """What transferring another person's expressions onto this avatar needs (:class:`TransferTarget`),
+        or None when its dataset has no face model (a synthetic one)."""
+        model = _face_model(self.dataset_dir)
+        if model is None:
+            return None
+        if model.basis.shape[0] != self.dataset.expression_dim:
+            raise RunError(f"{self.dataset_dir / FACE_MODEL_FILE} has {model.basis.shape[0]} coefficients, the "
+                           f"avatar {self.dataset.expression_dim}")
+        return TransferTarget.of(model, self.dataset.expressions[self.dataset.train_indices].numpy())
+
     def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
         """``(H, W, 3)`` float image in [0, 1] over white, on the CPU."""
         pose = HeadPose(pose.rotation.to(self.device), pose.translation.to(self.device), pose.scale)
@@ -374,15 +420,10 @@ def driving_expressions(
     """The avatar's ``(N, E)`` expressions for every driver frame, and how they were obtained."""
     if same:
         return driver.expressions, "own"
-    drv_model, av_model = _face_model(driver_dir), _face_model(avatar.dataset_dir)
-    if drv_model is not None and av_model is not None:
-        if av_model.basis.shape[0] != avatar.dataset.expression_dim:
-            raise RunError(
-                f"{avatar.dataset_dir / FACE_MODEL_FILE} has {av_model.basis.shape[0]} coefficients, the avatar "
-                f"{avatar.dataset.expression_dim}"
-            )
-        own = avatar.dataset.expressions[avatar.dataset.train_indices].numpy()
-        theta = transfer_expressions(drv_model, av_model, driver.expressions.numpy(), own)
+    drv_model, target = _face_model(driver_dir), avatar.transfer_target()
+    if drv_model is not None and target is not None:
+        shapes = drv_model.shape(driver.expressions.numpy().astype(np.float64))
+        theta = transfer_shapes(target, drv_model.neutral, shapes)
         return torch.from_numpy(theta).float(), "face models"
     if driver.expression_dim != avatar.dataset.expression_dim:
         missing = driver_dir if drv_model is None else avatar.dataset_dir
@@ -391,6 +432,42 @@ def driving_expressions(
             f"{avatar.dataset.expression_dim}, and they cannot be mapped: {missing / FACE_MODEL_FILE} is missing"
         )
     return driver.expressions, "passed through"
+
+
+@dataclass
+class DrivingSequence:
+    """What a driver makes the avatar do, frame by frame: the driver's dataset and the ``indices`` of its
+    frames played, the avatar's ``poses`` and ``(N, E)`` ``expressions`` for them, how the expressions were
+    obtained (``mode``: ``own``, ``face models`` or ``passed through``), whether the head moves, whether the
+    driver is the avatar's own dataset, the driver's frame rate."""
+
+    driver: TrackedDataset | None
+    indices: list[int]
+    poses: list[HeadPose]
+    expressions: torch.Tensor
+    mode: str
+    head_motion: bool
+    own: bool
+    fps: float
+
+
+def driving_sequence(avatar: Avatar, drive_dataset_dir: Path, frames: str | None = None,
+                     head_motion: bool | None = None, max_frames: int | None = None,
+                     progress: bool = True) -> DrivingSequence:
+    """The avatar driven by a tracked dataset (module docstring), with :class:`DriveConfig`'s ``frames``,
+    ``head_motion`` and ``max_frames`` and their defaults."""
+    same = Path(drive_dataset_dir).resolve() == avatar.dataset_dir.resolve()
+    driver = avatar.dataset if same else load_dataset(Path(drive_dataset_dir), progress=progress)
+    indices = _frame_selection(driver, frames or ("eval" if same else "all"))[:max_frames]
+    expressions, mode = driving_expressions(avatar, driver, Path(drive_dataset_dir), same)
+    head_motion = same if head_motion is None else head_motion
+    if not head_motion:
+        poses = [avatar.mean_pose] * len(indices)
+    elif same:
+        poses = [driver.pose(i) for i in indices]
+    else:
+        poses = driven_poses(avatar.mean_pose, driver, indices)
+    return DrivingSequence(driver, indices, poses, expressions[indices], mode, head_motion, same, float(driver.fps))
 
 
 def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: DriveConfig = DriveConfig()) -> dict:
@@ -404,23 +481,15 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     out_path = check_output_file(out_path, ".mp4")
     avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
-    same = Path(drive_dataset_dir).resolve() == avatar.dataset_dir.resolve()
-    driver = avatar.dataset if same else load_dataset(Path(drive_dataset_dir), progress=cfg.progress)
-    indices = _frame_selection(driver, cfg.frames or ("eval" if same else "all"))[: cfg.max_frames]
-    expressions, mode = driving_expressions(avatar, driver, Path(drive_dataset_dir), same)
-    head_motion = same if cfg.head_motion is None else cfg.head_motion
-    if not head_motion:
-        poses = [avatar.mean_pose] * len(indices)
-    elif same:
-        poses = [driver.pose(i) for i in indices]
-    else:
-        poses = driven_poses(avatar.mean_pose, driver, indices)
+    sequence = driving_sequence(avatar, Path(drive_dataset_dir), cfg.frames, cfg.head_motion, cfg.max_frames,
+                                cfg.progress)
+    driver, indices, same = sequence.driver, sequence.indices, sequence.own
 
     pairs = []  # (render, driving frame) for the fidelity measure
 
     def frames() -> Iterator[tuple[int, np.ndarray]]:
-        for i, pose in zip(indices, poses):
-            rgb = to_uint8(avatar.render(intr, pose, expressions[i]))
+        for i, pose, expression in zip(indices, sequence.poses, sequence.expressions):
+            rgb = to_uint8(avatar.render(intr, pose, expression))
             if not (cfg.side_by_side or cfg.fidelity):
                 yield i, rgb
                 continue
@@ -430,8 +499,8 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
                 pairs.append((rgb, truth))
             yield i, np.concatenate([truth, rgb], axis=1) if cfg.side_by_side else rgb
 
-    report = {**_write_frames(frames(), len(indices), out_path, driver.fps, cfg), "expressions": mode,
-              "head_motion": head_motion}
+    report = {**_write_frames(frames(), len(indices), out_path, sequence.fps, cfg), "expressions": sequence.mode,
+              "head_motion": sequence.head_motion}
     if cfg.fidelity:
         report["fidelity"] = measure_sequence(pairs, landmarks=same)
     return report

@@ -393,14 +393,16 @@ in vec2 corner; void main() { gl_Position = vec4(corner, 0.0, 1.0); }`));
     this.expression = theta;
   }
 
-  // Draw the avatar at a pose ({rotation: row-major 9, translation: 3, scale}) through the camera at a width
-  render(pose, width) {
+  // Draw the avatar at a pose ({rotation: row-major 9, translation: 3, scale}) through the camera at a width,
+  // zoomed (focal length times view.zoom) and panned (principal point moved by view.panX, panY image widths)
+  render(pose, width, view = { zoom: 1, panX: 0, panY: 0 }) {
     const gl = this.gl, cam = this.manifest.camera, s = width / cam.width;
-    const height = Math.round(width * cam.height / cam.width);
+    const height = Math.round(width * cam.height / cam.width), t = height / cam.height;
     this.canvas.width = width; this.canvas.height = height;
     gl.viewport(0, 0, width, height);
     gl.uniform2f(this.uniform("size"), width, height);
-    gl.uniform4f(this.uniform("intr"), cam.fx * s, cam.fy * (height / cam.height), cam.cx * s, cam.cy * (height / cam.height));
+    gl.uniform4f(this.uniform("intr"), cam.fx * s * view.zoom, cam.fy * t * view.zoom, cam.cx * s + view.panX * width,
+                 cam.cy * t + view.panY * width);
     gl.uniformMatrix3fv(this.uniform("rotation"), true, pose.rotation);  // row-major given: transposed in
     gl.uniform3fv(this.uniform("translation"), pose.translation);
     gl.uniform1f(this.uniform("scale"), pose.scale);
