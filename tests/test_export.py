@@ -124,18 +124,25 @@ def test_single_file_export_holds_the_page_and_the_data(tiny_run, tmp_path, caps
     assert_refused(cli(capsys, "export", run, tmp_path / "avatar.htm", "--single-file"), ".html")
 
 
-def test_view_serves_the_export_on_this_machine_only(tiny_run):
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
+def test_view_serves_the_export_on_this_machine_only(tiny_run, tmp_path, stop):
     _, run = tiny_run
-    server = subprocess.Popen([sys.executable, "-m", "avatarmav", "view", str(run), "--no-browser", "--device", "cpu"],
-                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    log = tmp_path / "stderr.txt"
+    with log.open("w") as stderr:
+        server = subprocess.Popen([sys.executable, "-m", "avatarmav", "view", str(run), "--no-browser", "--device",
+                                   "cpu"], stdout=subprocess.PIPE, stderr=stderr, text=True)
     try:
         url = re.search(r"http://127\.0\.0\.1:\d+/index\.html", server.stdout.readline())[0]
         manifest = json.loads(urllib.request.urlopen(url.replace("index.html", MANIFEST_FILE), timeout=30).read())
         assert manifest["format"] == "avatarmav-export"
         assert b"AvatarViewer" in urllib.request.urlopen(url, timeout=30).read()
     finally:
-        server.send_signal(signal.SIGINT)
-        assert server.wait(timeout=60) == 0
+        server.send_signal(stop)
+        try:
+            assert server.wait(timeout=60) == 0
+        except subprocess.TimeoutExpired:
+            server.kill()
+            pytest.fail(f"view did not stop; its stderr ends: {log.read_text()[-2000:]}")
 
 
 def test_export_with_a_driving_sequence_carries_its_poses_and_expressions(tiny_run, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import http.server
+import signal
 import sys
 import webbrowser
 from pathlib import Path
@@ -25,6 +26,10 @@ def serve_folder(folder: Path, port: int, open_browser: bool, query: str = "") -
         print(f"serving the avatar at {url} (this machine only); Ctrl-C stops", flush=True)
         if open_browser:
             webbrowser.open(url)
+        # Ctrl-C, or a stop from a process manager, ends it the same way, even where the shell that started it
+        # ignores interrupts (a background job)
+        for stop in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(stop, signal.default_int_handler)
         try:
             server.serve_forever()
         except KeyboardInterrupt:
