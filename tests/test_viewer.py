@@ -32,7 +32,7 @@ DRIVE_POSES = [HeadPose(torch.tensor(FRONTAL_ROTATION) @ axis_angle_to_matrix(TU
 def exported(tmp_path_factory, request) -> Path:
     """An export of a random field of each preset's motion model, with a driving sequence of three frames."""
     drive = DrivingSequence(driver=None, indices=[0, 1, 2], poses=DRIVE_POSES, expressions=DRIVE_EXPRESSIONS,
-                            mode="own", head_motion=True, own=True, fps=25.0)
+                            mode="own", head_motion=True, fps=25.0)
     expressions = torch.cat([torch.tensor([v[2] for v in VIEWS]), DRIVE_EXPRESSIONS])
     return export_random_field(tmp_path_factory.mktemp("viewer") / "web", request.param, expressions, drive=drive)
 

@@ -220,7 +220,6 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    import shutil
     import tempfile
 
     from ..use.export import export_avatar
@@ -231,8 +230,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="avatarmav-view-") as tmp:
         web = Path(tmp) / "web"
         export_avatar(Path(args.run), web, VIEW_EXPORT.build(args, single_file=False))
-        if assets:
-            shutil.copytree(assets, web / "face_mesh")
+        if assets:  # served through a link: 16 MB need no copy
+            (web / "face_mesh").symlink_to(assets, target_is_directory=True)
         serve_folder(web, args.port, open_browser=not args.no_browser, query="webcam=1" if assets else "")
     return 0
 

@@ -48,9 +48,9 @@ def assets_folder() -> Path:
     return cache / "avatarmav" / f"face_mesh-{VERSION}"
 
 
-def installed(folder: Path | None = None) -> Path | None:
+def installed() -> Path | None:
     """The folder holding every file of the face mesh, or None."""
-    folder = folder or assets_folder()
+    folder = assets_folder()
     return folder if all((folder / name).is_file() for name in FILES) else None
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Iterable, Iterator, Literal
 
@@ -197,6 +198,16 @@ class TransferTarget:
     low: np.ndarray
     high: np.ndarray
 
+    @cached_property
+    def basis(self) -> np.ndarray:
+        """The face model's basis, ``(E, 478 * 3)`` float64: every frame's fit reads it."""
+        return _flat_basis(self.model)
+
+    @cached_property
+    def gram(self) -> np.ndarray:
+        """``(E, E)`` Gram matrix of :attr:`basis`, worked out once, not per frame."""
+        return self.basis @ self.basis.T
+
     @staticmethod
     def of(avatar: FaceModel, own: np.ndarray) -> "TransferTarget":
         """The target of an avatar whose own coefficients over its video are ``own`` ``(T, E)``."""
@@ -268,8 +279,7 @@ def _own_distribution(own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _fit_frames(target: TransferTarget, deform: np.ndarray, wanted: np.ndarray) -> np.ndarray:
     """Gauss-Newton steps of :func:`transfer_shapes`' fit for ``(N, 478 * 3)`` deformations and ``(N, 5)``
     wanted signals: the openness is a ratio, linear only near a shape."""
-    basis = _flat_basis(target.model)
-    gram = basis @ basis.T
+    basis, gram = target.basis, target.gram
     theta = np.tile(target.mean, (len(deform), 1))
     for _ in range(TRANSFER_STEPS):
         signals, jac = _signals_and_jacobian(target.model, theta)  # (N, 5), (N, E_a, 5)
@@ -438,8 +448,8 @@ def driving_expressions(
 class DrivingSequence:
     """What a driver makes the avatar do, frame by frame: the driver's dataset and the ``indices`` of its
     frames played, the avatar's ``poses`` and ``(N, E)`` ``expressions`` for them, how the expressions were
-    obtained (``mode``: ``own``, ``face models`` or ``passed through``), whether the head moves, whether the
-    driver is the avatar's own dataset, the driver's frame rate."""
+    obtained (``mode``: ``own`` when the driver is the avatar's own dataset, ``face models`` or ``passed
+    through``), whether the head moves, the driver's frame rate."""
 
     driver: TrackedDataset | None
     indices: list[int]
@@ -447,7 +457,6 @@ class DrivingSequence:
     expressions: torch.Tensor
     mode: str
     head_motion: bool
-    own: bool
     fps: float
 
 
@@ -467,7 +476,7 @@ def driving_sequence(avatar: Avatar, drive_dataset_dir: Path, frames: str | None
         poses = [driver.pose(i) for i in indices]
     else:
         poses = driven_poses(avatar.mean_pose, driver, indices)
-    return DrivingSequence(driver, indices, poses, expressions[indices], mode, head_motion, same, float(driver.fps))
+    return DrivingSequence(driver, indices, poses, expressions[indices], mode, head_motion, float(driver.fps))
 
 
 def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: DriveConfig = DriveConfig()) -> dict:
@@ -483,7 +492,7 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     intr = avatar.intrinsics(cfg.resolution)
     sequence = driving_sequence(avatar, Path(drive_dataset_dir), cfg.frames, cfg.head_motion, cfg.max_frames,
                                 cfg.progress)
-    driver, indices, same = sequence.driver, sequence.indices, sequence.own
+    driver, indices, same = sequence.driver, sequence.indices, sequence.mode == "own"
 
     pairs = []  # (render, driving frame) for the fidelity measure
 

@@ -145,8 +145,6 @@ class LiveDriver {
     this.sizeSum = 0;
   }
 
-  point(shape, i) { return [shape[3 * i], shape[3 * i + 1]]; }
-
   // eyes' and mouth's openness, gaze in x and y of a flat (478 * 3) shape (capture/tracking.py, expression_signals)
   signals(shape) {
     const f = this.face, d = (a, b) => Math.hypot(shape[3 * a] - shape[3 * b], shape[3 * a + 1] - shape[3 * b + 1]);
