@@ -24,16 +24,17 @@ from ..capture.talking import TalkingConfig
 from ..capture.tracking import TrackingConfig
 from ..core.errors import AvatarMavError
 from ..core.fileio import check_output_file
+from ..core.resources import OUT_OF_MEMORY
 from ..use.evaluate import EvalConfig
 from ..use.export import ExportConfig
 from ..use.reenact import DriveConfig, OrbitConfig, RenderConfig, ViewConfig
+from .batch import BatchConfig
 from .options import ConfigOptions, positive_float
 from .pipeline import CPU_RENDER_WIDTH, DemoConfig, PipelineConfig
 
 EXIT_USER_ERROR = 2
 OVERWRITE_HELP = ("replace OUT if avatarmav made it as a dataset; a folder holding anything else (the input video "
                   "too) is kept and the command refused (docs/safety.md)")
-OUT_OF_MEMORY = "out of memory: lower --samples, --rays or --resolution, or use a machine with more memory"
 
 # ---------------------------------------------------------------------------------------------- the flags
 SYNTH = ConfigOptions(SynthConfig, ("frames", "size", "seed"))
@@ -64,6 +65,7 @@ RENDER_WIDTH = {"render_resolution": f"{CPU_RENDER_WIDTH} on a CPU, the training
 RUN = ConfigOptions(PipelineConfig, (*PIPELINE_FIELDS, "drive_video"), flags={"drive_video": "--drive"},
                     defaults=RENDER_WIDTH)
 DEMO = ConfigOptions(DemoConfig, ("seed", "seconds"))
+BATCH = ConfigOptions(BatchConfig)
 EXPORT = ConfigOptions(ExportConfig)
 VIEW_EXPORT = ConfigOptions(ExportConfig, ("grid_bits", "drive", "drive_frames", "drive_head_motion", "device"))
 DEMO_PIPELINE = ConfigOptions(PipelineConfig, PIPELINE_FIELDS, defaults=RENDER_WIDTH, base=DemoConfig().pipeline)
@@ -269,6 +271,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return _finished(Path(args.out), run_demo(Path(args.out), cfg, args.overwrite, driver), started)
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import run_batch
+
+    data = run_batch([Path(v) for v in args.videos], Path(args.out), BATCH.build(args, pipeline=RUN.build(args)),
+                     args.overwrite)
+    failed = [row for row in data["subjects"] if row["status"] != "done"]
+    for row in failed:
+        print(f"{row['subject']}: {row['status']}: {row['error']}", file=sys.stderr)
+    mean = data["mean"]
+    scores = f"; mean held-out PSNR {mean['psnr']:.2f} dB, SSIM {mean['ssim']:.4f}" if mean["psnr"] is not None else ""
+    print(f"{mean['status']}{scores}. Open {Path(args.out) / 'report.html'} (table: summary.csv)")
+    return 1 if failed else 0
+
+
 # ---------------------------------------------------------------------------------------------- the parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -313,6 +329,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("video", metavar="VIDEO", help="portrait video (mp4, mov, webm, ...)")
     p.add_argument("out", metavar="OUT", help="folder to create")
     _add_pipeline_overwrite(p)
+
+    p = command("batch", cmd_batch, "many videos -> an avatar each and the table across subjects, on Ray",
+                "Run every video through the pipeline of `avatarmav run` (the same options, for each) into "
+                "OUT/SUBJECT, on a local Ray instance or, with --address, a Ray cluster; then OUT/summary.csv, "
+                "summary.json and report.html: a row per subject (frames, seconds per stage, held-out PSNR, SSIM, "
+                "expression fidelity) and the mean. A subject that fails gets its reason in its row and the others "
+                "go on; the same command again finishes what is missing and redoes nothing. Needs the batch extra: "
+                "pip install -e '.[batch]' (docs/batch.md).", RUN, BATCH)
+    p.add_argument("videos", metavar="VIDEO", nargs="+", help="portrait videos, folders of videos, or .txt files "
+                   "listing them (a path per line)")
+    p.add_argument("out", metavar="OUT", help="folder to create (or to continue)")
+    p.add_argument("--overwrite", action="store_true", help="start again in OUT, deleting what a previous batch "
+                   "left there; an OUT holding anything else is kept and the command refused (docs/safety.md)")
 
     p = command("synth", cmd_synth, "write a synthetic tracked dataset with known ground truth",
                 "Render a small analytic head whose jaw, brows, eyes and cheeks move with the first four expression "

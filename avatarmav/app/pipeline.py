@@ -191,10 +191,11 @@ def _record_render(run_dir: Path, name: str, caption: str, report: dict) -> dict
 
 
 def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: Path | None,
-               driver_name: str | None = None) -> dict:
+               driver_name: str | None = None, prepare_only: bool = False) -> dict | None:
     """Preprocess, train, evaluate, render and report into ``pipe.out``; returns the eval summary.
 
-    ``driver_name`` names the driving video in the report (default: its file name).
+    ``driver_name`` names the driving video in the report (default: its file name). ``prepare_only``: stop after
+    the preprocessing (avatarmav batch runs it as a task of its own), returning None.
     """
     from ..use.evaluate import EvalConfig, evaluate_run
     from ..use.reenact import DriveConfig, OrbitConfig, render_driven, render_orbit
@@ -205,6 +206,8 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
     if driver_video is not None:
         pipe.stage("preprocess driver", lambda: _preprocess(driver_video, pipe.out / DRIVER_DIR, cfg.size,
                                                             cfg.drive_frames, eval_fraction=0.0))
+    if prepare_only:
+        return None
     pipe.stage("train", lambda: _train(pipe, cfg))
     summary = pipe.stage("eval", lambda: evaluate_run(run_dir, EvalConfig(samples=cfg.samples, device=cfg.device)))
     common = {"resolution": _render_width(cfg), "samples": cfg.samples, "device": cfg.device}
@@ -229,8 +232,9 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
 # ---------------------------------------------------------------------------------------------- commands
 
 
-def run_pipeline(video: Path, out: Path, cfg: PipelineConfig = PipelineConfig(), overwrite: bool = False) -> dict:
-    """``avatarmav run``: the whole pipeline on a user's video."""
+def run_pipeline(video: Path, out: Path, cfg: PipelineConfig = PipelineConfig(), overwrite: bool = False,
+                 prepare_only: bool = False) -> dict | None:
+    """``avatarmav run``: the whole pipeline on a user's video (``prepare_only``: :func:`run_stages`')."""
     video = Path(video)
     for path in (video, cfg.drive_video):  # before OUT is made
         if path is not None:
@@ -238,7 +242,19 @@ def run_pipeline(video: Path, out: Path, cfg: PipelineConfig = PipelineConfig(),
     inputs = tuple(Path(p) for p in (video, cfg.drive_video) if p is not None)
     pipe = Pipeline(out, {"video": str(video.resolve()), "pipeline": asdict(cfg)}, overwrite, inputs)
     driver = Path(cfg.drive_video) if cfg.drive_video else None
-    return run_stages(pipe, video, cfg, driver)
+    return run_stages(pipe, video, cfg, driver, prepare_only=prepare_only)
+
+
+def finished(out: Path) -> bool:
+    """Whether the pipeline in ``out`` (made by :func:`run_pipeline`) has run its last stage and written its
+    report."""
+    out = Path(out)
+    if not (out / STATE_FILE).is_file() or not (out / REPORT_FILE).is_file():
+        return False
+    state = read_state(out / STATE_FILE)
+    settings = state["settings"].get("pipeline")
+    driven = isinstance(settings, dict) and settings.get("drive_video") is not None
+    return ("render driven" if driven else "render orbit") in state["stages"]
 
 
 def find_shared_video(roots: tuple[Path, ...] | None = None) -> Path | None:

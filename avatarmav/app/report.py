@@ -18,6 +18,7 @@ import html
 import io
 import json
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 from PIL import Image
@@ -117,7 +118,7 @@ class RenderEntry(TypedDict):
     fidelity: NotRequired[DrivenFidelity]  # how the render's eyes and mouth follow the driver's
 
 
-def _read_part(path: Path, kind, problems: list[str]):
+def read_part(path: Path, kind, problems: list[str]):
     """The JSON in ``path`` once checked as ``kind``; None when it is absent, or damaged (then named in
     ``problems``)."""
     if not path.exists():
@@ -182,7 +183,7 @@ def gather(run_dir: Path) -> dict:
     eval_dir = run_dir / EVAL_DIR
     renders = run_dir / RENDERS_DIR
     problems: list[str] = []
-    index = _read_part(renders / RENDER_INDEX, dict[str, RenderEntry], problems) or {}
+    index = read_part(renders / RENDER_INDEX, dict[str, RenderEntry], problems) or {}
     videos = [{"file": str(p), "caption": index.get(p.name, {}).get("caption", p.stem),
                "ms_per_frame": index.get(p.name, {}).get("ms_per_frame"),
                "fidelity": index.get(p.name, {}).get("fidelity")} for p in sorted(renders.glob("*.mp4"))]
@@ -202,10 +203,10 @@ def gather(run_dir: Path) -> dict:
             "held_out": [{"time_s": m["time_s"], "step": m["step"], "psnr": m["eval_psnr"]}
                          for m in metrics if "eval_psnr" in m],
         },
-        "eval": _read_part(eval_dir / SUMMARY_FILE, EvalSummary, problems),
+        "eval": read_part(eval_dir / SUMMARY_FILE, EvalSummary, problems),
         "eval_frames": _frame_columns(eval_dir / FRAMES_FILE, problems),
         "comparison": _existing(eval_dir / COMPARISON_FILE),
-        "preprocess": _read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
+        "preprocess": read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
         "contact_sheet": _existing(data_dir / CONTACT_SHEET_FILE),
         "overlay": _existing(data_dir / OVERLAY_FILE),
         "videos": videos,
@@ -444,6 +445,45 @@ def render_html(data: dict) -> str:
         f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>avatarmav report</title>'
         f"<style>{STYLE}</style></head><body><h1>avatarmav report</h1>"
         f'<p class="lead">Run <code>{html.escape(data["run"])}</code>. {lead}</p>{problems}{body}'
+        f'<script type="application/json" id="report-data">{script_json(data)}</script></body></html>\n'
+    )
+
+
+# The batch table's columns as a paper's table shows them: (column, heading, format).
+BATCH_TABLE = (("frames", "frames", "d"), ("steps", "steps", "d"), ("psnr", "PSNR", ".2f"), ("ssim", "SSIM", ".4f"),
+               ("lpips", "LPIPS", ".4f"), ("eye_corr", "eyes corr", ".2f"), ("blink_recall", "blinks", ".0%"),
+               ("mouth_corr", "mouth corr", ".2f"), ("mouth_amplitude", "mouth amp", ".2f"),
+               ("landmark_error_pct", "landmarks %", ".2f"), ("seconds_preprocess", "preprocess s", ".0f"),
+               ("seconds_train", "train s", ".0f"), ("seconds_eval", "eval s", ".0f"),
+               ("seconds_render", "render s", ".0f"), ("seconds_total", "total s", ".0f"))
+
+
+def _cell(value, fmt: str) -> str:
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return '<td class="num">&ndash;</td>'
+    return f'<td class="num">{format(round(value) if fmt == "d" else value, fmt)}</td>'
+
+
+def render_batch_html(data: dict, out: Path) -> str:
+    """The page of ``avatarmav batch``'s ``summary.json`` data (batch.py): a row per subject, linked to its
+    report when it has one, and the mean."""
+    head = "".join(f"<th>{html.escape(title)}</th>" for _, title, _ in BATCH_TABLE)
+    rows = []
+    for row in [*data["subjects"], data["mean"]]:
+        name = html.escape(str(row["subject"]))
+        linked = row is not data["mean"] and (Path(out) / str(row["subject"]) / REPORT_FILE).is_file()
+        label = f'<a href="{html.escape(quote(str(row["subject"])))}/{REPORT_FILE}">{name}</a>' if linked else name
+        status = html.escape(str(row["status"]) + (f": {row['error']}" if row.get("error") else ""))
+        cells = "".join(_cell(row.get(key), fmt) for key, _, fmt in BATCH_TABLE)
+        rows.append(f"<tr><th>{label}</th><td>{status}</td>{cells}</tr>")
+    mean = data["mean"]
+    return (
+        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>avatarmav batch</title>'
+        f"<style>{STYLE} body {{ max-width: none; }} table {{ font-size: 0.9em; }}</style></head>"
+        f"<body><h1>avatarmav batch</h1>"
+        f'<p class="lead">{html.escape(str(mean["status"]))}. Held-out scores of each subject\'s own eval '
+        f"(eval/summary.json); the mean is over the finished subjects. Seconds per stage from each pipeline.json."
+        f"</p><table><tr><th>subject</th><th>status</th>{head}</tr>{''.join(rows)}</table>"
         f'<script type="application/json" id="report-data">{script_json(data)}</script></body></html>\n'
     )
 

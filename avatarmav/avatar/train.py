@@ -22,7 +22,7 @@ from ..core.errors import DatasetError, RunError
 from ..core.fileio import atomic_path, check_output_folder, first_line
 from ..core.geometry import pixel_grid
 from ..core.metrics import mse, psnr, spread
-from ..core.resources import require_memory, require_space
+from ..core.resources import CpuShare, require_memory, require_space
 from .model import AvatarField
 from .model.field import sample_bytes, state_bytes
 from .model.occupancy import CHUNK as REFRESH_CHUNK
@@ -503,6 +503,7 @@ class Trainer:
         cfg = self.config.train
         start = time.monotonic()
         checkpoints = CheckpointPolicy(cfg.checkpoint_every, cfg.checkpoint_minutes)
+        threads = CpuShare() if self.device.type == "cpu" else None  # as many threads as free cores
         bar = tqdm(
             total=cfg.iterations, initial=self.step, desc="training", unit="it", mininterval=0.5, disable=not progress
         )
@@ -517,6 +518,8 @@ class Trainer:
                 t0 = time.perf_counter()
                 stats = self.train_step()
                 self.train_seconds += time.perf_counter() - t0
+                if threads is not None:
+                    threads.poll()
                 self._pending = stats
                 bar.update(1)
                 bar.set_postfix(loss=f"{stats['loss']:.4f}", psnr=f"{stats['psnr']:.2f}")
@@ -530,6 +533,8 @@ class Trainer:
             failure = exc
         finally:
             bar.close()
+            if threads is not None:
+                threads.restore()
             self.save_checkpoint()
         if failure is not None:
             kept = (f"{CHECKPOINT_FILE} holds step {self.saved_step}, which eval and render use"

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 
@@ -18,6 +21,8 @@ from .errors import ConfigError, ResourceError, RunError
 
 DEVICES = "cpu, cuda, cuda:N or auto"
 AUTO_DEVICE = "auto"  # every stage's default: a GPU when present
+T = TypeVar("T")
+OUT_OF_MEMORY = "out of memory: lower --samples, --rays or --resolution, or use a machine with more memory"
 
 
 def resolve_device(name: str) -> torch.device:
@@ -114,3 +119,84 @@ def require_space(folder: Path, needed: int, what: str) -> None:
         raise ResourceError(
             f"{what} needs about {format_bytes(needed)} free on the disk of {folder}; {format_bytes(free)} are free"
         )
+
+
+# ---------------------------------------------------------------------------------------------- CPU threads
+SHARE_INTERVAL_S = 2.0  # seconds between thread-count decisions: long enough to average out a passing burst
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the system tells, else the machine's)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def machine_busy_seconds() -> float | None:
+    """CPU seconds every process of this machine has run since it started (``/proc/stat``: user, nice, system,
+    irq and softirq time; not idle, waits or a hypervisor's steal); None where the system does not tell."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        user, nice, system, _idle, _iowait, irq, softirq = map(int, fields[1:8])
+    except (OSError, ValueError):
+        return None
+    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuShare:
+    """Keeps torch's CPU thread count at the cores nothing else wants, between 1 and ``max_threads`` (default:
+    torch's count when made, i.e. ``OMP_NUM_THREADS`` or the cores).
+
+    Why: torch's OpenMP threads end every parallel region at a barrier where they spin-wait for each other. With
+    more runnable threads than cores, a region ends only once the scheduler gets back to a thread it had put
+    aside, and a training step has thousands of regions: on 2 cores, two 2-thread trainings ran 6x slower each
+    than one alone, where sharing would cost 2x; with one thread each, each ran as fast as a 1-thread training
+    alone (docs/training.md, "A shared machine"). So a long loop calls :meth:`poll` once per step; every
+    ``interval_s`` it sets the thread count to the cores less those the other processes kept busy meanwhile
+    (the machine's CPU time less this process's, per second: bursts of short-lived threads count for what they
+    run, not for being runnable at an instant); :meth:`restore` ends it.
+    """
+
+    def __init__(self, max_threads: int | None = None, interval_s: float = SHARE_INTERVAL_S,
+                 busy_seconds=machine_busy_seconds):
+        self.initial = torch.get_num_threads()
+        self.max_threads = max(1, max_threads or self.initial)
+        self.cores = usable_cores()
+        self.interval_s, self.busy_seconds = interval_s, busy_seconds
+        self._mark()
+
+    def _mark(self) -> None:
+        self.mark = (time.monotonic(), self.busy_seconds(), time.process_time())
+
+    def others(self) -> float | None:
+        """Cores the other processes kept busy since the last decision, on average; None where unknown."""
+        wall, busy, own = self.mark
+        now, busy_now = time.monotonic(), self.busy_seconds()
+        if busy is None or busy_now is None or now <= wall:
+            return None
+        return max(0.0, (busy_now - busy) - (time.process_time() - own)) / (now - wall)
+
+    def poll(self) -> int:
+        """At a decision (every ``interval_s``), set torch's thread count. Returns the thread count in use."""
+        if time.monotonic() - self.mark[0] >= self.interval_s:
+            others = self.others()
+            if others is not None:
+                threads = min(self.max_threads, max(1, self.cores - round(others)))
+                if threads != torch.get_num_threads():
+                    torch.set_num_threads(threads)
+            self._mark()
+        return torch.get_num_threads()
+
+    def restore(self) -> None:
+        """Set torch's thread count back to what it was when this share was made."""
+        torch.set_num_threads(self.initial)
+
+
+def sharing_cpu(items: Iterable[T]) -> Iterator[T]:
+    """``items``, with torch's thread count kept at the free cores (:class:`CpuShare`) while the loop that takes
+    them works through each, and set back after it."""
+    share = CpuShare()
+    try:
+        for item in items:
+            yield item
+            share.poll()
+    finally:
+        share.restore()

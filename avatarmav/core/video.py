@@ -29,6 +29,8 @@ from .fileio import atomic_path
 
 # Codecs tried in order for writing: H.264 when this PyAV build has it, else the always-built-in MPEG-4 part 2.
 _WRITE_CODECS = ("libx264", "mpeg4")
+# what a folder of videos is taken to hold (avatarmav batch FOLDER): the containers phones, webcams and cameras write
+VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi", ".mts", ".3gp", ".mpg", ".mpeg", ".wmv")
 # Demuxers that open a single still image as a one-frame "video".
 _IMAGE_FORMATS = ("image2", "image2pipe")
 # Errors PyAV raises for unreadable or corrupt files (InvalidDataError, EOFError, ... derive from FFmpegError).

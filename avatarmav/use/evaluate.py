@@ -28,7 +28,7 @@ from ..core.dataset import TrackedDataset
 from ..core.errors import AvatarMavError, RunError
 from ..core.fileio import atomic_path, require_writable, write_json
 from ..core.metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
-from ..core.resources import AUTO_DEVICE, resolve_device
+from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
 from ..core.validation import PositiveInt, config
 from .fidelity import FIELDS as FIDELITY_FIELDS
 from .fidelity import fidelity_meter, summarise
@@ -118,7 +118,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     rows, lpips_values, render_ms, pairs, fidelity = [], [], [], [], []
     # load_avatar returns the model in eval mode and render_image runs under no_grad
     with fidelity_meter() if cfg.fidelity else nullcontext() as measure:
-        for frame in tqdm(frames, desc="evaluating", unit="frame", disable=not progress):
+        for frame in sharing_cpu(tqdm(frames, desc="evaluating", unit="frame", disable=not progress)):
             t0 = time.perf_counter()
             render = render_image(
                 model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk,

@@ -44,7 +44,7 @@ from ..core.dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
 from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
 from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix
-from ..core.resources import AUTO_DEVICE, resolve_device
+from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
 from ..core.validation import PositiveInt, config
 from ..core.video import write_video
 from .fidelity import fidelity_meter, summarise
@@ -397,7 +397,7 @@ def _write_frames(
     bar = tqdm(total=count, desc="rendering", unit="frame", disable=not cfg.progress)
 
     def stream() -> Iterator[np.ndarray]:
-        for index, rgb in frames:
+        for index, rgb in sharing_cpu(frames):
             if png_dir is not None:
                 Image.fromarray(rgb).save(png_dir / f"{index:06d}.png")
             bar.update(1)

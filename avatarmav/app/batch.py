@@ -1,0 +1,412 @@
+"""``avatarmav batch VIDEO... OUT``: many portrait videos through ``avatarmav run``'s pipeline on Ray, and the
+table across subjects (docs/batch.md).
+
+OUT holds:
+
+    .avatarmav          marker: avatarmav made this folder (fileio.py, ownership)
+    batch.json          the settings and the subjects (name -> video), checked when the command runs again
+    SUBJECT/            one pipeline folder per video, as ``avatarmav run VIDEO OUT/SUBJECT`` makes it
+    logs/SUBJECT.log    what the subject's tasks printed
+    summary.csv, .json  a row per subject (frames, seconds per stage, held-out PSNR, SSIM, LPIPS, expression
+                        fidelity) and the mean over the finished ones
+    report.html         that table, linking each subject's report
+
+Each subject is two Ray tasks: its preprocessing, then the rest (training, eval, renders, report). Both are
+``run_pipeline`` calls on the subject's folder, so a task that dies and is retried continues from the stages
+and the checkpoint it left, and the same command run again skips finished subjects. Training needs the most:
+the driver keeps as many trainings running as the cluster has room for (:func:`training_slots`) and as many
+subjects preprocessed ahead, so that preprocessing overlaps training without piling up.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import logging
+import math
+import os
+import re
+import traceback
+from collections import deque
+from dataclasses import asdict, field, replace
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, with_config
+from tqdm import tqdm
+from typing_extensions import TypedDict
+
+from ..avatar.runfolder import EVAL_DIR, REPORT_FILE, SUMMARY_FILE
+from ..core.errors import AvatarMavError, OutputError
+from ..core.fileio import (
+    FolderKind,
+    atomic_path,
+    check_output_folder,
+    first_line,
+    folder_kind,
+    mark_folder,
+    read_file,
+    remove_owned_folder,
+    write_json,
+)
+from ..core.resources import OUT_OF_MEMORY, usable_cores
+from ..core.validation import STRICT, NonNegativeFloat, NonNegativeInt, PositiveFloat, config, differences, parse_json
+from ..core.video import VIDEO_SUFFIXES, check_video_file
+from .pipeline import PipelineConfig, finished, run_pipeline
+from .pipelinefolder import PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state
+from .report import EvalSummary, read_part, render_batch_html
+
+BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, LOGS_DIR = "batch.json", "summary.csv", "summary.json", "logs"
+BATCH_FOLDER = FolderKind("batch", (BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, REPORT_FILE, f"{LOGS_DIR}/*.log")
+                          ).with_folder("*", PIPELINE_FOLDER)
+RESERVED = {BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, REPORT_FILE, LOGS_DIR}  # no subject is named so
+EXTRA = "pip install -e '.[batch]'"  # where Ray comes from
+WORKER_DIED = "its worker died (killed, or out of memory)"
+OBJECT_STORE_BYTES = 128 << 20
+METRICS = ("psnr", "ssim", "lpips", "eye_corr", "eye_amplitude", "blink_recall", "mouth_corr", "mouth_amplitude",
+           "landmark_error_pct")  # of the subject's eval/summary.json
+STAGE_COLUMNS = {"preprocess": ("preprocess", "preprocess driver"), "train": ("train",), "eval": ("eval",),
+                 "render": ("render self", "render orbit", "render driven")}  # seconds columns: their stages
+COLUMNS = ("subject", "video", "status", "error", "frames", "steps", *METRICS,
+           *(f"seconds_{name}" for name in STAGE_COLUMNS), "seconds_total")
+
+
+@config
+class BatchConfig:
+    """Settings of ``avatarmav batch``: the pipeline of ``avatarmav run`` for every video, and where it runs."""
+
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    address: str | None = None  # Ray cluster to join (HOST:PORT, or auto); None: a local Ray on this machine
+    prepare_cpus: PositiveFloat = 1.0  # CPUs a video's preprocessing reserves
+    # CPUs a training (then its eval and renders) reserves; its torch threads follow the cores left free; None: a
+    # node's CPUs less one preprocessing, or 2 beside a GPU
+    train_cpus: PositiveFloat | None = None
+    # GPUs a training reserves (0.25 packs four on a GPU); None: 1 where the cluster has GPUs, else 0
+    train_gpus: Annotated[NonNegativeFloat, Field(le=64)] | None = None
+    retries: Annotated[NonNegativeInt, Field(le=20)] = 2  # retries of a task whose worker died
+    dashboard: bool = True  # start Ray's dashboard with a local Ray (its address is printed)
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+
+
+def collect_videos(inputs: list[Path]) -> list[Path]:
+    """The videos named by ``inputs``: video files, folders (their video files, by name) and ``.txt`` lists (a
+    path per line, relative to the list; blank lines and ``#`` comments skipped). A path that does not exist is
+    refused here, before any work; a file that is not a video gets its error in its subject's row."""
+    videos: list[Path] = []
+    for path in map(Path, inputs):
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES and p.is_file())
+            if not found:
+                raise AvatarMavError(f"{path} holds no video ({', '.join(VIDEO_SUFFIXES)})")
+            videos += found
+        elif path.suffix.lower() == ".txt" and path.is_file():
+            lines = (line.split("#", 1)[0].strip() for line in path.read_text(errors="replace").splitlines())
+            videos += [path.parent / line for line in lines if line]
+        else:
+            videos.append(path)
+    missing = [str(v) for v in videos if not v.exists()]
+    if missing:
+        raise AvatarMavError(f"no such video: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
+    unique = list(dict.fromkeys(v.resolve() for v in videos))
+    if not unique:
+        raise AvatarMavError("no videos given")
+    return unique
+
+
+def subject_names(videos: list[Path], known: dict[str, str]) -> dict[str, Path]:
+    """A folder name per video: its file name's stem (letters, digits, ``.-_``), numbered where two clash; the
+    names of a previous run (``known``: name -> video) kept."""
+    names = {name: Path(video) for name, video in known.items() if Path(video) in videos}
+    taken = set(known)
+    for video in videos:
+        if video in names.values():
+            continue
+        stem = re.sub(r"[^A-Za-z0-9._-]+", "_", video.stem).strip("._") or "video"
+        name, n = stem, 1
+        while name in taken or name in RESERVED:
+            n += 1
+            name = f"{stem}-{n}"
+        names[name] = video
+        taken.add(name)
+    return names
+
+
+# ---------------------------------------------------------------------------------------------- OUT
+
+
+@with_config(STRICT)
+class BatchState(TypedDict):
+    """``batch.json``: the pipeline settings and the subjects (folder name -> video)."""
+
+    pipeline: dict
+    subjects: dict[str, str]
+
+
+def open_batch(out: Path, cfg: BatchConfig, videos: list[Path], overwrite: bool) -> dict[str, Path]:
+    """Make OUT or continue the batch in it; returns the subjects (name -> video). The pipeline settings must be
+    those of the first run (other videos may be added)."""
+    out = Path(out)
+    path = out / BATCH_FILE
+    settings = asdict(cfg.pipeline)
+    known: dict[str, str] = {}
+    if out.is_dir() and any(out.iterdir()):
+        if overwrite:
+            remove_owned_folder(out, BATCH_FOLDER, videos)
+        elif folder_kind(out) != BATCH_FOLDER.name or not path.is_file():
+            raise OutputError(f"{out} exists and was not made by avatarmav batch: choose a new folder")
+        else:
+            state = parse_json(BatchState, read_file(path, AvatarMavError), str(path), AvatarMavError)
+            if state["pipeline"] != settings:
+                changed = ", ".join(differences(state["pipeline"], settings))
+                raise AvatarMavError(f"{out} was made with other settings (changed: {changed}); pass --overwrite "
+                                     "to start again, or repeat the first command to continue it")
+            known = dict(state["subjects"])
+            print(f"continuing in {out}: finished subjects are skipped")
+    if not out.is_dir() or not any(out.iterdir()):
+        check_output_folder(out, BATCH_FOLDER, overwrite=None)
+        out.mkdir(parents=True, exist_ok=True)
+        mark_folder(out, BATCH_FOLDER)
+    subjects = subject_names(videos, known)
+    write_json(path, {"pipeline": settings, "subjects": {**known, **{k: str(v) for k, v in subjects.items()}}})
+    (out / LOGS_DIR).mkdir(exist_ok=True)
+    return subjects
+
+
+# ---------------------------------------------------------------------------------------------- the tasks
+
+
+class LogLines(io.TextIOBase):
+    """A text stream into ``file`` that keeps of each line what follows its last carriage return: a progress
+    bar's final state, not every redraw."""
+
+    def __init__(self, file):
+        self.file, self.line = file, ""
+
+    def write(self, text: str) -> int:
+        *lines, self.line = (self.line + text).split("\n")
+        for line in lines:
+            self.file.write(line.rsplit("\r", 1)[-1] + "\n")
+        return len(text)
+
+    def flush(self) -> None:
+        self.file.flush()
+
+
+def subject_task(prepare_only: bool, video: str, out: str, log: str, cfg: PipelineConfig,
+                 threads: int | None) -> str | None:
+    """In a Ray worker: one subject's preprocessing (``prepare_only``) or the rest of its pipeline, with
+    ``threads`` torch threads (None: the node's cores), printing into ``log``. Returns None, or the one-line
+    reason it cannot be done (a bad video, a full disk): retrying would not help. A worker killed meanwhile is
+    Ray's to retry."""
+    import torch
+
+    torch.set_num_threads(threads or usable_cores())
+    with open(log, "a", encoding="utf-8", buffering=1) as file:
+        lines = LogLines(file)
+        with contextlib.redirect_stdout(lines), contextlib.redirect_stderr(lines):
+            print(f"== {'preprocessing' if prepare_only else 'training, eval, renders'} of {video} "
+                  f"(pid {os.getpid()})")
+            try:
+                run_pipeline(Path(video), Path(out), cfg, prepare_only=prepare_only)
+            except AvatarMavError as exc:
+                print(f"avatarmav: error: {exc}")
+                return first_line(exc)
+            except (MemoryError, torch.OutOfMemoryError):
+                print(f"avatarmav: error: {OUT_OF_MEMORY}")
+                return OUT_OF_MEMORY
+            except Exception:
+                traceback.print_exc()
+                raise
+    return None
+
+
+def training_slots(nodes: list[dict], train_cpus: float, train_gpus: float, prepare_cpus: float) -> int:
+    """How many trainings the cluster's ``nodes`` (``ray.nodes()`` records) run at once: on each node, as many
+    as its CPUs hold beside one preprocessing (at least one where a training fits at all) and its GPUs hold."""
+    slots = 0
+    for node in nodes:
+        resources = node.get("Resources", {}) if node.get("Alive", True) else {}
+        cpus, gpus = resources.get("CPU", 0), resources.get("GPU", 0)
+        by_cpu = max(math.floor((cpus - prepare_cpus) / train_cpus + 1e-9), int(cpus >= train_cpus))
+        by_gpu = math.floor(gpus / train_gpus + 1e-9) if train_gpus > 0 else by_cpu
+        slots += min(by_cpu, by_gpu)
+    return max(1, slots)
+
+
+def task_resources(cfg: BatchConfig, nodes: list[dict]) -> tuple[float, float]:
+    """The CPUs and GPUs a training reserves: ``cfg``'s, or the defaults of :class:`BatchConfig` for these
+    nodes."""
+    alive = [n.get("Resources", {}) for n in nodes if n.get("Alive", True)]
+    has_gpu = any(r.get("GPU", 0) > 0 for r in alive)
+    gpus = cfg.train_gpus if cfg.train_gpus is not None else (1.0 if has_gpu else 0.0)
+    if cfg.train_cpus is not None:
+        return cfg.train_cpus, gpus
+    if gpus > 0:
+        return 2.0, gpus
+    return max(1.0, max((r.get("CPU", 1) for r in alive), default=1) - cfg.prepare_cpus), gpus
+
+
+class Scheduler:
+    """Submits the subjects' tasks to Ray and collects their outcomes (module docstring)."""
+
+    def __init__(self, ray, cfg: BatchConfig, out: Path, subjects: dict[str, Path]):
+        self.ray, self.cfg, self.out = ray, cfg, out
+        nodes = ray.nodes()
+        train_cpus, train_gpus = task_resources(cfg, nodes)
+        self.slots = training_slots(nodes, train_cpus, train_gpus, cfg.prepare_cpus)
+        self.task = ray.remote(max_calls=1)(subject_task)  # a fresh worker per task: nothing held from the last
+        common = {"max_retries": cfg.retries, "retry_exceptions": False}
+        self.options = {True: {"num_cpus": cfg.prepare_cpus, **common},
+                        False: {"num_cpus": train_cpus, "num_gpus": train_gpus, **common}}
+        # a training's threads start at its node's cores and follow what is free (CpuShare): the reservation
+        # keeps trainings apart, the threads use what a finished preprocessing leaves
+        self.threads = {True: math.ceil(cfg.prepare_cpus), False: None}
+        self.subjects = subjects
+        self.errors: dict[str, str] = {}
+
+    def _submit(self, name: str, prepare_only: bool):
+        task = self.task.options(**self.options[prepare_only],
+                                 name=f"avatarmav {'preprocess' if prepare_only else 'train'} {name}")
+        return task.remote(prepare_only, str(self.subjects[name]), str(self.out / name),
+                           str(self.out / LOGS_DIR / f"{name}.log"), self.cfg.pipeline, self.threads[prepare_only])
+
+    def _outcome(self, ref) -> str | None:
+        try:
+            return self.ray.get(ref)
+        except self.ray.exceptions.RayTaskError as exc:  # a bug: the traceback is in the subject's log
+            return f"{type(exc.cause).__name__}: {first_line(exc.cause)}"
+        except self.ray.exceptions.RayError as exc:  # the worker died, and died again on every retry
+            return f"{WORKER_DIED} {self.cfg.retries + 1} times: {first_line(exc)}"
+
+    def run(self, todo: list[str], progress: bool) -> dict[str, str]:
+        """Work through ``todo``; returns the one-line error of each subject that failed."""
+        waiting, ready, running = deque(todo), deque(), {}
+        with tqdm(total=len(todo), desc="subjects", unit="subject", disable=not progress) as bar:
+            while waiting or ready or running:
+                preparing = sum(1 for _, prepare_only in running.values() if prepare_only)
+                while waiting and preparing + len(ready) < self.slots:
+                    name = waiting.popleft()
+                    running[self._submit(name, True)] = (name, True)
+                    preparing += 1
+                while ready and sum(1 for _, p in running.values() if not p) < self.slots:
+                    name = ready.popleft()
+                    running[self._submit(name, False)] = (name, False)
+                bar.set_postfix_str(", ".join(f"{'preprocessing' if p else 'training'} {n}"
+                                              for n, p in running.values()), refresh=True)
+                (ref,), _ = self.ray.wait(list(running), num_returns=1)
+                name, prepare_only = running.pop(ref)
+                error = self._outcome(ref)
+                if error is None and prepare_only:
+                    ready.append(name)
+                    continue
+                if error is not None:
+                    self.errors[name] = error
+                    bar.write(f"{name}: {error}")
+                bar.update(1)
+        return self.errors
+
+
+@contextlib.contextmanager
+def connected(cfg: BatchConfig):
+    """Ray, started here (or joined at ``cfg.address``) for the block and shut down after it."""
+    try:
+        import ray
+    except ImportError:
+        raise AvatarMavError(f"avatarmav batch runs on Ray, which is not installed: {EXTRA}") from None
+    # a local Ray's object store holds only the tasks' arguments and results: a few kB
+    options = ({"address": cfg.address} if cfg.address else
+               {"include_dashboard": cfg.dashboard, "object_store_memory": OBJECT_STORE_BYTES})
+    try:
+        context = ray.init(log_to_driver=False, logging_level=logging.WARNING, **options)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        raise AvatarMavError(f"cannot start or join Ray ({cfg.address or 'local'}): {first_line(exc)}") from None
+    try:
+        if getattr(context, "dashboard_url", None):
+            print(f"Ray dashboard: http://{context.dashboard_url}")
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+# ---------------------------------------------------------------------------------------------- the table
+
+
+def subject_row(out: Path, name: str, video: Path, error: str | None) -> dict:
+    """One subject's row of the table (:data:`COLUMNS`), from its folder's ``pipeline.json`` and
+    ``run/eval/summary.json``."""
+    folder = out / name
+    row = dict.fromkeys(COLUMNS)
+    row.update(subject=name, video=str(video), status="error" if error else "missing", error=error)
+    if not (folder / STATE_FILE).is_file():
+        return row
+    try:
+        stages = read_state(folder / STATE_FILE)["stages"]
+    except AvatarMavError as exc:
+        return {**row, "status": "error", "error": error or first_line(exc)}
+    problems: list[str] = []
+    summary = read_part(folder / RUN_DIR / EVAL_DIR / SUMMARY_FILE, EvalSummary, problems) or {}
+    row.update({key: summary.get(key) for key in METRICS})
+    for column, names in STAGE_COLUMNS.items():  # None where no stage of the column ran
+        ran = [stages[s]["seconds"] for s in names if s in stages]
+        row[f"seconds_{column}"] = round(sum(ran), 2) if ran else None
+    row.update(
+        frames=stages.get("preprocess", {}).get("result", {}).get("frames_kept"),
+        steps=stages.get("train", {}).get("result", {}).get("steps"),
+        seconds_total=round(sum(s["seconds"] for s in stages.values()), 2) if stages else None,
+    )
+    if error is None and finished(folder):
+        row["status"] = "done"
+    elif error is None:
+        row["error"] = problems[0] if problems else "unfinished: run the same command again"
+    return row
+
+
+def mean_row(rows: list[dict]) -> dict:
+    """The mean of every number column over the finished subjects (None where none has it)."""
+    done = [r for r in rows if r["status"] == "done"]
+    row = dict.fromkeys(COLUMNS)
+    row.update(subject="mean", status=f"{len(done)} of {len(rows)} done")
+    for key in COLUMNS[4:]:
+        values = [r[key] for r in done if isinstance(r[key], (int, float))]
+        row[key] = sum(values) / len(values) if values else None
+    return row
+
+
+def write_summary(out: Path, rows: list[dict]) -> dict:
+    """``summary.csv``, ``summary.json`` and ``report.html`` of the batch in ``out``; returns the JSON's data."""
+    data = {"subjects": rows, "mean": mean_row(rows), "columns": list(COLUMNS)}
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows([*rows, data["mean"]])
+    for name, text in ((SUMMARY_CSV, buffer.getvalue()), (REPORT_FILE, render_batch_html(data, out))):
+        with atomic_path(out / name) as tmp:
+            tmp.write_text(text, encoding="utf-8")
+    write_json(out / SUMMARY_JSON, data)
+    return data
+
+
+# ---------------------------------------------------------------------------------------------- the command
+
+
+def run_batch(inputs: list[Path], out: Path, cfg: BatchConfig = BatchConfig(), overwrite: bool = False,
+              progress: bool = True) -> dict:
+    """``avatarmav batch``: every video's pipeline into ``out/SUBJECT``, then the table; returns
+    ``summary.json``'s data."""
+    out = Path(out)
+    videos = collect_videos(inputs)
+    if cfg.pipeline.drive_video is not None:
+        check_video_file(Path(cfg.pipeline.drive_video))
+        cfg = replace(cfg, pipeline=replace(cfg.pipeline, drive_video=str(Path(cfg.pipeline.drive_video).resolve())))
+    subjects = open_batch(out, cfg, videos, overwrite)
+    todo = [name for name in subjects if not finished(out / name)]
+    errors: dict[str, str] = {}
+    if todo:
+        print(f"{len(subjects) - len(todo)} of {len(subjects)} subjects finished before; {len(todo)} to do "
+              f"(each subject's log: {out / LOGS_DIR})")
+        with connected(cfg) as ray:
+            errors = Scheduler(ray, cfg, out, subjects).run(todo, progress)
+    return write_summary(out, [subject_row(out, name, video, errors.get(name)) for name, video in subjects.items()])
