@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -21,6 +22,7 @@ from avatarmav.app.batch import (
     BatchConfig,
     LogLines,
     Scheduler,
+    check_reachable,
     collect_videos,
     connected,
     mean_row,
@@ -271,3 +273,14 @@ def test_without_ray_the_batch_says_how_to_get_it(monkeypatch):
     with pytest.raises(AvatarMavError, match=r"pip install -e '\.\[batch\]'"):
         with connected(BatchConfig()):
             pass
+
+
+def test_an_address_where_no_cluster_answers_is_refused_at_once():
+    with socket.socket() as probe:  # a port that was free a moment ago: nothing listens there
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    start = time.monotonic()
+    with pytest.raises(AvatarMavError, match=f"no Ray cluster answers at 127.0.0.1:{port}"):
+        check_reachable(f"127.0.0.1:{port}")
+    assert time.monotonic() - start < 10
+    check_reachable("auto")  # Ray's own forms are Ray's

@@ -27,6 +27,7 @@ import logging
 import math
 import os
 import re
+import socket
 import traceback
 from collections import deque
 from dataclasses import asdict, field, replace
@@ -309,6 +310,19 @@ class Scheduler:
         return self.errors
 
 
+def check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Refuse a ``HOST:PORT`` where nothing answers, at once: Ray itself retries for minutes. Ray's other forms
+    (``auto``, ``ray://...``) are left to Ray."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit() or "://" in address:
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise AvatarMavError(f"no Ray cluster answers at {address} ({exc.strerror or exc}): start one there with "
+                             "`ray start --head`, or leave --address out for a local Ray") from None
+
+
 @contextlib.contextmanager
 def connected(cfg: BatchConfig):
     """Ray, started here (or joined at ``cfg.address``) for the block and shut down after it."""
@@ -401,6 +415,8 @@ def run_batch(inputs: list[Path], out: Path, cfg: BatchConfig = BatchConfig(), o
     if cfg.pipeline.drive_video is not None:
         check_video_file(Path(cfg.pipeline.drive_video))
         cfg = replace(cfg, pipeline=replace(cfg.pipeline, drive_video=str(Path(cfg.pipeline.drive_video).resolve())))
+    if cfg.address:
+        check_reachable(cfg.address)  # before OUT is made
     subjects = open_batch(out, cfg, videos, overwrite)
     todo = [name for name in subjects if not finished(out / name)]
     errors: dict[str, str] = {}
