@@ -224,12 +224,16 @@ def subject_task(prepare_only: bool, video: str, out: str, log: str, cfg: Pipeli
     return None
 
 
+def alive_resources(nodes: list[dict]) -> list[dict]:
+    """The resources (``{"CPU": n, "GPU": n, ...}``) of the live ones among ``ray.nodes()`` records."""
+    return [node.get("Resources", {}) for node in nodes if node.get("Alive", True)]
+
+
 def training_slots(nodes: list[dict], train_cpus: float, train_gpus: float, prepare_cpus: float) -> int:
     """How many trainings the cluster's ``nodes`` (``ray.nodes()`` records) run at once: on each node, as many
     as its CPUs hold beside one preprocessing (at least one where a training fits at all) and its GPUs hold."""
     slots = 0
-    for node in nodes:
-        resources = node.get("Resources", {}) if node.get("Alive", True) else {}
+    for resources in alive_resources(nodes):
         cpus, gpus = resources.get("CPU", 0), resources.get("GPU", 0)
         by_cpu = max(math.floor((cpus - prepare_cpus) / train_cpus + 1e-9), int(cpus >= train_cpus))
         by_gpu = math.floor(gpus / train_gpus + 1e-9) if train_gpus > 0 else by_cpu
@@ -240,7 +244,7 @@ def training_slots(nodes: list[dict], train_cpus: float, train_gpus: float, prep
 def task_resources(cfg: BatchConfig, nodes: list[dict]) -> tuple[float, float]:
     """The CPUs and GPUs a training reserves: ``cfg``'s, or the defaults of :class:`BatchConfig` for these
     nodes."""
-    alive = [n.get("Resources", {}) for n in nodes if n.get("Alive", True)]
+    alive = alive_resources(nodes)
     has_gpu = any(r.get("GPU", 0) > 0 for r in alive)
     gpus = cfg.train_gpus if cfg.train_gpus is not None else (1.0 if has_gpu else 0.0)
     if cfg.train_cpus is not None:
