@@ -1,14 +1,16 @@
-"""Issue 6's figures: the fast renderer and trainer against the plain reference, in one run.
+"""The fast renderer and trainer against the plain reference, on every shared clip, in one run (issues 6, 21).
 
-    python bench/speed.py [--dataset DATA] [--budgets 1 2 5 10] [--device cpu] [--json bench/results/speed.json]
+    python bench/speed.py [--clips mt_wojtek lp_d10 ...] [--dataset DATA ...] [--work DIR] [--budgets 1 2 5 10]
+                          [--widths 256 512] [--device cpu] [--json bench/results/speed.json]
 
 *plain* is the reference kept in the package (``model.REFERENCE`` kernels, in blocks per CPU thread as the
 core issue's version had them; no occupancy grid, every sample rendered, the MLPs in float32); *fast* is the
-package's defaults. Each runs in its own worker process. Both workers make the same measurements on the
-preprocessed ``mt_wojtek.mp4`` (made here with ``avatarmav preprocess`` when ``--dataset`` is not given; the
-video comes from ../shared/data/videos), at 256 px. The training budgets run one version after the other; the
-timings of 2. and 3. alternate between the versions round by round (the other worker waits meanwhile), so that
-the machine's drift over minutes falls on both:
+package's defaults. Each runs in its own worker process, a pair per clip. Both workers make the same
+measurements on each clip's preprocessed video, at 256 px: ``--dataset`` names preprocessed datasets;
+otherwise ``--clips`` (default: every video in ../shared/data/videos) are preprocessed with ``avatarmav
+preprocess`` into ``--work`` (default: a temporary folder; a dataset already there is reused). The training
+budgets run one version after the other; the timings of 2. and 3. alternate between the versions round by
+round (the other worker waits meanwhile), so that the machine's drift over minutes falls on both:
 
 1. ``budgets``: the ``--preset`` recipe (``cpu``) trained from scratch; the held-out PSNR (``--eval-frames``
    evenly spaced held-out frames) when the training clock passes each budget in minutes (the clock stops while
@@ -18,11 +20,15 @@ the machine's drift over minutes falls on both:
    its preset, the other one trained ``--warmup`` iterations (so that *fast* has an occupancy grid). The
    median of 3 rounds of ``--iters`` iterations (16: each round holds one occupancy refresh, as in training),
    after one to warm up.
-3. ``render``: milliseconds per full frame at 256 and 512 px on the model of 1. (median of 2 rounds of 2).
+3. ``render``: milliseconds per full frame at ``--widths`` (256 and 512 px) on the model of 1. (median of 2
+   rounds of 2).
 
 *fast* also reports its numbers with empty-space skipping off (``skip_empty: false``: its own kernels on every
-sample) and the share of samples evaluated. Prints each figure as it comes and writes the JSON anew
-after each (atomically: a run stopped by a time limit keeps what it measured).
+sample) and, at each budget, what its occupancy grid keeps: the shares of a batch's samples evaluated by the
+motion field and by the appearance, and the shares of the canonical box that are occupied and that hold
+appearance. Each clip's record also has its box and frame count. Prints each figure as it comes, a table per
+clip at the end, and writes the JSON anew after each figure (atomically: a run stopped by a time limit keeps
+what it measured).
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ from avatarmav.core.fileio import write_json
 from avatarmav.core.metrics import mse, psnr
 
 ROOT = Path(__file__).resolve().parents[1]
-VIDEO = ROOT.parent / "shared" / "data" / "videos" / "mt_wojtek.mp4"
+VIDEOS = ROOT.parent / "shared" / "data" / "videos"
 NEVER = 10**8  # steps: more than any budget reaches (the most TrainConfig takes)
 # The plain reference: the reference kernels, in blocks per CPU thread as the core issue's version had them.
 PLAIN = replace(REFERENCE, layout="auto")
@@ -57,13 +63,22 @@ PLAIN = replace(REFERENCE, layout="auto")
 MOTION = {"cpu": "sum", "paper": "concat"}
 
 
-def prepare(dataset: Path | None, tmp: Path) -> Path:
-    if dataset is not None:
-        return dataset
-    out = tmp / "wojtek"
-    subprocess.run([sys.executable, "-m", "avatarmav", "preprocess", str(VIDEO), str(out),
-                    "--no-overlay-video"], check=True)
-    return out
+def prepare(args: argparse.Namespace, work: Path) -> dict[str, Path]:
+    """The datasets to measure, by clip name: ``--dataset`` as given, else each of ``--clips`` preprocessed
+    into ``work`` (reused when it is there)."""
+    if args.dataset:
+        return {path.name: path.resolve() for path in args.dataset}
+    names = args.clips or sorted(path.stem for path in VIDEOS.glob("*.mp4"))
+    if not names:
+        sys.exit(f"bench/speed.py: no clips in {VIDEOS}; pass --dataset")
+    datasets = {}
+    for name in names:
+        out = work / name
+        if not (out / "dataset.json").exists():
+            subprocess.run([sys.executable, "-m", "avatarmav", "preprocess", str(VIDEOS / f"{name}.mp4"), str(out),
+                            "--no-overlay-video"], check=True)
+        datasets[name] = out.resolve()
+    return datasets
 
 
 # ---------------------------------------------------------------- worker: one variant of the package
@@ -71,7 +86,8 @@ def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: tor
     plain = variant == "plain"
     train = replace(PRESETS[preset], iterations=NEVER, eval_every=NEVER, preview_every=NEVER,
                     checkpoint_every=NEVER, checkpoint_minutes=1e6, resolution_schedule=((0, 256),),
-                    occupancy=None if plain else OccupancyConfig())
+                    occupancy=None if plain else OccupancyConfig(),
+                    matte_weight=0.0 if plain else PRESETS[preset].matte_weight)
     model = ModelConfig(motion=motion, mlp_precision="float32" if plain else "auto")
     config = RunConfig(dataset=str(dataset), preset=preset, model=model, train=train)
     trainer = Trainer.create(dataset, run, config, device)
@@ -128,7 +144,8 @@ def render_ms(trainer: Trainer, width: int, fast: bool, frames: int = 2) -> floa
 
 
 def sample_shares(trainer: Trainer) -> dict | None:
-    """Shares of a training batch's samples evaluated by the motion field and by the appearance (fast only)."""
+    """Shares of a training batch's samples evaluated by the motion field and by the appearance, and of the
+    canonical box occupied and holding appearance (fast only)."""
     model, grid = trainer.model, trainer.grid
     if not grid.active:
         return None
@@ -139,7 +156,8 @@ def sample_shares(trainer: Trainer) -> dict | None:
         kept = grid.query(points)
         warped = points[kept] + model.motion_offsets(points[kept], expression)
         shaded = grid.query_appearance(warped)
-    return {"motion": float(kept.float().mean()), "appearance": float(shaded.sum()) / points.shape[0]}
+    return {"motion": float(kept.float().mean()), "appearance": float(shaded.sum()) / points.shape[0],
+            "box_occupied": grid.occupied_fraction(), "box_appearance": float(grid.appearance.float().mean())}
 
 
 SETTINGS = (("cpu", 1024), ("paper", 4096))  # (preset, rays) of the iteration timings
@@ -149,8 +167,8 @@ def train_models(args: argparse.Namespace, name: str, device: torch.device, say)
     """The budget runs of ``args.preset`` (held-out PSNR at each budget) and the other preset's model trained
     ``args.warmup`` iterations (so that *fast* has an occupancy grid): the figures and the trainers by preset."""
     tmp = Path(args.tmp)
-    trainer = make_trainer(args.dataset, tmp / f"{name}-{args.preset}", args.preset, MOTION[args.preset], device,
-                           name)
+    dataset = args.dataset[0]
+    trainer = make_trainer(dataset, tmp / f"{name}-{args.preset}", args.preset, MOTION[args.preset], device, name)
     ev = trainer.dataset.eval_indices
     frames = [ev[i] for i in np.linspace(0, len(ev) - 1, args.eval_frames).round().astype(int)]
     budgets, clock = [], 0.0
@@ -161,12 +179,14 @@ def train_models(args: argparse.Namespace, name: str, device: torch.device, say)
             trainer.train_step()
             sync(device)
             clock += time.perf_counter() - start
-        value = heldout_psnr(trainer, frames)
-        budgets.append({"minutes": budget, "step": trainer.step, "psnr": value})
-        say(f"{budget:g} min of training, step {trainer.step}, held-out PSNR {value:.2f} dB")
+        value, shares = heldout_psnr(trainer, frames), sample_shares(trainer)
+        budgets.append({"minutes": budget, "step": trainer.step, "psnr": value, "sample_shares": shares})
+        say(f"{budget:g} min of training, step {trainer.step}, held-out PSNR {value:.2f} dB"
+            + (f", samples kept: motion {shares['motion']:.0%}, appearance {shares['appearance']:.0%}" if shares
+               else ""))
     models = {args.preset: trainer}
     for preset in sorted(set(MOTION) - {args.preset}):
-        models[preset] = make_trainer(args.dataset, tmp / f"{name}-{preset}", preset, MOTION[preset], device, name)
+        models[preset] = make_trainer(dataset, tmp / f"{name}-{preset}", preset, MOTION[preset], device, name)
         models[preset].config.train = replace(models[preset].config.train, rays_per_batch=1024)
         for _ in range(args.warmup):
             models[preset].train_step()
@@ -206,6 +226,7 @@ class Worker:
     """A :func:`serve` process of variant ``name``."""
 
     def __init__(self, name: str, args: argparse.Namespace, dataset: Path, tmp: Path):
+        tmp.mkdir(parents=True, exist_ok=True)
         command = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--tmp", str(tmp),
                    "--dataset", str(dataset), "--device", args.device, "--eval-frames", str(args.eval_frames),
                    "--iters", str(args.iters), "--warmup", str(args.warmup), "--preset", args.preset,
@@ -242,7 +263,7 @@ def interleaved(workers: list[Worker], rounds: int, warmup: bool, **request) -> 
     return {name: statistics.median(values) if values else None for name, values in answers.items()}
 
 
-def measure(workers: list[Worker], results: dict, save) -> None:
+def measure(workers: list[Worker], widths: list[int], results: dict, save) -> None:
     """Budgets one version after the other, then iteration and render timings interleaved; into ``results``,
     calling ``save()`` after each figure (a run stopped by a time limit keeps what it measured)."""
     for w in workers:
@@ -259,7 +280,7 @@ def measure(workers: list[Worker], results: dict, save) -> None:
                 print(f"{name}: {preset} setting ({rays} rays x 64 samples), skipping {'on' if on else 'off'}: "
                       f"{s:.3f} s/iter", flush=True)
             save()
-    for width in (256, 512):
+    for width in widths:
         for fast in (True, False):
             medians = interleaved(workers, 2, False, do="render", width=width, fast=fast)  # warms itself up
             for name, ms in medians.items():
@@ -269,10 +290,46 @@ def measure(workers: list[Worker], results: dict, save) -> None:
             save()
 
 
+def clip_facts(dataset: Path) -> dict:
+    """A clip's frame count and canonical box (``dataset.json``)."""
+    meta = json.loads((dataset / "dataset.json").read_text())
+    size = np.subtract(meta["bbox_max"], meta["bbox_min"])
+    return {"frames": len(meta["frames"]), "box_size": [round(float(v), 3) for v in size]}
+
+
+def table(name: str, clip: dict) -> str:
+    """One clip's figures, *fast* against *plain*, as the lines of a text table."""
+    plain, fast = clip.get("plain", {}), clip.get("fast", {})
+    lines = [f"{name} ({clip['frames']} frames, box {' x '.join(f'{v:.2f}' for v in clip['box_size'])})"]
+
+    def ratio(a, b):
+        return f"{a / b:.1f}x" if a and b else "-"
+
+    for p, f in zip(plain.get("budgets", []), fast.get("budgets", [])):
+        kept = f.get("sample_shares") or {}
+        lines.append(f"  {f['minutes']:g} min: steps {p['step']} / {f['step']} ({ratio(f['step'], p['step'])}), "
+                     f"held-out {p['psnr']:.2f} / {f['psnr']:.2f} dB, kept motion {kept.get('motion', 0):.0%} "
+                     f"appearance {kept.get('appearance', 0):.0%}, box occupied {kept.get('box_occupied', 0):.0%}")
+    timed = {(i["setting"], i["skip_empty"]): i["seconds_per_iter"] for i in fast.get("iterations", [])}
+    for i in plain.get("iterations", []):
+        on, off = timed.get((i["setting"], True)), timed.get((i["setting"], False))
+        lines.append(f"  {i['setting']} setting s/iter: plain {i['seconds_per_iter']:.3f}, fast {on or 0:.3f} "
+                     f"({ratio(i['seconds_per_iter'], on)}), skipping off {off or 0:.3f}")
+    drawn = {r["width"]: r["ms_per_frame"] for r in fast.get("render", []) if r["fast"]}
+    for r in plain.get("render", []):
+        lines.append(f"  {r['width']} px frame: plain {r['ms_per_frame']:.0f} ms, fast "
+                     f"{drawn.get(r['width'], 0):.0f} ms ({ratio(r['ms_per_frame'], drawn.get(r['width']))})")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dataset", type=Path, help="preprocessed mt_wojtek (default: preprocess it here)")
+    parser.add_argument("--clips", nargs="+", help="video names in ../shared/data/videos (default: all)")
+    parser.add_argument("--dataset", type=Path, nargs="+", help="preprocessed datasets instead of --clips")
+    parser.add_argument("--work", type=Path, help="where the clips are preprocessed and kept (default: a temporary "
+                        "folder)")
     parser.add_argument("--budgets", type=float, nargs="+", default=[1, 2, 5, 10], help="minutes of training")
+    parser.add_argument("--widths", type=int, nargs="*", default=[256, 512], help="widths of the render timings")
     parser.add_argument("--eval-frames", type=int, default=6)
     parser.add_argument("--iters", type=int, default=16, help="iterations per timing round (16: one grid refresh)")
     parser.add_argument("--warmup", type=int, default=320,
@@ -288,17 +345,24 @@ def main() -> None:
         serve(args)
         return
     results: dict = {"threads": torch.get_num_threads(), "device": args.device,
-                     "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None}
+                     "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None, "clips": {}}
     args.json.parent.mkdir(parents=True, exist_ok=True)
+    save = lambda: write_json(args.json, results)  # noqa: E731
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        dataset = prepare(args.dataset, tmp).resolve()
-        workers = [Worker(name, args, dataset, tmp) for name in (("fast",) if args.no_plain else ("plain", "fast"))]
-        try:
-            measure(workers, results, lambda: write_json(args.json, results))
-        finally:
-            for w in workers:
-                w.close()
+        datasets = prepare(args, args.work or tmp / "datasets")
+        for name, dataset in datasets.items():
+            print(f"== {name}", flush=True)
+            clip = results["clips"][name] = clip_facts(dataset)
+            variants = ("fast",) if args.no_plain else ("plain", "fast")
+            workers = [Worker(variant, args, dataset, tmp / name) for variant in variants]
+            try:
+                measure(workers, args.widths, clip, save)
+            finally:
+                for w in workers:
+                    w.close()
+        for name, clip in results["clips"].items():
+            print(table(name, clip))
     print(f"wrote {args.json}")
 
 

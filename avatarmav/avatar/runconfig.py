@@ -34,6 +34,9 @@ class TrainConfig:
     lr_milestones: tuple[NonNegativeInt, ...] = (500, 2000)
     lr_factor: Annotated[float, Field(gt=0, le=10)] = 1.0 / 3.0
     offset_weight: Annotated[float, Field(ge=0, le=1e6)] = 0.01  # lambda of eq. 8
+    # weight of the L1 loss between a ray's opacity and the matte (not in the paper): clears the fog around the
+    # head, so that empty-space skipping keeps fewer samples (docs/training.md, "Speed"); 0: eq. 8 alone
+    matte_weight: Annotated[float, Field(ge=0, le=1e6)] = 0.0
     # (first step, image width) pairs: 256 px, then 512 px from step 6000
     resolution_schedule: tuple[tuple[NonNegativeInt, TrainWidth], ...] = ((0, 256), (6000, 512))
     log_every: PositiveInt = 10
@@ -73,10 +76,11 @@ class TrainConfig:
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     # Two CPU cores: a quarter of the rays, all at 256 px; under 2 minutes of training here (docs/pipeline.md).
-    # Rare expressions drawn more often: the eyes and the mouth follow better (docs/training.md).
+    # Rare expressions drawn more often: the eyes and the mouth follow better (docs/training.md). The matte loss
+    # clears fog, so that fewer samples are evaluated (docs/training.md, "Speed on every clip").
     "cpu": TrainConfig(
         iterations=1500, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
-        log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0,
+        log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0, matte_weight=0.5,
     ),
 }
 Preset = Literal[tuple(PRESETS)]

@@ -162,9 +162,9 @@ class RaySampler:
         self._weights: torch.Tensor | None = None  # of the training frames, when rare_frames > 0
 
     def sample(self, width: int, cfg: TrainConfig) -> tuple[Rays, torch.Tensor, torch.Tensor]:
-        """One training frame's ``rays_per_batch`` rays (only rays that cross the canonical box), their ``(R, 3)``
-        target colours and the frame's ``(E,)`` expression, at ``width``. ``cfg`` is read at each call: a
-        benchmark changes the rays per batch between steps."""
+        """One training frame's ``rays_per_batch`` rays (only rays that cross the canonical box), their ``(R, 4)``
+        targets (colour over white and the matte's alpha, in [0, 1]) and the frame's ``(E,)`` expression, at
+        ``width``. ``cfg`` is read at each call: a benchmark changes the rays per batch between steps."""
         ds, train = self.dataset, self.dataset.train_indices
         if cfg.rare_frames > 0:
             frame = train[int(torch.multinomial(self.frame_weights(cfg.rare_frames), 1, generator=self.generator))]
@@ -176,7 +176,7 @@ class RaySampler:
         if len(focus_idx):
             idx, rays = torch.cat([idx, focus_idx]), rays + focus_rays
         image = ds.images_at(width)[frame].view(-1, 4)
-        target = image[idx.cpu(), :3].to(self.device).float() / 255.0
+        target = image[idx.cpu()].to(self.device).float() / 255.0
         return rays, target, ds.expressions[frame].to(self.device)
 
     def frame_weights(self, rare_frames: float) -> torch.Tensor:
@@ -471,8 +471,11 @@ class Trainer:
                 generator=self._device_generator(), grid=self.grid if cfg.occupancy is not None else None,
             )
             # eq. 8: L1 over colour channels + lambda * sum over samples of ||delta x||, averaged over rays
-            residual = out.rgb - target[part]
-            loss = (residual.abs().sum(dim=-1).sum() + cfg.offset_weight * out.offset_norms.sum()) / n_rays
+            residual = out.rgb - target[part, :3]
+            loss = residual.abs().sum(dim=-1).sum() + cfg.offset_weight * out.offset_norms.sum()
+            if cfg.matte_weight:
+                loss = loss + cfg.matte_weight * (out.alpha - target[part, 3]).abs().sum()
+            loss = loss / n_rays
             loss.backward()
             loss_sum += loss.item()
             squared_error += residual.detach().square().sum().item()
