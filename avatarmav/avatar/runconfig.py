@@ -35,7 +35,7 @@ class TrainConfig:
     lr_factor: Annotated[float, Field(gt=0, le=10)] = 1.0 / 3.0
     offset_weight: Annotated[float, Field(ge=0, le=1e6)] = 0.01  # lambda of eq. 8
     # weight of the L1 loss between a ray's opacity and the matte (not in the paper): clears the fog around the
-    # head, so that empty-space skipping keeps fewer samples (docs/training.md, "Speed"); 0: eq. 8 alone
+    # head, so that empty-space skipping keeps fewer samples (docs/training.md, "Speed on every clip"); 0: eq. 8 alone
     matte_weight: Annotated[float, Field(ge=0, le=1e6)] = 0.0
     # (first step, image width) pairs: 256 px, then 512 px from step 6000
     resolution_schedule: tuple[tuple[NonNegativeInt, TrainWidth], ...] = ((0, 256), (6000, 512))

@@ -470,7 +470,8 @@ class Trainer:
                 self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
                 generator=self._device_generator(), grid=self.grid if cfg.occupancy is not None else None,
             )
-            # eq. 8: L1 over colour channels + lambda * sum over samples of ||delta x||, averaged over rays
+            # eq. 8 (L1 over colour channels + lambda * sum over samples of ||delta x||) and the matte term,
+            # averaged over rays
             residual = out.rgb - target[part, :3]
             loss = residual.abs().sum(dim=-1).sum() + cfg.offset_weight * out.offset_norms.sum()
             if cfg.matte_weight:
