@@ -68,9 +68,11 @@ def prepare(args: argparse.Namespace, work: Path) -> dict[str, Path]:
     into ``work`` (reused when it is there)."""
     if args.dataset:
         return {path.name: path.resolve() for path in args.dataset}
-    names = args.clips or sorted(path.stem for path in VIDEOS.glob("*.mp4"))
-    if not names:
-        sys.exit(f"bench/speed.py: no clips in {VIDEOS}; pass --dataset")
+    known = sorted(path.stem for path in VIDEOS.glob("*.mp4"))
+    names = args.clips or known
+    if not names or set(names) - set(known):
+        sys.exit(f"bench/speed.py: no clip {', '.join(sorted(set(names) - set(known))) or ''} in {VIDEOS} "
+                 f"(there: {', '.join(known) or 'none'}); pass --dataset for preprocessed ones")
     datasets = {}
     for name in names:
         out = work / name
@@ -305,20 +307,24 @@ def table(name: str, clip: dict) -> str:
     def ratio(a, b):
         return f"{a / b:.1f}x" if a and b else "-"
 
-    for p, f in zip(plain.get("budgets", []), fast.get("budgets", [])):
-        kept = f.get("sample_shares") or {}
+    no_budget = {"step": 0, "psnr": float("nan")}  # with --no-plain
+    for index, f in enumerate(fast.get("budgets", [])):
+        p, kept = (plain.get("budgets") or [no_budget] * (index + 1))[index], f.get("sample_shares") or {}
         lines.append(f"  {f['minutes']:g} min: steps {p['step']} / {f['step']} ({ratio(f['step'], p['step'])}), "
                      f"held-out {p['psnr']:.2f} / {f['psnr']:.2f} dB, kept motion {kept.get('motion', 0):.0%} "
                      f"appearance {kept.get('appearance', 0):.0%}, box occupied {kept.get('box_occupied', 0):.0%}")
     timed = {(i["setting"], i["skip_empty"]): i["seconds_per_iter"] for i in fast.get("iterations", [])}
-    for i in plain.get("iterations", []):
-        on, off = timed.get((i["setting"], True)), timed.get((i["setting"], False))
-        lines.append(f"  {i['setting']} setting s/iter: plain {i['seconds_per_iter']:.3f}, fast {on or 0:.3f} "
-                     f"({ratio(i['seconds_per_iter'], on)}), skipping off {off or 0:.3f}")
-    drawn = {r["width"]: r["ms_per_frame"] for r in fast.get("render", []) if r["fast"]}
-    for r in plain.get("render", []):
-        lines.append(f"  {r['width']} px frame: plain {r['ms_per_frame']:.0f} ms, fast "
-                     f"{drawn.get(r['width'], 0):.0f} ms ({ratio(r['ms_per_frame'], drawn.get(r['width']))})")
+    reference = {i["setting"]: i["seconds_per_iter"] for i in plain.get("iterations", [])}
+    for setting in dict.fromkeys(setting for setting, _ in timed):
+        on, off, ref = timed.get((setting, True)), timed.get((setting, False)), reference.get(setting)
+        lines.append(f"  {setting} setting s/iter: plain {ref or 0:.3f}, fast {on or 0:.3f} ({ratio(ref, on)}), "
+                     f"skipping off {off or 0:.3f}")
+    reference = {r["width"]: r["ms_per_frame"] for r in plain.get("render", [])}
+    for r in fast.get("render", []):
+        if r["fast"]:
+            ref = reference.get(r["width"])
+            lines.append(f"  {r['width']} px frame: plain {ref or 0:.0f} ms, fast {r['ms_per_frame']:.0f} ms "
+                         f"({ratio(ref, r['ms_per_frame'])})")
     return "\n".join(lines)
 
 
