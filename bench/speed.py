@@ -192,8 +192,12 @@ def train_models(args: argparse.Namespace, name: str, device: torch.device, say)
         models[preset].config.train = replace(models[preset].config.train, rays_per_batch=1024)
         for _ in range(args.warmup):
             models[preset].train_step()
-    shares = {preset: sample_shares(models[preset]) for preset, _ in SETTINGS}
-    return {"budgets": budgets, "sample_shares": shares}, models
+    # the budget preset's model has not trained since its last budget: its shares are that budget's
+    shares = {preset: budgets[-1]["sample_shares"] if preset == args.preset else sample_shares(models[preset])
+              for preset, _ in SETTINGS}
+    ds, box = trainer.dataset, (trainer.model.bbox_max - trainer.model.bbox_min).tolist()
+    clip = {"frames": ds.num_frames, "box_size": [round(v, 3) for v in box]}
+    return {"budgets": budgets, "sample_shares": shares, "clip": clip}, models
 
 
 def serve(args: argparse.Namespace) -> None:
@@ -269,7 +273,9 @@ def measure(workers: list[Worker], widths: list[int], results: dict, save) -> No
     """Budgets one version after the other, then iteration and render timings interleaved; into ``results``,
     calling ``save()`` after each figure (a run stopped by a time limit keeps what it measured)."""
     for w in workers:
-        results[w.name] = {"variant": w.name, **w.ask(do="train"), "iterations": [], "render": []}
+        figures = w.ask(do="train")
+        results.update(figures.pop("clip"))  # the clip's frames and box, as the worker's dataset has them
+        results[w.name] = {"variant": w.name, **figures, "iterations": [], "render": []}
         save()
     for preset, rays in SETTINGS:
         for on in (True, False):
@@ -290,13 +296,6 @@ def measure(workers: list[Worker], widths: list[int], results: dict, save) -> No
                     results[name]["render"].append({"width": width, "fast": fast, "ms_per_frame": ms})
                     print(f"{name}: render {width} px, {'fast' if fast else 'every sample'}: {ms:.0f} ms", flush=True)
             save()
-
-
-def clip_facts(dataset: Path) -> dict:
-    """A clip's frame count and canonical box (``dataset.json``)."""
-    meta = json.loads((dataset / "dataset.json").read_text())
-    size = np.subtract(meta["bbox_max"], meta["bbox_min"])
-    return {"frames": len(meta["frames"]), "box_size": [round(float(v), 3) for v in size]}
 
 
 def table(name: str, clip: dict) -> str:
@@ -330,8 +329,9 @@ def table(name: str, clip: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--clips", nargs="+", help="video names in ../shared/data/videos (default: all)")
-    parser.add_argument("--dataset", type=Path, nargs="+", help="preprocessed datasets instead of --clips")
+    inputs = parser.add_mutually_exclusive_group()
+    inputs.add_argument("--clips", nargs="+", help="video names in ../shared/data/videos (default: all)")
+    inputs.add_argument("--dataset", type=Path, nargs="+", help="preprocessed datasets instead of --clips")
     parser.add_argument("--work", type=Path, help="where the clips are preprocessed and kept (default: a temporary "
                         "folder)")
     parser.add_argument("--budgets", type=float, nargs="+", default=[1, 2, 5, 10], help="minutes of training")
@@ -359,7 +359,7 @@ def main() -> None:
         datasets = prepare(args, args.work or tmp / "datasets")
         for name, dataset in datasets.items():
             print(f"== {name}", flush=True)
-            clip = results["clips"][name] = clip_facts(dataset)
+            clip = results["clips"][name] = {}
             variants = ("fast",) if args.no_plain else ("plain", "fast")
             workers = [Worker(variant, args, dataset, tmp / name) for variant in variants]
             try:
