@@ -146,7 +146,8 @@ def render_ms(trainer: Trainer, width: int, fast: bool, frames: int = 2) -> floa
 
 
 def sample_shares(trainer: Trainer) -> dict | None:
-    """Shares of a training batch's samples evaluated by the motion field and by the appearance, and of the
+    """Shares of a training batch's samples evaluated by the motion field and by the appearance (in cells that
+    are occupied and seen by training rays), of those in occupied cells (what a render considers), and of the
     canonical box occupied and holding appearance (fast only)."""
     model, grid = trainer.model, trainer.grid
     if not grid.active:
@@ -155,11 +156,12 @@ def sample_shares(trainer: Trainer) -> dict | None:
         rays, _, expression = trainer.sampler.sample(256, trainer.config.train)
         t, _ = sample_along_rays(rays.near, rays.far, trainer.config.train.samples_per_ray, stratified=True)
         points = (rays.origins[:, None] + t[..., None] * rays.dirs[:, None]).reshape(-1, 3)
-        kept = grid.query(points)
+        kept = grid.query(points, seen_only=True)
         warped = points[kept] + model.motion_offsets(points[kept], expression)
         shaded = grid.query_appearance(warped)
     return {"motion": float(kept.float().mean()), "appearance": float(shaded.sum()) / points.shape[0],
-            "box_occupied": grid.occupied_fraction(), "box_appearance": float(grid.appearance.float().mean())}
+            "occupied": float(grid.query(points).float().mean()), "box_occupied": grid.occupied_fraction(),
+            "box_appearance": float(grid.appearance.float().mean())}
 
 
 SETTINGS = (("cpu", 1024), ("paper", 4096))  # (preset, rays) of the iteration timings
@@ -311,7 +313,8 @@ def table(name: str, clip: dict) -> str:
         p, kept = (plain.get("budgets") or [no_budget] * (index + 1))[index], f.get("sample_shares") or {}
         lines.append(f"  {f['minutes']:g} min: steps {p['step']} / {f['step']} ({ratio(f['step'], p['step'])}), "
                      f"held-out {p['psnr']:.2f} / {f['psnr']:.2f} dB, kept motion {kept.get('motion', 0):.0%} "
-                     f"appearance {kept.get('appearance', 0):.0%}, box occupied {kept.get('box_occupied', 0):.0%}")
+                     f"appearance {kept.get('appearance', 0):.0%} (occupied {kept.get('occupied', 0):.0%}), "
+                     f"box occupied {kept.get('box_occupied', 0):.0%}")
     timed = {(i["setting"], i["skip_empty"]): i["seconds_per_iter"] for i in fast.get("iterations", [])}
     reference = {i["setting"]: i["seconds_per_iter"] for i in plain.get("iterations", [])}
     for setting in dict.fromkeys(setting for setting, _ in timed):

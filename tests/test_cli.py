@@ -64,12 +64,15 @@ def test_user_mistakes_get_one_line_errors(tmp_path, tiny_dataset):
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--iterations", "0"),
                       "--iterations 0: Input should be greater than or equal to 1")
     assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--precision", "half"), "invalid choice")
+    assert_user_error(run_cli("train", tiny_dataset, tmp_path / "run", "--distortion-weight", "-1"),
+                      "--distortion-weight -1.0: Input should be greater than or equal to 0")
     assert_user_error(run_cli("train", tmp_path / "run"), "give a DATASET")
 
 
 def test_train_survives_a_kill_and_resumes(tmp_path, tiny_dataset):
     run = tmp_path / "run"
-    args = [*AVATARMAV, "train", str(tiny_dataset), str(run), *TINY, "--iterations", "400", "--checkpoint-every", "5"]
+    args = [*AVATARMAV, "train", str(tiny_dataset), str(run), *TINY, "--iterations", "400", "--checkpoint-every", "5",
+            "--distortion-weight", "0.2"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 90  # killed once it has checkpointed and logged (a busy machine is slow)
@@ -94,4 +97,5 @@ def test_train_survives_a_kill_and_resumes(tmp_path, tiny_dataset):
     assert "resuming" in result.stdout and f"finished {target} iterations" in result.stdout
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert steps == sorted(set(steps)) and steps[-1] == target  # no step logged twice
-    assert json.loads((run / "config.json").read_text())["train"]["iterations"] == target
+    saved = json.loads((run / "config.json").read_text())["train"]
+    assert saved["iterations"] == target and saved["distortion_weight"] == 0.2

@@ -135,6 +135,20 @@ def test_mlp_shared_inputs_equal_plain_concatenation(n_freqs):
     assert torch.allclose(by_index, net.reference(x, ray_input[:1], cond, index), atol=1e-5)
 
 
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_samples_gathered_by_ray_index_without_gradients_match_the_gathering_with_them(precision):
+    torch.manual_seed(3)
+    net = MLP(in_dim=12, width=32, depth=1, out_dim=4, ray_dim=3, cond_dim=5, precision=precision, n_freqs=2)
+    rays, samples = 37, 20  # 740 samples: padded inside with bfloat16
+    x, ray_input, cond = torch.randn(2, 12, rays * samples), torch.randn(1, 3, rays), torch.randn(5)
+    index = torch.randint(0, rays, (2, rays * samples))
+    with_gradients = net(x, ray_input=ray_input, cond=cond, ray_index=index)
+    assert with_gradients.requires_grad
+    with torch.no_grad():  # columns gathered into each block instead of rows transposed
+        without = net(x, ray_input=ray_input, cond=cond, ray_index=index)
+    torch.testing.assert_close(without, with_gradients.detach(), atol=1e-6, rtol=0)
+
+
 @pytest.mark.parametrize("layout", ["plain", "per ray", "by index"])
 def test_a_bfloat16_mlp_matches_float32_within_bfloat16_rounding(layout):
     torch.manual_seed(7)

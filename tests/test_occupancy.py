@@ -9,12 +9,14 @@ import pytest
 import torch
 
 from avatarmav.avatar.model import AvatarField, ModelConfig
+from avatarmav.avatar.model.baking import vertex_points
 from avatarmav.avatar.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points
 from avatarmav.avatar.render import _query_samples, frame_rays, render_image, render_rays, render_rays_early_stop
 from avatarmav.avatar.runconfig import RunConfig, TrainConfig
 from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, pixel_grid
+from avatarmav.core.metrics import mse, psnr
 
 BOX_MIN, BOX_MAX = torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0])
 
@@ -218,12 +220,51 @@ def test_samples_warped_into_empty_appearance_are_not_shaded_and_the_rest_are_ex
     assert (density.reshape(-1)[~shaded] == 0).all() and full.density[~shaded].max() < 0.05
 
 
-def _frontal_rays():
-    """The rays of a 32 px frontal view of the box (4 units away) that cross it."""
+def _frontal_rays(from_behind: bool = False):
+    """The rays of a 32 px frontal view of the box (4 units away) that cross it, or of a view of its back."""
     intr = Intrinsics(60.0, 60.0, 16.0, 16.0, 32, 32)
-    pose = HeadPose(torch.tensor(FRONTAL_ROTATION), torch.tensor([0.0, 0.0, 4.0]), 1.0)
+    rotation = torch.tensor(FRONTAL_ROTATION)
+    if from_behind:  # the head turned half round its vertical axis
+        rotation = rotation @ torch.diag(torch.tensor([-1.0, 1.0, -1.0]))
+    pose = HeadPose(rotation, torch.tensor([0.0, 0.0, 4.0]), 1.0)
     rays, hit = frame_rays(intr, pose, pixel_grid(32, 32), BOX_MIN, BOX_MAX)
     return rays[hit.nonzero().squeeze(-1)]
+
+
+def test_training_skips_the_cells_no_training_ray_sees_until_a_ray_sees_them():
+    torch.manual_seed(0)  # the field's untouched biases
+    field = _shifting_field(shift=0.0)  # a dense ball of radius 0.3 at the centre, still
+    theta, cfg = torch.tensor([0.0, 0.0]), OccupancyConfig()
+    grid = _refreshed(field, theta[None], cfg)
+    centres = grid.cell_centres()
+
+    def train_on(rays, updates):  # what training does: render seen cells, observe every sample, update
+        for _ in range(updates):
+            out = render_rays(field, rays, theta, 48, grid=grid, seen_only=True)
+            grid.observe(out.sample_points, out.sample_transmittance)
+            grid.fold_offset(grid.offset.clone(), cfg)  # an update with the same offsets
+
+    front = _frontal_rays()
+    train_on(front, 13)
+    assert torch.equal(grid.seen, grid.occupied)  # the prior of every cell seen has not decayed yet
+    train_on(front, 2)
+    occupied, seen = grid.occupied.reshape(-1), grid.seen.reshape(-1)
+    towards_camera = centres @ torch.nn.functional.normalize(front.origins[0], dim=0)
+    hidden = occupied & ~seen
+    assert hidden.sum() > 0.1 * occupied.sum()
+    # Only inside and behind the ball: its surface is 0.3 from the centre, and the rays' transmittance falls
+    # to 1e-4 in 0.16 of it (a density of 59)
+    assert (towards_camera[hidden] < 0.2).all()
+    assert seen[occupied & (towards_camera > 0.2)].all()
+    # Training views render as if nothing were skipped; renders keep every occupied cell
+    cut = render_rays(field, front, theta, 48, grid=grid, seen_only=True)
+    full = render_rays(field, front, theta, 48, grid=grid)
+    assert full.alpha.max() > 0.99
+    torch.testing.assert_close(cut.rgb, full.rgb, atol=1e-3, rtol=0)
+    assert torch.equal(grid.query(centres), occupied)
+    # Rays from behind see the far side: its cells are seen again at the next update
+    train_on(_frontal_rays(from_behind=True), 1)
+    assert grid.seen.reshape(-1)[hidden].float().mean() > 0.9
 
 
 def test_skipped_samples_composite_like_empty_ones():
@@ -292,6 +333,21 @@ def test_a_fast_render_matches_the_reference_render(trained):
     head = reference["alpha"] > 0.5
     assert head.float().mean() > 0.2
     assert (fast["alpha"] - reference["alpha"])[head].abs().max() < 0.01
+
+
+def test_a_render_with_baked_motion_matches_the_exact_render(trained):
+    model, grid = trained["fast"].model.eval(), trained["fast"].grid
+    ds = trained["fast"].dataset
+    intr = ds.intrinsics_at(32)
+    vertices = vertex_points(grid.resolution, grid.bbox_min, grid.bbox_max)
+    for frame in ds.eval_indices[:2]:
+        theta = ds.expressions[frame]
+        assert model.warp(vertices, theta).norm(dim=-1).max() > 0.02  # the trained motion moves things
+        args = (model, intr, ds.pose(frame), theta, 32)
+        baked, exact = render_image(*args, grid=grid, motion="baked"), render_image(*args, grid=grid, motion="exact")
+        assert psnr(mse(baked["rgb"], exact["rgb"])) > 40.0
+        # a few pixels at the silhouette differ by up to 0.05 in opacity on this 32^3 grid
+        assert (baked["alpha"] - exact["alpha"]).abs().mean() < 5e-3
 
 
 def test_checkpoints_of_older_grid_layouts_load_conservatively():

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from avatarmav.avatar.model import AvatarField, ModelConfig
-from avatarmav.avatar.render import composite, frame_rays, render_image, render_rays, sample_along_rays
+from avatarmav.avatar.render import composite, distortion, frame_rays, render_image, render_rays, sample_along_rays
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
 
 
@@ -94,3 +94,17 @@ def test_depth_is_camera_distance_of_an_opaque_wall():
         out = render_rays(field, rays, torch.zeros(3), n_samples=256)
         assert hit.item()
         assert out.depth.item() == pytest.approx(4.0 - scale, abs=0.02 * scale)
+
+
+def test_the_distortion_loss_is_mip_nerf_360s_double_sum_and_small_for_a_surface():
+    generator = torch.Generator().manual_seed(0)
+    near, far = torch.tensor([1.0, 2.0, 0.5]), torch.tensor([3.0, 2.5, 4.0])
+    t, _ = sample_along_rays(near, far, 16, stratified=True, generator=generator)
+    weights = torch.rand(3, 16, generator=generator) / 16
+    s = (t - near[:, None]) / (far - near)[:, None]
+    pairs = (weights[:, :, None] * weights[:, None, :] * (s[:, :, None] - s[:, None, :]).abs()).sum((1, 2))
+    torch.testing.assert_close(distortion(weights, t, near, far), pairs + weights.square().sum(-1) / (3 * 16))
+    # The same opacity in one sample, or spread over the ray
+    surface, spread = torch.zeros(1, 16), torch.full((1, 16), 0.9 / 16)
+    surface[0, 5] = 0.9
+    assert distortion(surface, t[:1], near[:1], far[:1]) < 0.2 * distortion(spread, t[:1], near[:1], far[:1])

@@ -41,6 +41,7 @@ def test_presets_give_their_models_and_keep_them_under_the_overrides(tmp_path):
     assert (cpu.model.motion, cpu.model.motion_resolution, cpu.train.iterations) == ("sum", 32, 20)
     assert cpu.train.rays_per_batch == 1024 and cpu.train.rare_frames == 1.0 and cpu.model.mlp_precision == "auto"
     assert cpu.train.matte_weight == 0.5 and TrainConfig().matte_weight == 0.0  # the paper's eq. 8 has none
+    assert cpu.train.distortion_weight == 0.0 == TrainConfig().distortion_weight  # a cost in fidelity
     concat = RunConfig.from_preset(tmp_path, "cpu", motion="concat", mlp_precision="float32")
     assert (concat.model.motion, concat.model.motion_resolution, concat.model.mlp_precision) == ("concat", 32,
                                                                                               "float32")
@@ -210,21 +211,27 @@ def test_focus_rays_are_drawn_in_the_eyes_and_mouth(synth_dataset, tmp_path):
     assert len(trainer.sampler.sample(width, trainer.config.train)[0]) == SMALL_TRAIN.rays_per_batch
 
 
-def test_the_matte_loss_adds_the_l1_between_ray_opacity_and_the_matte(synth_dataset, tmp_path):
+@pytest.mark.parametrize("term", ["matte", "distortion"])
+def test_the_matte_and_distortion_losses_add_their_weighted_terms(term, synth_dataset, tmp_path):
     losses = {}
-    for weight in (0.0, 2.0):  # same seed, same batch: only the matte term differs
-        trainer = make_trainer(synth_dataset, tmp_path / f"run{weight}", replace(SMALL_TRAIN, matte_weight=weight))
+    for weight in (0.0, 2.0):  # same seed, same batch: only the term differs
+        trainer = make_trainer(synth_dataset, tmp_path / f"run{weight}",
+                               replace(SMALL_TRAIN, **{f"{term}_weight": weight}))
         losses[weight] = trainer.train_step()["loss"]
     reference = make_trainer(synth_dataset, tmp_path / "reference", SMALL_TRAIN)
     cfg = reference.config.train
     rays, target, expression = reference.sampler.sample(32, cfg)
     out = render_rays(reference.model, rays, expression, cfg.samples_per_ray, stratified=True,
                       generator=reference.generator)
-    matte = target[:, 3]
-    assert 0 < float(matte.mean()) < 1  # the batch holds head and background
-    error = float((out.alpha.detach() - matte).abs().mean())
-    assert error > 0.05  # the initial fog is not the matte
-    assert losses[2.0] - losses[0.0] == pytest.approx(2.0 * error, rel=1e-3)
+    if term == "matte":  # the L1 between ray opacity and the matte
+        matte = target[:, 3]
+        assert 0 < float(matte.mean()) < 1  # the batch holds head and background
+        value = float((out.alpha.detach() - matte).abs().mean())
+        assert value > 0.05  # the initial fog is not the matte
+    else:  # the spread of each ray's weights
+        value = float(out.distortion.detach().mean())
+        assert value > 0.01  # the initial fog spreads them along the rays
+    assert losses[2.0] - losses[0.0] == pytest.approx(2.0 * value, rel=1e-3)
 
 
 def test_rare_expressions_are_drawn_more_often(synth_dataset, tmp_path):

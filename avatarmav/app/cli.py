@@ -46,10 +46,10 @@ PRESET = ConfigOptions(RunConfig, ("preset",), defaults={"preset": DEFAULT_PRESE
 MODEL = ConfigOptions(ModelConfig, ("motion", "mlp_precision"), flags={"mlp_precision": "--precision"},
                       defaults={"motion": "the preset's"})
 TRAIN = ConfigOptions(
-    TrainConfig, ("iterations", "rays_per_batch", "samples_per_ray", "seed", "checkpoint_every"),
+    TrainConfig, ("iterations", "rays_per_batch", "samples_per_ray", "seed", "checkpoint_every", "distortion_weight"),
     flags={"rays_per_batch": "--rays", "samples_per_ray": "--samples"},
     defaults={"iterations": "the preset's; with --resume, extends the run", "rays_per_batch": "the preset's",
-              "samples_per_ray": "the preset's", "checkpoint_every": "the preset's"},
+              "samples_per_ray": "the preset's", "checkpoint_every": "the preset's", "distortion_weight": "0"},
 )
 DEVICE = ConfigOptions(RenderConfig, ("device",))
 EVAL = ConfigOptions(EvalConfig, ("resolution", "samples", "device", "fidelity"))

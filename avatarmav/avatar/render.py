@@ -10,14 +10,16 @@ steps happen here (``model/occupancy.py``): samples in unoccupied cells are not 
 in empty appearance are not shaded.
 
 Fast paths are named options, each with its reference: ``fast=False`` evaluates every sample front to back
-(:func:`render_rays`), ``fast=True`` adds early ray termination (:func:`render_rays_early_stop`); the field's own
-are its ``kernels`` (``model.Kernels``).
+(:func:`render_rays`), ``fast=True`` adds early ray termination (:func:`render_rays_early_stop`) and, for a whole
+frame, ``motion="baked"``: the frame's motion computed at the grid's occupied vertices and interpolated
+(``model/baking.py``; ``motion="exact"`` is its reference). The field's own are its ``kernels``
+(``model.Kernels``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 import torch
@@ -25,6 +27,7 @@ import torch
 from ..core.geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
 from ..core.resources import require_memory
 from .model import AvatarField
+from .model.baking import BakedMotion
 from .model.field import sample_bytes
 from .model.occupancy import OccupancyGrid
 
@@ -32,7 +35,14 @@ SEGMENT = 16  # samples per ray evaluated together by the early-stopping rendere
 CHUNK = 8192  # rays per pass of a full-image render
 # Per pixel of a full-image render: its ray (origin view, direction, near, far, hit), colour, alpha, depth
 PIXEL_BYTES = 64
-DISTANCE_BYTES = 16  # per sample of a chunk's rays: its distance, interval and their segment copies
+# Per sample of a chunk's rays: its distance and interval, their copies in occupied-first order and in a
+# segment, and for that order its point, cell flag and rank
+DISTANCE_BYTES = 56
+MotionPath = Literal["auto", "exact", "baked"]
+MOTION_PATHS: tuple[str, ...] = ("auto", "exact", "baked")
+# `auto` bakes a frame's motion when its rays have this many samples per occupied cell: baking warps about one
+# point per occupied cell, and a frame's samples in occupied cells are a fraction of all its samples.
+BAKE_FROM = 4
 
 
 class Field(Protocol):
@@ -80,12 +90,20 @@ class Rays:
 class RenderOutput:
     """Per-ray results: ``rgb`` ``(R, 3)`` over white, ``alpha`` ``(R,)`` opacity, ``depth`` ``(R,)``
     alpha-normalised expected camera distance (0 where nothing was hit), ``offset_norms`` ``(R,)`` sum over the
-    ray's samples of ``||delta x||_2`` (the paper's regulariser, eq. 8)."""
+    ray's samples of ``||delta x||_2`` (the paper's regulariser, eq. 8), ``distortion`` ``(R,)`` the spread of
+    the ray's weights (:func:`distortion`).
+
+    From :func:`render_rays` only (None from the early-stopping renderer), without gradients: the ``(R, S, 3)``
+    canonical ``sample_points`` and their ``(R, S)`` ``sample_transmittance`` (what an occupancy grid observes,
+    ``OccupancyGrid.observe``)."""
 
     rgb: torch.Tensor
     alpha: torch.Tensor
     depth: torch.Tensor
     offset_norms: torch.Tensor
+    distortion: torch.Tensor
+    sample_points: torch.Tensor | None = None
+    sample_transmittance: torch.Tensor | None = None
 
 
 def frame_rays(
@@ -141,15 +159,34 @@ def composite(
     return color, alpha, weights
 
 
+def distortion(weights: torch.Tensor, t: torch.Tensor, near: torch.Tensor, far: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's distortion loss of each ray (its eq. 15, in linear time): with ``s`` the distance along the
+    ray normalised to [0, 1] from the box's entry to its exit and ``S`` equal bins,
+    ``sum_ij w_i w_j |s_i - s_j| + 1/3 sum_i w_i^2 / S``. Small when the weight sits in a short stretch (a
+    surface), large when it is spread along the ray (fog or a translucent head).
+
+    Args:
+        weights: ``(R, S)`` compositing weights; t: ``(R, S)`` ascending sample distances; near, far: ``(R,)``.
+    Returns:
+        ``(R,)``.
+    """
+    s = (t - near[:, None]) / (far - near).clamp_min(1e-9)[:, None]
+    ws = weights * s
+    # sum_ij w_i w_j |s_i - s_j| = 2 sum_i w_i (s_i W_{<i} - (ws)_{<i}), the samples in ascending order
+    between = 2.0 * (ws * (torch.cumsum(weights, -1) - weights) - weights * (torch.cumsum(ws, -1) - ws)).sum(-1)
+    return between + weights.square().sum(-1) / (3.0 * weights.shape[-1])
+
+
 def _query_samples(
-    field: Field, points: torch.Tensor, dirs: torch.Tensor, expression: torch.Tensor, grid: OccupancyGrid | None
+    field: Field, points: torch.Tensor, dirs: torch.Tensor, expression: torch.Tensor, grid: OccupancyGrid | None,
+    seen_only: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The field at ``(R, S, 3)`` samples of rays with ``(R, 3)`` directions: ``rgb`` ``(R, S, 3)``,
     ``density`` ``(R, S)`` and offset lengths ``(R, S)``.
 
-    With an active ``grid``, only the samples in its occupied cells are warped, and only those whose warped
-    point lands in its appearance are shaded; the others get zero density (and colour, offsets), which
-    composites exactly like an empty sample.
+    With an active ``grid``, only the samples in its occupied cells (``seen_only``: occupied and seen by
+    training rays) are warped, and only those whose warped point lands in its appearance are shaded; the others
+    get zero density (and colour, offsets), which composites exactly like an empty sample.
     """
     n_rays, n_samples = points.shape[:2]
     flat = points.reshape(-1, 3)
@@ -158,7 +195,7 @@ def _query_samples(
         rgb, density = field.shade(flat, offsets, dirs, expression)
         return (rgb.view(n_rays, n_samples, 3), density.view(n_rays, n_samples),
                 offsets.norm(dim=-1).view(n_rays, n_samples))
-    warped = grid.query(flat).nonzero().squeeze(-1)  # skip 1: the sampling space
+    warped = grid.query(flat, seen_only).nonzero().squeeze(-1)  # skip 1: the sampling space
     points_kept = flat[warped]
     offsets = field.warp(points_kept, expression)
     lands = grid.query_appearance(points_kept + offsets.detach()).nonzero().squeeze(-1)  # skip 2: appearance
@@ -180,16 +217,21 @@ def render_rays(
     stratified: bool = False,
     generator: torch.Generator | None = None,
     grid: OccupancyGrid | None = None,
+    seen_only: bool = False,
 ) -> RenderOutput:
     """Render rays that cross the canonical box, for one frame's ``(E,)`` expression (differentiable): every
-    sample evaluated, or with ``grid`` those the grid keeps (:func:`_query_samples`)."""
+    sample evaluated, or with ``grid`` those the grid keeps (:func:`_query_samples`; ``seen_only``: training,
+    which skips the cells no training ray has seen)."""
     t, deltas = sample_along_rays(rays.near, rays.far, n_samples, stratified, generator)
     points = rays.origins[:, None, :] + t[..., None] * rays.dirs[:, None, :]  # (R, S, 3)
-    rgb_s, density, offset_lengths = _query_samples(field, points, rays.dirs, expression, grid)
+    rgb_s, density, offset_lengths = _query_samples(field, points, rays.dirs, expression, grid, seen_only)
     rgb, alpha, weights = composite(rgb_s, density, deltas)
     depth = (weights * t).sum(dim=-1) * rays.scale / alpha.clamp_min(1e-6)
+    before = weights.detach()
+    transmittance = 1.0 - (torch.cumsum(before, dim=-1) - before)  # T_i = 1 - sum_{j<i} w_j
     return RenderOutput(rgb=rgb, alpha=alpha, depth=torch.where(alpha > 1e-6, depth, 0.0),
-                        offset_norms=offset_lengths.sum(dim=-1))
+                        offset_norms=offset_lengths.sum(dim=-1), distortion=distortion(weights, t, rays.near, rays.far),
+                        sample_points=points.detach(), sample_transmittance=transmittance)
 
 
 @torch.no_grad()
@@ -200,16 +242,28 @@ def render_rays_early_stop(
     """:func:`render_rays` (bin-centre samples, no gradients) front to back in segments of ``segment``
     samples, dropping a ray once its transmittance is below ``min_transmittance`` (early ray termination).
 
+    With an active ``grid``, a ray's samples in occupied cells come first, in order along the ray (the others
+    are skipped, and composite as nothing), so that a segment holds the next ``segment`` samples that count, and
+    a ray is done once it has none left.
+
     The result differs from :func:`render_rays` by at most ``min_transmittance`` per channel: what a dropped
-    ray would still have gathered is taken as background. ``offset_norms`` is not computed (zeros).
+    ray would still have gathered is taken as background. ``offset_norms`` and ``distortion`` are not computed
+    (zeros).
     """
     t, deltas = sample_along_rays(rays.near, rays.far, n_samples, stratified=False)
     n_rays = len(rays)
+    remaining = torch.full((n_rays,), n_samples, device=t.device)  # samples left to evaluate per ray
+    if grid is not None and grid.active:
+        occupied = grid.query(rays.origins[:, None, :] + t[..., None] * rays.dirs[:, None, :])
+        order = torch.argsort((~occupied).to(torch.uint8), dim=1, stable=True)
+        t, deltas, remaining = t.gather(1, order), deltas.gather(1, order), occupied.sum(dim=1)
     colour = t.new_zeros(n_rays, 3)
     depth = t.new_zeros(n_rays)
     transmittance = t.new_ones(n_rays)
-    alive = torch.arange(n_rays, device=t.device)
+    alive = (remaining > 0).nonzero().squeeze(-1)
     for start in range(0, n_samples, segment):
+        if alive.numel() == 0:
+            break
         part = slice(start, start + segment)
         ts, ds, sub = t[alive, part], deltas[alive, part], rays[alive]
         points = sub.origins[:, None, :] + ts[..., None] * sub.dirs[:, None, :]
@@ -219,13 +273,12 @@ def render_rays_early_stop(
         colour[alive] += before[:, None] * seg_rgb
         depth[alive] += before * (seg_weights * ts).sum(dim=-1)
         transmittance[alive] = before * (1.0 - seg_alpha)
-        alive = alive[transmittance[alive] > min_transmittance]
-        if alive.numel() == 0:
-            break
+        alive = alive[(transmittance[alive] > min_transmittance) & (remaining[alive] > start + segment)]
     alpha = 1.0 - transmittance
     depth = depth * rays.scale / alpha.clamp_min(1e-6)
     return RenderOutput(rgb=colour + transmittance[:, None], alpha=alpha,
-                        depth=torch.where(alpha > 1e-6, depth, 0.0), offset_norms=torch.zeros_like(alpha))
+                        depth=torch.where(alpha > 1e-6, depth, 0.0), offset_norms=torch.zeros_like(alpha),
+                        distortion=torch.zeros_like(alpha))
 
 
 @torch.no_grad()
@@ -239,17 +292,25 @@ def render_pixels(
     chunk: int = CHUNK,
     fast: bool = True,
     grid: OccupancyGrid | None = None,
+    motion: MotionPath = "auto",
 ) -> dict[str, torch.Tensor]:
     """Render the pixels at ``(P, 2)`` continuous positions ``pixels_uv`` in chunks of rays (bounded memory).
 
     ``fast``: early ray termination (:func:`render_rays_early_stop`) and empty-space skipping with ``grid``;
-    without it, every sample is evaluated (:func:`render_rays`, the reference; ``grid`` unused).
+    without it, every sample is evaluated (:func:`render_rays`, the reference; ``grid`` and ``motion`` unused).
+    ``motion`` (fast, with an active grid): ``baked`` computes the motion once at the vertices of the grid's
+    occupied cells and interpolates it (:class:`~.model.baking.BakedMotion`), ``exact`` evaluates it at every
+    sample, ``auto`` bakes when there are ``BAKE_FROM`` samples or more per occupied cell.
     Returns ``rgb`` ``(P, 3)``, ``alpha`` ``(P,)`` and ``depth`` ``(P,)`` on the field's device; pixels whose
     ray misses the canonical box are white with zero alpha and depth.
     """
+    if motion not in MOTION_PATHS:
+        raise ValueError(f"unknown motion path {motion!r}; choose one of {', '.join(MOTION_PATHS)}")
     device = field.bbox_min.device
     rays, hit = frame_rays(intr, pose, pixels_uv.to(device), field.bbox_min, field.bbox_max)
     hit_idx = hit.nonzero().squeeze(-1)
+    if fast and _bakes(motion, grid, hit_idx.numel() * n_samples):
+        field = BakedMotion(field, grid.occupied, expression)
     count = pixels_uv.shape[0]
     rgb = torch.ones(count, 3, device=device)
     alpha = torch.zeros(count, device=device)
@@ -264,6 +325,14 @@ def render_pixels(
     return {"rgb": rgb, "alpha": alpha, "depth": depth}
 
 
+def _bakes(motion: MotionPath, grid: OccupancyGrid | None, samples: int) -> bool:
+    """Whether a fast render of ``samples`` samples bakes its motion (see :func:`render_pixels`)."""
+    active = grid is not None and grid.active
+    if motion == "baked" and not active:
+        raise ValueError("baked motion needs an occupancy grid that has been updated (its occupied cells)")
+    return active and (motion == "baked" or (motion == "auto" and samples >= BAKE_FROM * int(grid.occupied.sum())))
+
+
 def render_image(
     field: Field,
     intr: Intrinsics,
@@ -273,12 +342,13 @@ def render_image(
     chunk: int = CHUNK,
     fast: bool = True,
     grid: OccupancyGrid | None = None,
+    motion: MotionPath = "auto",
 ) -> dict[str, torch.Tensor]:
     """Render a full ``intr.height x intr.width`` image (:func:`render_pixels` of every pixel): ``rgb``
     ``(H, W, 3)``, ``alpha`` ``(H, W)`` and ``depth`` ``(H, W)``."""
     h, w = intr.height, intr.width
     out = render_pixels(field, intr, pose, expression, pixel_grid(h, w, field.bbox_min.device), n_samples, chunk,
-                        fast, grid)
+                        fast, grid, motion)
     return {"rgb": out["rgb"].view(h, w, 3), "alpha": out["alpha"].view(h, w), "depth": out["depth"].view(h, w)}
 
 

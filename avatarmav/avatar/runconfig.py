@@ -37,6 +37,10 @@ class TrainConfig:
     # weight of the L1 loss between a ray's opacity and the matte (not in the paper): clears the fog around the
     # head, so that empty-space skipping keeps fewer samples (docs/training.md, "Speed on every clip"); 0: eq. 8 alone
     matte_weight: Annotated[float, Field(ge=0, le=1e6)] = 0.0
+    # weight of mip-NeRF 360's distortion loss (not in the paper): the head's density gathers into a surface, so
+    # that training and renders evaluate fewer samples, at a cost in fidelity (docs/training.md, "Surfaces
+    # instead of a translucent head"); 0: none
+    distortion_weight: Annotated[float, Field(ge=0, le=1e6)] = 0.0
     # (first step, image width) pairs: 256 px, then 512 px from step 6000
     resolution_schedule: tuple[tuple[NonNegativeInt, TrainWidth], ...] = ((0, 256), (6000, 512))
     log_every: PositiveInt = 10

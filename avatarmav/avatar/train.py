@@ -466,16 +466,21 @@ class Trainer:
         # with small temporaries that stay in the CPU caches and the allocator's pool.
         for start in range(0, n_rays, chunk):
             part = slice(start, start + chunk)
+            skipping = cfg.occupancy is not None
             out = render_rays(
                 self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
-                generator=self._device_generator(), grid=self.grid if cfg.occupancy is not None else None,
+                generator=self._device_generator(), grid=self.grid if skipping else None, seen_only=skipping,
             )
-            # eq. 8 (L1 over colour channels + lambda * sum over samples of ||delta x||) and the matte term,
-            # averaged over rays
+            if skipping:
+                self.grid.observe(out.sample_points, out.sample_transmittance)
+            # eq. 8 (L1 over colour channels + lambda * sum over samples of ||delta x||), the matte and the
+            # distortion terms, averaged over rays
             residual = out.rgb - target[part, :3]
             loss = residual.abs().sum(dim=-1).sum() + cfg.offset_weight * out.offset_norms.sum()
             if cfg.matte_weight:
                 loss = loss + cfg.matte_weight * (out.alpha - target[part, 3]).abs().sum()
+            if cfg.distortion_weight:
+                loss = loss + cfg.distortion_weight * out.distortion.sum()
             loss = loss / n_rays
             loss.backward()
             loss_sum += loss.item()

@@ -35,6 +35,7 @@ from .grids import (
     Interpolation,
     Layout,
     grid_vertices,
+    in_blocks,
     inside_box,
     multi_distance_sample,
     normalise_points,
@@ -210,7 +211,14 @@ class MLP(nn.Module):
         else:
             ray_input = positional_encoding(ray_input, self.n_freqs, dtype)
             blocks, n = x.shape[0], x.shape[2]
-            if ray_index is not None:
+            if ray_index is not None and not torch.is_grad_enabled():
+                # Without gradients, columns of a (width, R) table gathered straight into each block's rows: no
+                # transposed copy of the (B, width, N) result (a fifth of a render's time on a CPU).
+                per_ray = torch.addmm(bias[:, None], first[:, d : d + r], ray_input[0])
+                per_sample = per_ray.new_empty(blocks, per_ray.shape[0], n)
+                for block, index in zip(per_sample, ray_index):
+                    torch.index_select(per_ray, 1, index, out=block)
+            elif ray_index is not None:
                 # Rows of a (R, width) table: index_select's backward is a row-wise index_add, several times
                 # faster on a CPU than the scatter of gathering columns.
                 per_ray = torch.addmm(bias, ray_input[0].T, first[:, d : d + r].T)
@@ -218,7 +226,7 @@ class MLP(nn.Module):
             else:
                 per_ray = torch.baddbmm(bias[:, None], _batched(first[:, d : d + r], ray_input), ray_input)
                 per_sample = per_ray[..., None].expand(-1, -1, -1, n // per_ray.shape[2]).reshape(blocks, -1, n)
-            # The samples' product added onto their rays' part (both layouts round the same way)
+            # The samples' product added onto their rays' part (every layout rounds the same way)
             h = torch.baddbmm(per_sample, _batched(first[:, :d], x), x)
         for weight, bias in zip(weights[1:], biases[1:]):
             h = torch.baddbmm(bias[:, None], _batched(weight, h), torch.relu_(h))
@@ -383,7 +391,7 @@ class AvatarField(nn.Module):
         if self.motion is None or points_can.shape[0] == 0:
             return torch.zeros_like(points_can)
         blocks = sample_blocks(points_can.device, self.kernels.layout)
-        points_norm = _in_blocks(normalise_points(points_can, self.bbox_min, self.bbox_max), blocks)
+        points_norm = in_blocks(normalise_points(points_can, self.bbox_min, self.bbox_max), blocks)
         offsets = self.motion(points_norm, expression, self.kernels)  # (B, 3, N)
         return offsets.transpose(1, 2).reshape(-1, 3)[: points_can.shape[0]]
 
@@ -402,11 +410,11 @@ class AvatarField(nn.Module):
             2.0 / (self.bbox_max - self.bbox_min))
         if ray_index is None:  # whole rays in each block, with their directions
             n_rays = dirs_can.shape[0]
-            points = _in_blocks(warped_norm.view(n_rays, -1, 3), blocks).view(blocks, -1, 3)
-            raw = self._appearance(points, _in_blocks(dirs_can, blocks), None, expression)
+            points = in_blocks(warped_norm.view(n_rays, -1, 3), blocks).view(blocks, -1, 3)
+            raw = self._appearance(points, in_blocks(dirs_can, blocks), None, expression)
         else:
-            points = _in_blocks(warped_norm, blocks)
-            raw = self._appearance(points, dirs_can[None], _in_blocks(ray_index, blocks), expression)
+            points = in_blocks(warped_norm, blocks)
+            raw = self._appearance(points, dirs_can[None], in_blocks(ray_index, blocks), expression)
         rgb = torch.sigmoid(raw[:, :3]).transpose(1, 2).reshape(-1, 3)[:n]
         density = F.softplus(raw[:, 3] + self.cfg.density_shift) * inside_box(points)
         return rgb, density.reshape(-1)[:n]
@@ -432,13 +440,6 @@ class AvatarField(nn.Module):
         """``(P,)`` density of the canonical appearance at ``(P, 3)`` points (no motion applied), each seen
         along its own ``(P, 3)`` direction, for one expression."""
         return self.shade(points_can, torch.zeros_like(points_can), dirs_can, expression)[1]
-
-
-def _in_blocks(values: torch.Tensor, blocks: int) -> torch.Tensor:
-    """``(n, ...)`` -> ``(blocks, ceil(n / blocks), ...)``, the last row repeated to fill the last block."""
-    pad = (-values.shape[0]) % blocks
-    padded = values if pad == 0 else torch.cat([values, values[-1:].expand(pad, *values.shape[1:])])
-    return padded.view(blocks, -1, *values.shape[1:])
 
 
 def _is_grid(name: str) -> bool:

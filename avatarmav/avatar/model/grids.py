@@ -284,6 +284,13 @@ def grid_vertices(cells: int, levels: int) -> int:
     return cells + 1
 
 
+def in_blocks(values: torch.Tensor, blocks: int) -> torch.Tensor:
+    """``(n, ...)`` -> ``(blocks, ceil(n / blocks), ...)``, the last row repeated to fill the last block."""
+    pad = (-values.shape[0]) % blocks
+    padded = values if pad == 0 else torch.cat([values, values[-1:].expand(pad, *values.shape[1:])])
+    return padded.view(blocks, -1, *values.shape[1:])
+
+
 def sample_blocks(device: torch.device, layout: Layout = "auto") -> int:
     """How many blocks to split rays or samples into (see the module docstring); the caller pads them to a
     multiple. ``flat``: one block (the reference)."""

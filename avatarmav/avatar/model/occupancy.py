@@ -18,6 +18,16 @@ have (up to the threshold) no density for any expression seen in training, and a
 is evaluated. The samples kept are then warped, and those whose warped point lands outside ``appearance`` are
 skipped too, before the appearance grid and MLP. Both skips happen in the renderer (``render.py``).
 
+Training skips more: the occupied cells that no training ray has *seen* (``seen``). Training observes the
+transmittance of its rays at every sample (:meth:`OccupancyGrid.observe`; at a skipped sample too, where it
+counts the skipped ones as empty), and ``visible`` keeps its running maximum per cell, decaying by
+``cfg.seen_decay`` per update. A cell is seen while that maximum is at least ``cfg.min_transmittance``:
+behind an opaque surface, from every training view, a sample adds less than that to its ray's colour, and its
+density only matters to samples further behind. (A cell that holds a surface is seen: its samples in front of
+the surface have the transmittance of the rays arriving there.) If a surface in front clears, the
+rays' transmittance there rises, and the cell is seen again at the next update. Renders keep these cells: a
+new view may look at them (their early ray termination skips what is behind a surface anyway).
+
 The grid is the field's sibling, as nerfacc's estimators are: it knows nothing of the field but two functions
 it is given (the appearance density and the motion offsets), and it owns its update schedule
 (:meth:`OccupancyGrid.update_every_n_steps`), which training calls after every step.
@@ -58,6 +68,10 @@ class OccupancyConfig:
     # `explore_every` updates).
     full_updates: NonNegativeInt = 8
     explore_every: PositiveInt = 4
+    # Training skips occupied cells where every training ray's transmittance was below `min_transmittance` (a
+    # decaying running maximum, `seen_decay` per update: a cell seen at transmittance 1 stays seen for 14 updates)
+    min_transmittance: Probability = 1e-4
+    seen_decay: Annotated[float, Field(ge=0, lt=1)] = 0.5
 
 
 def cell_points(resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tensor,
@@ -92,6 +106,8 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("offset", torch.zeros(cells))
         self.register_buffer("appearance", torch.ones(cells, dtype=torch.bool))
         self.register_buffer("occupied", torch.ones(cells, dtype=torch.bool))
+        self.register_buffer("visible", torch.ones(cells))  # running maximum of training rays' transmittance
+        self.register_buffer("seen", torch.ones(cells, dtype=torch.bool))  # occupied and seen by training rays
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         # `updates > 0`, mirrored on the host: render paths ask per chunk, and a GPU read would sync each time.
         self.active = False
@@ -125,9 +141,10 @@ class OccupancyGrid(nn.Module):
         """Densities giving ``cfg.min_opacity`` or more over one cell length."""
         return 1.0 - torch.exp(-density * float(self.cell_size.min())) >= cfg.min_opacity
 
-    def query(self, points_can: torch.Tensor) -> torch.Tensor:
-        """``(..., 3)`` canonical sample points -> ``(...)`` bool: inside the box and in an occupied cell."""
-        return self._lookup(self.occupied, points_can)
+    def query(self, points_can: torch.Tensor, seen_only: bool = False) -> torch.Tensor:
+        """``(..., 3)`` canonical sample points -> ``(...)`` bool: inside the box and in an occupied cell
+        (``seen_only``: one that training rays have seen, see the module docstring)."""
+        return self._lookup(self.seen if seen_only else self.occupied, points_can)
 
     def query_appearance(self, warped_can: torch.Tensor) -> torch.Tensor:
         """``(..., 3)`` warped canonical points -> ``(...)`` bool: inside the box and in an ``appearance`` cell
@@ -135,12 +152,24 @@ class OccupancyGrid(nn.Module):
         return self._lookup(self.appearance, warped_can)
 
     def _lookup(self, cells: torch.Tensor, points_can: torch.Tensor) -> torch.Tensor:
+        flat, inside = self._cell_index(points_can)
+        return cells.reshape(-1)[flat] & inside
+
+    def _cell_index(self, points_can: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(..., 3)`` canonical points -> ``(...)`` flat cell indices (clamped into the grid) and whether each
+        point is inside the box."""
         cell = ((points_can - self.bbox_min) / self.cell_size).floor().long()
         inside = ((cell >= 0) & (cell < self.resolution)).all(dim=-1)
         cell = cell.clamp(0, self.resolution - 1)
         r = self.resolution
-        flat = (cell[..., 2] * r + cell[..., 1]) * r + cell[..., 0]
-        return cells.reshape(-1)[flat] & inside
+        return (cell[..., 2] * r + cell[..., 1]) * r + cell[..., 0], inside
+
+    @torch.no_grad()
+    def observe(self, points_can: torch.Tensor, transmittance: torch.Tensor) -> None:
+        """Fold the transmittance ``(...)`` that training rays had at ``(..., 3)`` canonical sample points into
+        ``visible`` (a running maximum per cell; ``seen`` follows at the next update)."""
+        flat, inside = self._cell_index(points_can)
+        self.visible.view(-1).scatter_reduce_(0, flat[inside], transmittance[inside].float(), "amax")
 
     @torch.no_grad()
     def fold_density(self, density: torch.Tensor, cfg: OccupancyConfig) -> None:
@@ -165,6 +194,9 @@ class OccupancyGrid(nn.Module):
             grown = _grow(grown)
             occupied |= grown & (reach >= cells)
         self.occupied.copy_(occupied)
+        self.seen.copy_(occupied & (self.visible >= cfg.min_transmittance))
+        # The prior (every cell seen) decays like an observation: the cut starts once 14 updates have observed
+        self.visible.mul_(cfg.seen_decay)
         self.updates += 1
         self.active = True
 
