@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from avatarmav.avatar.model.baking import BakedMotion, needed_vertices, vertex_points
+from avatarmav.avatar.model.baking import BAKE_CELLS, BakedMotion, bake_factor, needed_vertices, vertex_points
 from avatarmav.avatar.model.occupancy import OccupancyGrid
 from avatarmav.avatar.render import render_image
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
@@ -60,7 +60,9 @@ def test_baked_motion_is_exact_for_an_affine_motion_and_evaluates_only_the_neede
     occupied[2:6, 1:4, 3:8] = True
     field, theta = WarpOnly(_affine), torch.tensor([1.5])
     baked = BakedMotion(field, occupied, theta)
-    assert field.warped == baked.baked_points == int(needed_vertices(occupied).sum()) == 5 * 4 * 6
+    f = bake_factor(8)  # the 8^3 cells split into 64^3
+    assert f * 8 == BAKE_CELLS and baked.offsets.shape == (3, 65, 65, 65)
+    assert field.warped == baked.baked_points == (4 * f + 1) * (3 * f + 1) * (5 * f + 1)
     points = _points_in(occupied, 500)
     assert len(points) == 500
     torch.testing.assert_close(baked.warp(points, theta), _affine(points, theta), atol=1e-5, rtol=0)
@@ -74,13 +76,13 @@ def test_baked_motion_of_a_smooth_motion_is_within_the_trilinear_error_bound():
     def wave(points, expression):
         return amplitude * torch.sin(frequency * points + expression[0])
 
-    occupied = torch.ones(16, 16, 16, dtype=torch.bool)
+    occupied = torch.ones(64, 64, 64, dtype=torch.bool)
     theta = torch.tensor([0.3])
     baked = BakedMotion(WarpOnly(wave), occupied, theta)
     points = _points_in(occupied, 2000)
     error = (baked.warp(points, theta) - wave(points, theta)).abs().max()
     # Trilinear interpolation errs by at most h^2 / 8 * max |f''| per axis (here only along its own axis)
-    bound = float(((BOX_MAX - BOX_MIN) / 16).max()) ** 2 / 8 * amplitude * frequency**2
+    bound = float(((BOX_MAX - BOX_MIN) / 64).max()) ** 2 / 8 * amplitude * frequency**2
     assert 0.1 * bound < error <= bound
 
 

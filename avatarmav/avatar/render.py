@@ -27,7 +27,7 @@ import torch
 from ..core.geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
 from ..core.resources import require_memory
 from .model import AvatarField
-from .model.baking import BakedMotion
+from .model.baking import BakedMotion, bake_factor
 from .model.field import sample_bytes
 from .model.occupancy import OccupancyGrid
 
@@ -40,8 +40,8 @@ PIXEL_BYTES = 64
 DISTANCE_BYTES = 56
 MotionPath = Literal["auto", "exact", "baked"]
 MOTION_PATHS: tuple[str, ...] = ("auto", "exact", "baked")
-# `auto` bakes a frame's motion when its rays have this many samples per occupied cell: baking warps about one
-# point per occupied cell, and a frame's samples in occupied cells are a fraction of all its samples.
+# `auto` bakes a frame's motion when its rays have this many samples per occupied bake cell: baking warps about
+# one point per such cell, and a frame's samples in occupied cells are a fraction of all its samples.
 BAKE_FROM = 4
 
 
@@ -300,7 +300,7 @@ def render_pixels(
     without it, every sample is evaluated (:func:`render_rays`, the reference; ``grid`` and ``motion`` unused).
     ``motion`` (fast, with an active grid): ``baked`` computes the motion once at the vertices of the grid's
     occupied cells and interpolates it (:class:`~.model.baking.BakedMotion`), ``exact`` evaluates it at every
-    sample, ``auto`` bakes when there are ``BAKE_FROM`` samples or more per occupied cell.
+    sample, ``auto`` bakes when there are ``BAKE_FROM`` samples or more per occupied cell of the bake.
     Returns ``rgb`` ``(P, 3)``, ``alpha`` ``(P,)`` and ``depth`` ``(P,)`` on the field's device; pixels whose
     ray misses the canonical box are white with zero alpha and depth.
     """
@@ -330,7 +330,9 @@ def _bakes(motion: MotionPath, grid: OccupancyGrid | None, samples: int) -> bool
     active = grid is not None and grid.active
     if motion == "baked" and not active:
         raise ValueError("baked motion needs an occupancy grid that has been updated (its occupied cells)")
-    return active and (motion == "baked" or (motion == "auto" and samples >= BAKE_FROM * int(grid.occupied.sum())))
+    if not active or motion != "auto":
+        return active and motion == "baked"
+    return samples >= BAKE_FROM * int(grid.occupied.sum()) * bake_factor(grid.resolution) ** 3
 
 
 def render_image(

@@ -17,6 +17,14 @@ import torch.nn.functional as F
 from .grids import in_blocks, normalise_points, sample_blocks, sample_grid
 
 CHUNK = 65536  # vertices through the motion field per pass
+# Cells per axis the motion is baked at, at least: a coarser occupancy grid's cells are split to reach it (a
+# motion baked at 8^3 vertices is 29 dB from the exact render, at 64^3 55-60 dB)
+BAKE_CELLS = 64
+
+
+def bake_factor(resolution: int) -> int:
+    """How many bake cells per axis each cell of an occupancy grid of ``resolution`` cells is split into."""
+    return -(-BAKE_CELLS // resolution)
 
 
 def needed_vertices(occupied: torch.Tensor) -> torch.Tensor:
@@ -36,13 +44,16 @@ def vertex_points(resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tenso
 
 class BakedMotion:
     """A field (``render.Field``) whose :meth:`warp` interpolates the motion of one ``(E,)`` ``expression``,
-    computed by ``field.warp`` at the corners of the ``(R, R, R)`` ``occupied`` cells; :meth:`shade` is the
-    field's. Only valid for that expression, and for samples in occupied cells (elsewhere the offsets fall
+    computed by ``field.warp`` at the corners of the ``(R, R, R)`` ``occupied`` cells (each split into
+    :func:`bake_factor` ``^3`` cells); :meth:`shade` is the field's. Only valid for that expression, and for samples in occupied cells (elsewhere the offsets fall
     towards zero: the renderer skips those samples before warping)."""
 
     def __init__(self, field, occupied: torch.Tensor, expression: torch.Tensor):
         self.field, self.expression = field, expression
         self.bbox_min, self.bbox_max = field.bbox_min, field.bbox_max
+        factor = bake_factor(occupied.shape[0])
+        for dim in range(3):  # each cell split into factor^3 cells
+            occupied = occupied.repeat_interleave(factor, dim=dim)
         resolution = occupied.shape[0]
         needed = needed_vertices(occupied).reshape(-1).nonzero().squeeze(-1)
         points = vertex_points(resolution, self.bbox_min, self.bbox_max)[needed]
