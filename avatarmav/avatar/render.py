@@ -179,14 +179,15 @@ def distortion(weights: torch.Tensor, t: torch.Tensor, near: torch.Tensor, far: 
 
 def _query_samples(
     field: Field, points: torch.Tensor, dirs: torch.Tensor, expression: torch.Tensor, grid: OccupancyGrid | None,
-    seen_only: bool = False,
+    seen_only: bool = False, kept: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The field at ``(R, S, 3)`` samples of rays with ``(R, 3)`` directions: ``rgb`` ``(R, S, 3)``,
     ``density`` ``(R, S)`` and offset lengths ``(R, S)``.
 
     With an active ``grid``, only the samples in its occupied cells (``seen_only``: occupied and seen by
     training rays) are warped, and only those whose warped point lands in its appearance are shaded; the others
-    get zero density (and colour, offsets), which composites exactly like an empty sample.
+    get zero density (and colour, offsets), which composites exactly like an empty sample. ``kept``: the
+    ``(R, S)`` samples in occupied cells when the caller has looked them up already.
     """
     n_rays, n_samples = points.shape[:2]
     flat = points.reshape(-1, 3)
@@ -195,7 +196,8 @@ def _query_samples(
         rgb, density = field.shade(flat, offsets, dirs, expression)
         return (rgb.view(n_rays, n_samples, 3), density.view(n_rays, n_samples),
                 offsets.norm(dim=-1).view(n_rays, n_samples))
-    warped = grid.query(flat, seen_only).nonzero().squeeze(-1)  # skip 1: the sampling space
+    kept = grid.query(flat, seen_only) if kept is None else kept.reshape(-1)
+    warped = kept.nonzero().squeeze(-1)  # skip 1: the sampling space
     points_kept = flat[warped]
     offsets = field.warp(points_kept, expression)
     lands = grid.query_appearance(points_kept + offsets.detach()).nonzero().squeeze(-1)  # skip 2: appearance
@@ -253,7 +255,8 @@ def render_rays_early_stop(
     t, deltas = sample_along_rays(rays.near, rays.far, n_samples, stratified=False)
     n_rays = len(rays)
     remaining = torch.full((n_rays,), n_samples, device=t.device)  # samples left to evaluate per ray
-    if grid is not None and grid.active:
+    skipping = grid is not None and grid.active
+    if skipping:
         occupied = grid.query(rays.origins[:, None, :] + t[..., None] * rays.dirs[:, None, :])
         order = torch.argsort((~occupied).to(torch.uint8), dim=1, stable=True)
         t, deltas, remaining = t.gather(1, order), deltas.gather(1, order), occupied.sum(dim=1)
@@ -267,7 +270,10 @@ def render_rays_early_stop(
         part = slice(start, start + segment)
         ts, ds, sub = t[alive, part], deltas[alive, part], rays[alive]
         points = sub.origins[:, None, :] + ts[..., None] * sub.dirs[:, None, :]
-        rgb_s, density, _ = _query_samples(field, points, sub.dirs, expression, grid)
+        # occupied-first order: a ray's slots below its count of occupied samples are the occupied ones
+        slots = torch.arange(start, start + ts.shape[1], device=t.device)
+        kept = slots < remaining[alive, None] if skipping else None
+        rgb_s, density, _ = _query_samples(field, points, sub.dirs, expression, grid, kept=kept)
         seg_rgb, seg_alpha, seg_weights = composite(rgb_s, density, ds, background=0.0)
         before = transmittance[alive]
         colour[alive] += before[:, None] * seg_rgb
