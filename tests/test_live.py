@@ -135,7 +135,10 @@ FRAMES = 40  # of each clip: a few seconds
 # tracks from the previous frame: skipping frames makes its landmarks noisier; held 2 s, the page skipped a
 # frame in three and followed at 0.92-0.94, held 3 s at 0.92-0.95).
 HOLD_S = 3
-LIVE_FRAMES = 130  # webcam frames the page drives: over a loop of the clip
+# The page drives the webcam for a warm-up and then one whole loop of the clip, whatever its frame rate (a fixed
+# count of frames covered 18-30 of the clip's frames, as the page ran faster or slower).
+WARMUP_S = 40  # until the running neutral has seen most of the clip
+LIVE_S = WARMUP_S + FRAMES * HOLD_S
 
 
 def prepared(tmp_path_factory, name: str) -> Path:
@@ -181,11 +184,11 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
     folder = export_random_field(tmp_path / "web", "sum", avatar.expressions[:20], expression_dim=avatar.expression_dim,
                                  target=target)
     (folder / "face_mesh").symlink_to(installed(), target_is_directory=True)
-    report, paths = page_report(folder, f"width={SIZE}&live={LIVE_FRAMES}", camera=camera, timeout=600)
+    report, paths = page_report(folder, f"width={SIZE}&live={LIVE_S}", camera=camera, timeout=600)
     assert not report["errors"], report["errors"]
     assert all(r.startswith("http://127.0.0.1:") for r in report["resources"])
 
-    page = report["live"][len(report["live"]) // 3:]  # once the running neutral has seen most of the clip
+    page = [f for f in report["live"] if f["time"] >= WARMUP_S]
     clip = normalised(clip_landmarks)
     matched = [int(np.argmin(np.abs(clip - normalised(np.array(f["landmarks"]))).mean((-2, -1)))) for f in page]
     got, expected = np.array([f["theta"] for f in page]), reference[matched]
@@ -198,7 +201,7 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
     signals = [np.corrcoef(a, b)[0, 1] for a, b in zip(expression_signals(got_motion).T,
                                                       expression_signals(expected_motion).T)]
     print(f"motion correlation {correlation:.3f}, eyes, mouth, gaze {np.round(signals, 3)}, "
-          f"{len(set(matched))} frames")
+          f"{len(set(matched))} frames matched, {len(page)} driven in {page[-1]['time'] - page[0]['time']:.0f} s")
     # 0.923 (in the whole suite), 0.944 and 0.954 measured; the target is 0.95. The Python reference on
     # mediapipe's Python landmarks of the same frames reaches 0.96: the page's face mesh (another build) jitters
     # more (docs/export-format.md).
