@@ -24,7 +24,7 @@ from avatarmav.avatar.runconfig import PRESETS, RunConfig
 from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.metrics import mse, psnr, ssim
-from avatarmav.core.resources import resolve_device
+from avatarmav.core.resources import keep_freed_memory, resolve_device
 
 NAMES = {"concat": "full (concat)", "sum": "full (sum)", "mlp": "MLP deformation", "direct": "direct motion voxels",
          "none": "without decoupling"}
@@ -54,6 +54,7 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--json", type=Path, default=Path("bench/results/ablations.json"))
     args = parser.parse_args()
+    keep_freed_memory()  # as the commands do
     device = resolve_device(args.device)
     budgets = sorted(args.budgets)
     with tempfile.TemporaryDirectory() as tmp:

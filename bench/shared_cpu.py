@@ -26,7 +26,7 @@ from avatarmav.avatar.model import ModelConfig
 from avatarmav.avatar.runconfig import PRESETS, RunConfig
 from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
-from avatarmav.core.resources import CpuShare
+from avatarmav.core.resources import CpuShare, keep_freed_memory
 
 
 def worker(dataset: Path, run: Path, seconds: float, adapt: bool) -> None:
@@ -60,6 +60,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=Path("bench/results/shared_cpu.json"))
     parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    keep_freed_memory()  # as the commands do
     if args.worker:
         dataset, run, seconds, adapt = args.worker
         return worker(Path(dataset), Path(run), float(seconds), adapt == "1")

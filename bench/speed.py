@@ -53,6 +53,7 @@ from avatarmav.avatar.runconfig import PRESETS, RunConfig, TrainConfig
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.fileio import write_json
 from avatarmav.core.metrics import mse, psnr
+from avatarmav.core.resources import keep_freed_memory
 
 ROOT = Path(__file__).resolve().parents[1]
 VIDEOS = ROOT.parent / "shared" / "data" / "videos"
@@ -350,6 +351,7 @@ def main() -> None:
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--tmp", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    keep_freed_memory()  # as the commands do
     if args.worker:
         serve(args)
         return

@@ -22,6 +22,7 @@ from avatarmav.avatar.model import ModelConfig
 from avatarmav.avatar.runconfig import PRESETS, RunConfig
 from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
+from avatarmav.core.resources import keep_freed_memory
 
 
 def time_iterations(dataset: Path, run: Path, variant: str, preset: str, device: torch.device, iters: int) -> float:
@@ -46,6 +47,7 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5, help="timed iterations per configuration (default: 5)")
     parser.add_argument("--json", type=Path, default=Path("bench/results/train_speed.json"))
     args = parser.parse_args()
+    keep_freed_memory()  # as the commands do
 
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     records = []

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -267,6 +268,36 @@ def test_space_and_memory_are_refused_with_the_figures(tmp_path, monkeypatch):
     with pytest.raises(ResourceError, match=r"a huge thing needs about 1000.0 TB of memory; this machine has .* avail"):
         resources.require_memory(10**15, "a huge thing", torch.device("cpu"))
     assert 0 < resources.available_ram() < 10**15
+
+
+# A 40 MB block (above glibc's largest dynamic mmap threshold, 32 MiB, as a render pass's hidden layer): the
+# name of the memory region it lies in (/proc/self/maps)
+REGION_OF_A_BLOCK = """
+import sys, torch
+from avatarmav.core.resources import keep_freed_memory
+assert keep_freed_memory() if sys.argv[1] == "keep" else True
+block = torch.ones(10 << 20)
+address = block.data_ptr()
+for line in open("/proc/self/maps"):
+    fields = line.split()
+    low, high = (int(x, 16) for x in fields[0].split("-"))
+    if low <= address < high:
+        print(fields[5] if len(fields) > 5 else "its own mapping")
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc settings")
+def test_freed_memory_is_kept_for_reuse():
+    """glibc maps a large block on its own and unmaps it when freed, so the next pass faults fresh pages in; kept,
+    the block lies in the heap, which holds freed memory for the next allocation."""
+    region = {mode: subprocess.run([sys.executable, "-c", REGION_OF_A_BLOCK, mode], capture_output=True, text=True,
+                                   check=True).stdout.strip() for mode in ("plain", "keep")}
+    assert region == {"plain": "its own mapping", "keep": "[heap]"}
+
+
+def test_freed_memory_without_glibc(monkeypatch):
+    monkeypatch.setattr(resources.ctypes, "CDLL", lambda name: object())  # a C library without mallopt
+    assert resources.keep_freed_memory() is False
 
 
 def test_format_bytes():

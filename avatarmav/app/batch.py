@@ -51,7 +51,7 @@ from ..core.fileio import (
     remove_owned_folder,
     write_json,
 )
-from ..core.resources import OUT_OF_MEMORY, usable_cores
+from ..core.resources import OUT_OF_MEMORY, keep_freed_memory, usable_cores
 from ..core.validation import STRICT, NonNegativeFloat, NonNegativeInt, PositiveFloat, config, differences, parse_json
 from ..core.video import VIDEO_SUFFIXES, check_video_file
 from .pipeline import PipelineConfig, finished, run_pipeline
@@ -205,6 +205,7 @@ def subject_task(prepare_only: bool, video: str, out: str, log: str, cfg: Pipeli
     import torch
 
     torch.set_num_threads(threads or usable_cores())
+    keep_freed_memory()
     with open(log, "a", encoding="utf-8", buffering=1) as file:
         lines = LogLines(file)
         with contextlib.redirect_stdout(lines), contextlib.redirect_stderr(lines):

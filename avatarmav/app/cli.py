@@ -24,7 +24,7 @@ from ..capture.talking import TalkingConfig
 from ..capture.tracking import TrackingConfig
 from ..core.errors import AvatarMavError
 from ..core.fileio import check_output_file
-from ..core.resources import OUT_OF_MEMORY
+from ..core.resources import OUT_OF_MEMORY, keep_freed_memory
 from ..use.evaluate import EvalConfig
 from ..use.export import ExportConfig
 from ..use.reenact import DriveConfig, OrbitConfig, RenderConfig, ViewConfig
@@ -448,6 +448,7 @@ def _error(message: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    keep_freed_memory()
     try:
         return args.func(args)
     except AvatarMavError as exc:

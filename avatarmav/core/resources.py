@@ -8,6 +8,7 @@ figures, before anything big is allocated or written (docs/safety.md).
 
 from __future__ import annotations
 
+import ctypes
 import os
 import shutil
 import time
@@ -123,6 +124,25 @@ def require_space(folder: Path, needed: int, what: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- CPU threads
 SHARE_INTERVAL_S = 2.0  # seconds between thread-count decisions: long enough to average out a passing burst
+
+
+# glibc's malloc gives every freed block above its mmap threshold (dynamic, 32 MiB at most) back to the system,
+# and trims the free top of its heap, so a render's large temporaries fault fresh zeroed pages in at every pass:
+# on a 256 px frame of a trained head, 250,000 page faults and a third of the frame's time (docs/model.md,
+# "Performance notes"). The process keeps freed blocks up to these sizes for reuse instead.
+KEEP_BLOCKS_BELOW = 256 << 20  # M_MMAP_THRESHOLD: larger blocks are still mapped and given back
+KEEP_FREE_TOP = 512 << 20  # M_TRIM_THRESHOLD: free memory at the heap's top beyond this is given back
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's <malloc.h>
+
+
+def keep_freed_memory() -> bool:
+    """Have the C library's malloc keep freed memory for reuse (above); the commands call this first. False
+    where the C library has no such settings (not glibc)."""
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)  # the process's own C library
+    if mallopt is None:
+        return False
+    return all(mallopt(option, value) == 1 for option, value in ((_M_MMAP_THRESHOLD, KEEP_BLOCKS_BELOW),
+                                                                  (_M_TRIM_THRESHOLD, KEEP_FREE_TOP)))
 
 
 def usable_cores() -> int:
