@@ -295,8 +295,13 @@ def test_freed_memory_is_kept_for_reuse():
     assert region == {"plain": "its own mapping", "keep": "[heap]"}
 
 
-def test_freed_memory_without_glibc(monkeypatch):
-    monkeypatch.setattr(resources.ctypes, "CDLL", lambda name: object())  # a C library without mallopt
+def _unopenable(name):
+    raise TypeError("ctypes.CDLL(None) on Windows")
+
+
+@pytest.mark.parametrize("c_library", [lambda name: object(), _unopenable], ids=["no mallopt", "none to open"])
+def test_freed_memory_without_glibc(monkeypatch, c_library):
+    monkeypatch.setattr(resources.ctypes, "CDLL", c_library)
     assert resources.keep_freed_memory() is False
 
 

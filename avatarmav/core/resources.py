@@ -137,8 +137,11 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's <malloc.h>
 
 def keep_freed_memory() -> bool:
     """Have the C library's malloc keep freed memory for reuse (above); the commands call this first. False
-    where the C library has no such settings (not glibc)."""
-    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)  # the process's own C library
+    where the C library has no such settings (not glibc) or cannot be opened."""
+    try:
+        mallopt = getattr(ctypes.CDLL(None), "mallopt", None)  # the process's own C library
+    except (OSError, TypeError):  # no C library to open that way (Windows)
+        mallopt = None
     if mallopt is None:
         return False
     return all(mallopt(option, value) == 1 for option, value in ((_M_MMAP_THRESHOLD, KEEP_BLOCKS_BELOW),
