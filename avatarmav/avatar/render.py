@@ -19,7 +19,7 @@ frame, ``motion="baked"``: the frame's motion computed at the grid's occupied ve
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Literal, Protocol, get_args
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ PIXEL_BYTES = 64
 # segment, and for that order its point, cell flag and rank
 DISTANCE_BYTES = 56
 MotionPath = Literal["auto", "exact", "baked"]
-MOTION_PATHS: tuple[str, ...] = ("auto", "exact", "baked")
+MOTION_PATHS: tuple[str, ...] = get_args(MotionPath)
 # `auto` bakes a frame's motion when its rays have this many samples per occupied bake cell: baking warps about
 # one point per such cell, and a frame's samples in occupied cells are a fraction of all its samples.
 BAKE_FROM = 4
@@ -333,11 +333,12 @@ def render_pixels(
 
 def _bakes(motion: MotionPath, grid: OccupancyGrid | None, samples: int) -> bool:
     """Whether a fast render of ``samples`` samples bakes its motion (see :func:`render_pixels`)."""
-    active = grid is not None and grid.active
-    if motion == "baked" and not active:
-        raise ValueError("baked motion needs an occupancy grid that has been updated (its occupied cells)")
-    if not active or motion != "auto":
-        return active and motion == "baked"
+    if grid is None or not grid.active:
+        if motion == "baked":
+            raise ValueError("baked motion needs an occupancy grid that has been updated (its occupied cells)")
+        return False
+    if motion != "auto":
+        return motion == "baked"
     return samples >= BAKE_FROM * int(grid.occupied.sum()) * bake_factor(grid.resolution) ** 3
 
 

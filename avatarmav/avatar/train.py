@@ -464,9 +464,9 @@ class Trainer:
         loss_sum, squared_error = 0.0, 0.0
         # The batch is processed in chunks whose gradients add up to the whole batch's: the same update,
         # with small temporaries that stay in the CPU caches and the allocator's pool.
+        skipping = cfg.occupancy is not None
         for start in range(0, n_rays, chunk):
             part = slice(start, start + chunk)
-            skipping = cfg.occupancy is not None
             out = render_rays(
                 self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
                 generator=self._device_generator(), grid=self.grid if skipping else None, seen_only=skipping,
