@@ -29,9 +29,9 @@ TINY_TRAIN = TrainConfig(
     iterations=60, rays_per_batch=128, samples_per_ray=16, resolution_schedule=((0, 24),), log_every=1000,
     eval_every=1000, preview_every=1000, checkpoint_every=1000,
 )
-SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "appearance", "step",
-                "dataset", "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr",
-                "mouth_amplitude", "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed"}
+SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset",
+                "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
+                "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed"}
 CPU = {"device": "cpu"}
 
 
@@ -208,16 +208,6 @@ def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, t
     assert len(capsys.readouterr().out.strip().splitlines()) == 1
     summary = json.loads((copy / "eval" / "summary.json").read_text())
     assert "eye_corr" not in summary and all(not r["eye_gt"] for r in read_rows(copy))
-    assert summary["appearance"] == "exact"
-
-
-def test_cmd_eval_bakes_the_appearance_when_asked_and_refuses_where_there_is_no_grid(run, tmp_path, capsys):
-    copy = shutil.copytree(run, tmp_path / "run")
-    assert main(["eval", str(copy), "--device", "cpu", "--no-fidelity", "--appearance", "auto"]) == 0
-    assert json.loads((copy / "eval" / "summary.json").read_text())["appearance"] == "auto"
-    # this tiny run stopped before its occupancy grid's first update: nothing to bake at
-    assert main(["eval", str(copy), "--device", "cpu", "--no-fidelity", "--appearance", "baked"]) == 2
-    assert "has none yet: choose exact or auto" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------- errors

@@ -350,21 +350,6 @@ def test_a_render_with_baked_motion_matches_the_exact_render(trained):
         assert (baked["alpha"] - exact["alpha"]).abs().mean() < 5e-3
 
 
-def test_a_render_with_baked_appearance_is_close_to_the_exact_render(trained):
-    model, grid = trained["fast"].model.eval(), trained["fast"].grid
-    ds = trained["fast"].dataset
-    intr = ds.intrinsics_at(32)
-    for frame in ds.eval_indices[:2]:
-        args = (model, intr, ds.pose(frame), ds.expressions[frame], 32)
-        exact = render_image(*args, grid=grid, motion="exact")
-        baked = render_image(*args, grid=grid, motion="exact", appearance="baked")
-        both = render_image(*args, grid=grid, motion="baked", appearance="baked")
-        error = psnr(mse(baked["rgb"], exact["rgb"]))
-        assert 34.0 < error < 60.0  # close (38 dB on this 32^3 grid), and not the exact render itself
-        assert psnr(mse(both["rgb"], exact["rgb"])) > 30.0
-        assert (baked["alpha"] - exact["alpha"]).abs().mean() < 0.01
-
-
 def test_checkpoints_of_older_grid_layouts_load_conservatively():
     from avatarmav.avatar.runfolder import load_model_state
     from avatarmav.core.errors import RunError

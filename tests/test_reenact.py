@@ -22,7 +22,6 @@ from avatarmav.capture.tracking import FaceModel, expression_signals
 from avatarmav.core.dataset import TrackedDataset
 from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
-from avatarmav.core.metrics import mse, psnr
 from avatarmav.core.video import probe_video
 from avatarmav.use import reenact
 from avatarmav.use.reenact import (
@@ -138,20 +137,6 @@ def test_view_at_zero_angles_is_the_render_at_the_mean_pose(trained):
     assert view.shape == (SIZE, SIZE, 3)
     assert torch.allclose(view, expected["rgb"].clamp(0, 1))
     assert not torch.allclose(render_view(run, ViewConfig(yaw_degrees=30.0, device="cpu")), view, atol=0.05)
-
-
-def test_renders_bake_the_appearance_when_asked(trained, tmp_path):
-    _, run = trained
-    avatar = Avatar.load(run, "cpu", progress=False, appearance="baked")
-    intr = avatar.dataset.intrinsics_at(SIZE)
-    exact, baked = (render_image(avatar.field, intr, avatar.mean_pose, torch.zeros(EXPRESSION_DIM),
-                                 TRAIN.samples_per_ray, grid=avatar.grid, appearance=path)["rgb"].clamp(0, 1)
-                    for path in ("exact", "baked"))
-    assert torch.equal(avatar.render(intr, avatar.mean_pose, torch.zeros(EXPRESSION_DIM)), baked)
-    assert 30.0 < psnr(mse(baked, exact)) < 60.0
-    out = tmp_path / "view.png"
-    assert cmd_render(parse(run, "--view", "--appearance", "baked", "--out", out, "--device", "cpu")) == 0
-    assert np.abs(np.asarray(Image.open(out)).astype(int) - (baked.numpy() * 255).round().astype(int)).max() <= 1
 
 
 def test_mean_pose_averages_rotations_and_translations():

@@ -52,8 +52,8 @@ TRAIN = ConfigOptions(
               "samples_per_ray": "the preset's", "checkpoint_every": "the preset's", "distortion_weight": "0"},
 )
 DEVICE = ConfigOptions(RenderConfig, ("device",))
-EVAL = ConfigOptions(EvalConfig, ("resolution", "samples", "device", "fidelity", "appearance"))
-RENDER = ConfigOptions(RenderConfig, ("resolution", "samples", "device", "png_dir", "appearance"))
+EVAL = ConfigOptions(EvalConfig, ("resolution", "samples", "device", "fidelity"))
+RENDER = ConfigOptions(RenderConfig, ("resolution", "samples", "device", "png_dir"))
 DRIVE = ConfigOptions(DriveConfig, ("frames", "head_motion", "side_by_side", "max_frames", "fidelity"))
 ANGLES = {"yaw_degrees": "--yaw", "pitch_degrees": "--pitch"}
 ORBIT = ConfigOptions(OrbitConfig, ("yaw_degrees", "pitch_degrees", "expression", "views"), flags=ANGLES, defaults={

@@ -75,7 +75,6 @@ class EvalSummary(TypedDict):
     frames: int
     resolution: int
     render_ms_per_frame: float
-    appearance: NotRequired[str]  # how the renders shaded (EvalConfig.appearance)
     step: int
     eye_corr: NotRequired[float | None]  # the expression fidelity (fidelity.summarise), when measured
     eye_amplitude: NotRequired[float | None]
@@ -349,8 +348,7 @@ def _eval_section(data: dict) -> str:
             ("MSE", f"{summary['mse']:.5f}"), ("LPIPS", lpips),
             ("held-out frames", str(summary["frames"])), ("resolution", f"{summary['resolution']} px"),
             ("checkpoint step", str(summary["step"])),
-            ("render time", f"{summary['render_ms_per_frame']:.0f} ms per frame"
-                            + (f" ({summary['appearance']} appearance)" if summary.get("appearance") else ""))]
+            ("render time", f"{summary['render_ms_per_frame']:.0f} ms per frame")]
     per_frame = data["eval_frames"].get("psnr")
     if per_frame:
         rows.append(("PSNR per frame: min / median / max",

@@ -11,9 +11,9 @@ in empty appearance are not shaded.
 
 Fast paths are named options, each with its reference: ``fast=False`` evaluates every sample front to back
 (:func:`render_rays`), ``fast=True`` adds early ray termination (:func:`render_rays_early_stop`) and, for a whole
-frame, ``motion="baked"`` and ``appearance="baked"``: the frame's motion computed at the grid's occupied
-vertices, its appearance (seen from its camera) at the appearance's vertices, and both interpolated
-(``model/baking.py``; ``"exact"`` is their reference). The field's own are its ``kernels`` (``model.Kernels``).
+frame, ``motion="baked"``: the frame's motion computed at the grid's occupied vertices and interpolated
+(``model/baking.py``; ``motion="exact"`` is its reference). The field's own are its ``kernels``
+(``model.Kernels``).
 """
 
 from __future__ import annotations
@@ -23,13 +23,11 @@ from typing import Literal, Protocol, get_args
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from ..core.errors import ConfigError
 from ..core.geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
 from ..core.resources import require_memory
 from .model import AvatarField
-from .model.baking import BakedAppearance, BakedMotion, bake_factor
+from .model.baking import BakedMotion, bake_factor
 from .model.field import sample_bytes
 from .model.occupancy import OccupancyGrid
 
@@ -40,11 +38,10 @@ PIXEL_BYTES = 64
 # Per sample of a chunk's rays: its distance and interval, their copies in occupied-first order and in a
 # segment, and for that order its point, cell flag and rank
 DISTANCE_BYTES = 56
-BakePath = Literal["auto", "exact", "baked"]
-BAKE_PATHS: tuple[str, ...] = get_args(BakePath)
-# `auto` bakes a frame's motion (appearance) when its rays have this many samples per occupied (appearance) bake
-# cell: baking evaluates about one point per such cell, and a frame's samples there are a fraction of all its
-# samples.
+MotionPath = Literal["auto", "exact", "baked"]
+MOTION_PATHS: tuple[str, ...] = get_args(MotionPath)
+# `auto` bakes a frame's motion when its rays have this many samples per occupied bake cell: baking warps about
+# one point per such cell, and a frame's samples in occupied cells are a fraction of all its samples.
 BAKE_FROM = 4
 
 
@@ -301,33 +298,25 @@ def render_pixels(
     chunk: int = CHUNK,
     fast: bool = True,
     grid: OccupancyGrid | None = None,
-    motion: BakePath = "auto",
-    appearance: BakePath = "exact",
+    motion: MotionPath = "auto",
 ) -> dict[str, torch.Tensor]:
     """Render the pixels at ``(P, 2)`` continuous positions ``pixels_uv`` in chunks of rays (bounded memory).
 
     ``fast``: early ray termination (:func:`render_rays_early_stop`) and empty-space skipping with ``grid``;
-    without it, every sample is evaluated (:func:`render_rays`, the reference; ``grid``, ``motion`` and
-    ``appearance`` unused). ``motion`` (fast, with an active grid): ``baked`` computes the motion once at the
-    vertices of the grid's occupied cells and interpolates it (:class:`~.model.baking.BakedMotion`), ``exact``
-    evaluates it at every sample, ``auto`` bakes when there are ``BAKE_FROM`` samples or more per occupied cell
-    of the bake. ``appearance``: the same for the colour and density at the vertices of the grid's appearance
-    cells, seen along the rays' mean direction (:class:`~.model.baking.BakedAppearance`); exact by default,
-    because at the grid's resolution the bake blurs the appearance measurably (docs/model.md).
+    without it, every sample is evaluated (:func:`render_rays`, the reference; ``grid`` and ``motion`` unused).
+    ``motion`` (fast, with an active grid): ``baked`` computes the motion once at the vertices of the grid's
+    occupied cells and interpolates it (:class:`~.model.baking.BakedMotion`), ``exact`` evaluates it at every
+    sample, ``auto`` bakes when there are ``BAKE_FROM`` samples or more per occupied cell of the bake.
     Returns ``rgb`` ``(P, 3)``, ``alpha`` ``(P,)`` and ``depth`` ``(P,)`` on the field's device; pixels whose
     ray misses the canonical box are white with zero alpha and depth.
     """
+    if motion not in MOTION_PATHS:
+        raise ValueError(f"unknown motion path {motion!r}; choose one of {', '.join(MOTION_PATHS)}")
     device = field.bbox_min.device
     rays, hit = frame_rays(intr, pose, pixels_uv.to(device), field.bbox_min, field.bbox_max)
     hit_idx = hit.nonzero().squeeze(-1)
-    samples = hit_idx.numel() * n_samples
-    bakes_motion, bakes_appearance = (_bakes(path, grid, samples, what) for path, what in
-                                      ((motion, "motion"), (appearance, "appearance")))
-    if fast and samples and bakes_motion:
+    if fast and _bakes(motion, grid, hit_idx.numel() * n_samples):
         field = BakedMotion(field, grid.occupied, expression)
-    if fast and samples and bakes_appearance:
-        direction = F.normalize(rays.dirs[hit_idx].mean(dim=0), dim=0)
-        field = BakedAppearance(field, grid.appearance, expression, direction)
     count = pixels_uv.shape[0]
     rgb = torch.ones(count, 3, device=device)
     alpha = torch.zeros(count, device=device)
@@ -342,20 +331,15 @@ def render_pixels(
     return {"rgb": rgb, "alpha": alpha, "depth": depth}
 
 
-def _bakes(path: BakePath, grid: OccupancyGrid | None, samples: int, what: str) -> bool:
-    """Whether a fast render of ``samples`` samples bakes its ``what`` (``motion`` or ``appearance``, see
-    :func:`render_pixels`)."""
-    if path not in BAKE_PATHS:
-        raise ConfigError(f"unknown {what} path {path!r}; choose one of {', '.join(BAKE_PATHS)}")
+def _bakes(motion: MotionPath, grid: OccupancyGrid | None, samples: int) -> bool:
+    """Whether a fast render of ``samples`` samples bakes its motion (see :func:`render_pixels`)."""
     if grid is None or not grid.active:
-        if path == "baked":
-            raise ConfigError(f"baked {what} needs an occupancy grid that training has updated (its cells), and "
-                              f"this avatar has none yet: choose exact or auto")
+        if motion == "baked":
+            raise ValueError("baked motion needs an occupancy grid that has been updated (its occupied cells)")
         return False
-    if path != "auto":
-        return path == "baked"
-    cells = grid.occupied if what == "motion" else grid.appearance
-    return samples >= BAKE_FROM * int(cells.sum()) * bake_factor(grid.resolution) ** 3
+    if motion != "auto":
+        return motion == "baked"
+    return samples >= BAKE_FROM * int(grid.occupied.sum()) * bake_factor(grid.resolution) ** 3
 
 
 def render_image(
@@ -367,14 +351,13 @@ def render_image(
     chunk: int = CHUNK,
     fast: bool = True,
     grid: OccupancyGrid | None = None,
-    motion: BakePath = "auto",
-    appearance: BakePath = "exact",
+    motion: MotionPath = "auto",
 ) -> dict[str, torch.Tensor]:
     """Render a full ``intr.height x intr.width`` image (:func:`render_pixels` of every pixel): ``rgb``
     ``(H, W, 3)``, ``alpha`` ``(H, W)`` and ``depth`` ``(H, W)``."""
     h, w = intr.height, intr.width
     out = render_pixels(field, intr, pose, expression, pixel_grid(h, w, field.bbox_min.device), n_samples, chunk,
-                        fast, grid, motion, appearance)
+                        fast, grid, motion)
     return {"rgb": out["rgb"].view(h, w, 3), "alpha": out["alpha"].view(h, w), "depth": out["depth"].view(h, w)}
 
 

@@ -21,7 +21,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from ..avatar.render import CHUNK, BakePath, render_image, require_render_memory, to_uint8
+from ..avatar.render import CHUNK, render_image, require_render_memory, to_uint8
 from ..avatar.runconfig import RunConfig
 from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE, load_run
 from ..core.dataset import TrackedDataset
@@ -48,10 +48,6 @@ class EvalConfig:
     # the expression fidelity measures: eyes, mouth and landmarks by mediapipe's face mesh on each render and
     # its ground truth (fidelity.py)
     fidelity: bool = True
-    # the colour and density at the samples: exact, or baked once per frame at the occupancy grid's vertices
-    # (about 2x faster, slightly blurred: docs/model.md, "Baked motion and appearance"; auto: baked when that
-    # saves work)
-    appearance: BakePath = "exact"
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -126,7 +122,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
             t0 = time.perf_counter()
             render = render_image(
                 model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk,
-                grid=avatar.grid, appearance=cfg.appearance,
+                grid=avatar.grid,
             )["rgb"].cpu()  # the copy to the CPU waits for the GPU, so the time is the whole render's
             render_ms.append((time.perf_counter() - t0) * 1000.0)
             target = targets[frame, ..., :3].float() / 255.0
@@ -150,7 +146,6 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         "frames": len(rows),
         "resolution": width,
         "render_ms_per_frame": float(np.mean(timed)),
-        "appearance": cfg.appearance,
         "step": avatar.step,
         "dataset": config.dataset,
     }

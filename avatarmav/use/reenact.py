@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from ..avatar.model import AvatarField
 from ..avatar.model.occupancy import OccupancyGrid
-from ..avatar.render import BakePath, render_image, require_render_memory, to_uint8
+from ..avatar.render import render_image, require_render_memory, to_uint8
 from ..avatar.runconfig import RunConfig
 from ..avatar.runfolder import load_run
 from ..capture.tracking import FaceModel, expression_signals
@@ -70,10 +70,6 @@ class RenderConfig:
     device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
     png_dir: Path | None = None  # also write every frame as a PNG into this folder
     progress: bool = True
-    # the colour and density at the samples: exact, or baked once per frame at the occupancy grid's vertices
-    # (about 2x faster, slightly blurred: docs/model.md, "Baked motion and appearance"; auto: baked when that
-    # saves work)
-    appearance: BakePath = "exact"
 
 
 @config
@@ -324,17 +320,15 @@ class Avatar:
     mean_pose: HeadPose
     samples: int
     device: torch.device
-    appearance: BakePath  # how its renders shade (RenderConfig.appearance)
 
     @staticmethod
-    def load(run_dir: Path, device: str = AUTO_DEVICE, samples: int | None = None, progress: bool = True,
-             appearance: BakePath = RenderConfig.appearance) -> "Avatar":
+    def load(run_dir: Path, device: str = AUTO_DEVICE, samples: int | None = None, progress: bool = True) -> "Avatar":
         dev = resolve_device(device)
         trained, dataset = load_run(Path(run_dir), dev, progress)
         pose = dataset_mean_pose(dataset, dataset.train_indices)
         config = trained.config
         return Avatar(config, trained.field, trained.grid, dataset, pose, samples or config.train.samples_per_ray,
-                      dev, appearance)
+                      dev)
 
     @property
     def dataset_dir(self) -> Path:
@@ -386,8 +380,7 @@ class Avatar:
     def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
         """``(H, W, 3)`` float image in [0, 1] over white, on the CPU."""
         pose = HeadPose(pose.rotation.to(self.device), pose.translation.to(self.device), pose.scale)
-        out = render_image(self.field, intr, pose, expression.to(self.device), self.samples, grid=self.grid,
-                           appearance=self.appearance)
+        out = render_image(self.field, intr, pose, expression.to(self.device), self.samples, grid=self.grid)
         return out["rgb"].clamp(0, 1).cpu()
 
 
@@ -495,7 +488,7 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     landmarks are not the avatar's: the landmark error is left out then).
     """
     out_path = check_output_file(out_path, ".mp4")
-    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress, cfg.appearance)
+    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
     sequence = driving_sequence(avatar, Path(drive_dataset_dir), cfg.frames, cfg.head_motion, cfg.max_frames,
                                 cfg.progress)
@@ -538,7 +531,7 @@ def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool
 
 def render_view(run_dir: Path, cfg: ViewConfig = ViewConfig()) -> torch.Tensor:
     """``(H, W, 3)`` render from a free camera (:class:`ViewConfig`)."""
-    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, False, cfg.appearance)
+    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, progress=False)
     pose = view_pose(avatar.mean_pose, cfg.yaw_degrees, cfg.pitch_degrees)
     return avatar.render(avatar.intrinsics(cfg.resolution), pose, avatar.expression(cfg.expression))
 
@@ -547,7 +540,7 @@ def render_orbit(run_dir: Path, out_path: Path, cfg: OrbitConfig = OrbitConfig()
     """An mp4 of ``cfg.views`` views sweeping around the head (:func:`orbit_angles`) at one expression, at the
     avatar dataset's fps. Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``."""
     out_path = check_output_file(out_path, ".mp4")
-    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress, cfg.appearance)
+    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
     theta = avatar.expression(cfg.expression)
     views = (

@@ -90,16 +90,6 @@ def cell_points(resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tensor,
     return bbox_min + (corner + offset) * (bbox_max - bbox_min) / resolution
 
 
-def cell_index(points_can: torch.Tensor, bbox_min: torch.Tensor, bbox_max: torch.Tensor,
-               resolution: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(..., 3)`` canonical points -> ``(...)`` flat indices of their cells in an ``R^3`` grid over the box
-    (``(z, y, x)`` order, clamped into the grid) and whether each point is inside the box."""
-    cell = ((points_can - bbox_min) / ((bbox_max - bbox_min) / resolution)).floor().long()
-    inside = ((cell >= 0) & (cell < resolution)).all(dim=-1)
-    cell = cell.clamp(0, resolution - 1)
-    return (cell[..., 2] * resolution + cell[..., 1]) * resolution + cell[..., 0], inside
-
-
 class OccupancyGrid(nn.Module):
     """``occupied`` ``(R, R, R)`` bool over the canonical box, index order ``(z, y, x)`` like the voxel grids.
 
@@ -166,7 +156,13 @@ class OccupancyGrid(nn.Module):
         return cells.reshape(-1)[flat] & inside
 
     def _cell_index(self, points_can: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return cell_index(points_can, self.bbox_min, self.bbox_max, self.resolution)
+        """``(..., 3)`` canonical points -> ``(...)`` flat cell indices (clamped into the grid) and whether each
+        point is inside the box."""
+        cell = ((points_can - self.bbox_min) / self.cell_size).floor().long()
+        inside = ((cell >= 0) & (cell < self.resolution)).all(dim=-1)
+        cell = cell.clamp(0, self.resolution - 1)
+        r = self.resolution
+        return (cell[..., 2] * r + cell[..., 1]) * r + cell[..., 0], inside
 
     @torch.no_grad()
     def observe(self, points_can: torch.Tensor, transmittance: torch.Tensor) -> None:
