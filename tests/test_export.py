@@ -4,11 +4,13 @@ share is checked; the ablations are refused."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
 import sys
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -85,12 +87,56 @@ def test_a_damaged_or_crafted_export_is_refused_with_one_line(tiny_run, tmp_path
     refused(lambda d: d["tensors"]["appearance"].update(shape=[1, 2, 3]), "has shape")
     refused(lambda d: d["tensors"].pop("f_a.layers.0.weight"), "missing")
     refused(lambda d: d["tensors"]["appearance"].update(low=None), "needs")
-    refused(lambda d: d.update(version=2), "version")
+    refused(lambda d: d.update(version=1), "an export of format version 1; this avatarmav reads version 2")
     refused(lambda d: d["model"].update(motion="mlp"), "not one an export holds")
+    # the types, places and sizes the tensors are stored as
+    refused(lambda d: d["tensors"]["f_a.layers.0.weight"].update(dtype="uint8"), "is stored as uint8; an export")
+    refused(lambda d: d["tensors"]["occupancy.occupied"].update(dtype="float32"), "stored as float32")
+    refused(lambda d: d["tensors"]["appearance"].update(offset=d["tensors"]["appearance"]["offset"] + 1), "aligned")
+    refused(lambda d: d["tensors"]["f_a.layers.0.bias"].update(offset=d["tensors"]["appearance"]["offset"]),
+            "overlap")
+    # a model far beyond the file: refused from its shapes, before anything of its size is allocated
+    refused(lambda d: d["model"].update(expression_dim=1024, appearance_resolution=512, motion_resolution=512),
+            "has shape")
+    # cameras, poses and boxes no head crop has
+    refused(lambda d: d["camera"].update(width=10**6), "camera.width")
+    refused(lambda d: d["camera"].update(fx=-1.0), "camera.fx")
+    refused(lambda d: d["camera"].update(cx=1e5), "principal point")
+    refused(lambda d: d["mean_pose"].update(rotation=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "not a rotation matrix")
+    refused(lambda d: d["mean_pose"]["translation"].__setitem__(2, -4.0), "in front of the camera")
+    refused(lambda d: d.update(bbox_min=d["bbox_max"]), "is not a head's")
     manifest_path.write_text(json.dumps(original))
     (tmp_path / "web" / TENSORS_FILE).write_bytes(b"\0" * 10)
-    with pytest.raises(ExportError, match="does not fit the file"):
+    with pytest.raises(ExportError, match="is not the file avatar.json describes"):
         load_export(tmp_path / "web")
+
+
+def test_an_export_replaced_midway_keeps_the_old_one_and_a_mixed_export_is_refused(tiny_run, tmp_path, monkeypatch):
+    """--overwrite stopped after the new avatar.bin: the old export is whole; the new tensors beside the old
+    manifest (as a copy file by file leaves them) are refused, not read as a silently wrong avatar."""
+    _, run = tiny_run
+    web, other = tmp_path / "out" / "web", tmp_path / "out" / "other"
+    export_avatar(run, web, ExportConfig(device="cpu", grid_bits=16), progress=False)
+    export_avatar(run, other, ExportConfig(device="cpu", grid_bits=8), progress=False)
+    before = {p.name: p.read_bytes() for p in web.iterdir()}
+    written, write_bytes = [], Path.write_bytes
+
+    def stopped(self: Path, data: bytes) -> int:
+        written.append(self.name)
+        if self.name == MANIFEST_FILE:
+            raise KeyboardInterrupt  # Ctrl-C between avatar.bin and avatar.json
+        return write_bytes(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        export_avatar(run, web, ExportConfig(device="cpu", grid_bits=8), overwrite=True, progress=False)
+    monkeypatch.undo()
+    assert TENSORS_FILE in written and {p.name: p.read_bytes() for p in web.iterdir()} == before
+    assert sorted(p.name for p in web.parent.iterdir()) == ["other", "web"]  # no temporary left
+    assert load_export(web).manifest.tensors["appearance"].dtype == "uint16"
+    (web / TENSORS_FILE).write_bytes((other / TENSORS_FILE).read_bytes())
+    with pytest.raises(ExportError, match="is not the file avatar.json describes"):
+        load_export(web)
 
 
 def test_the_command_exports_and_refuses_an_ablation_and_a_foreign_folder(tiny_run, tmp_path, capsys):
@@ -124,13 +170,17 @@ def test_single_file_export_holds_the_page_and_the_data(tiny_run, tmp_path, caps
     assert_refused(cli(capsys, "export", run, tmp_path / "avatar.htm", "--single-file"), ".html")
 
 
-@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
-def test_view_serves_the_export_on_this_machine_only(tiny_run, tmp_path, stop):
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_view_serves_the_export_on_this_machine_only_and_leaves_nothing(tiny_run, tmp_path, stop):
+    """Ctrl-C, a process manager's stop, a closed terminal: the server stops, and nothing of the export is left
+    (it is served from memory)."""
     _, run = tiny_run
-    log = tmp_path / "stderr.txt"
+    log, temporary = tmp_path / "stderr.txt", tmp_path / "tmp"
+    temporary.mkdir()
     with log.open("w") as stderr:
         server = subprocess.Popen([sys.executable, "-m", "avatarmav", "view", str(run), "--no-browser", "--device",
-                                   "cpu"], stdout=subprocess.PIPE, stderr=stderr, text=True)
+                                   "cpu"], stdout=subprocess.PIPE, stderr=stderr, text=True,
+                                  env={**os.environ, "TMPDIR": str(temporary)})
     try:
         url = re.search(r"http://127\.0\.0\.1:\d+/index\.html", server.stdout.readline())[0]
         manifest = json.loads(urllib.request.urlopen(url.replace("index.html", MANIFEST_FILE), timeout=30).read())
@@ -143,6 +193,8 @@ def test_view_serves_the_export_on_this_machine_only(tiny_run, tmp_path, stop):
         except subprocess.TimeoutExpired:
             server.kill()
             pytest.fail(f"view did not stop; its stderr ends: {log.read_text()[-2000:]}")
+    assert list(temporary.iterdir()) == [] and sorted(p.name for p in run.iterdir()) == sorted(
+        p.name for p in tiny_run[1].iterdir())
 
 
 def test_export_with_a_driving_sequence_carries_its_poses_and_expressions(tiny_run, tmp_path):

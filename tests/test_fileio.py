@@ -56,20 +56,44 @@ def owned(folder: Path, files=("data.json", "frames/000000.png")) -> Path:
 # ---------------------------------------------------------------------------------------------- temporaries
 
 
-def test_a_killed_writers_temporaries_are_removed_by_the_next_write(tmp_path):
-    stale_file = tmp_path / f".checkpoint.pt.{dead_pid()}-abcd1234.tmp"
-    stale_folder = tmp_path / f".data.{dead_pid()}-abcd1234.partial"
-    live = tmp_path / f".checkpoint.pt.{os.getpid()}-efgh5678.tmp"  # this process: still writing it
-    foreign = tmp_path / ".my.notes.tmp"  # not a name avatarmav makes
+def killed(path: Path, pid: int | None = None) -> Path:
+    """The name of the temporary file an avatarmav process (``pid``, default one that is gone) writes ``path``
+    through."""
+    return path.parent / f".{path.name}.avatarmav-{dead_pid() if pid is None else pid}-abcd1234.tmp"
+
+
+def test_a_killed_writers_temporaries_are_removed_by_the_next_write_of_that_name(tmp_path):
+    stale_file = killed(tmp_path / "checkpoint.pt")
+    stale_folder = tmp_path / f".data.avatarmav-{dead_pid()}-abcd1234.partial"
+    live = killed(tmp_path / "checkpoint.pt", os.getpid())  # this process: still writing it
     stale_file.write_bytes(b"x" * 1000)
     (stale_folder / "frames").mkdir(parents=True)
+    mark_folder(stale_folder, KIND)
     live.write_text("writing")
-    foreign.write_text("mine")
     with atomic_path(tmp_path / "checkpoint.pt") as tmp:
         tmp.write_text("new")
     assert (tmp_path / "checkpoint.pt").read_text() == "new"
-    assert not stale_file.exists() and not stale_folder.exists()
-    assert live.exists() and foreign.exists()
+    assert not stale_file.exists() and stale_folder.exists() and live.exists()  # each name its own leftovers
+    with atomic_folder(tmp_path / "data", KIND) as tmp:
+        (tmp / "data.json").write_text("{}")
+    assert not stale_folder.exists() and live.exists()
+
+
+def test_what_avatarmav_did_not_make_is_never_swept_as_a_temporary(tmp_path):
+    """Names like avatarmav's of other programs, of the user, of no process (a process id beyond the system's
+    largest), a folder without avatarmav's marker, a link: all stay."""
+    dead = dead_pid()
+    kept = [tmp_path / ".notes.txt.999999-abcdefgh.tmp", tmp_path / f".notes.txt.{dead}-abcdefgh.tmp",
+            tmp_path / ".notes.txt.avatarmav-99999999-abcdefgh.tmp", tmp_path / ".notes.txt.avatarmav-0-abcdefgh.tmp"]
+    for path in kept:
+        path.write_text("the user's")
+    photos = tmp_path / f".notes.txt.avatarmav-{dead}-abcdefgh.partial"  # a folder, but not one avatarmav made
+    (photos / "holiday").mkdir(parents=True)
+    link = tmp_path / f".notes.txt.avatarmav-{dead}-linklink.tmp"
+    link.symlink_to(tmp_path / "elsewhere")
+    with atomic_path(tmp_path / "notes.txt") as tmp:
+        tmp.write_text("new")
+    assert all(path.exists() for path in kept) and (photos / "holiday").is_dir() and link.is_symlink()
 
 
 def test_a_failed_atomic_write_leaves_the_old_file_and_no_temporary(tmp_path):
@@ -84,7 +108,7 @@ def test_a_failed_atomic_write_leaves_the_old_file_and_no_temporary(tmp_path):
 
 
 def test_remove_stale_temporaries_ignores_a_missing_folder(tmp_path):
-    remove_stale_temporaries(tmp_path / "nowhere")  # nothing to do, no error
+    remove_stale_temporaries(tmp_path / "nowhere", "data")  # nothing to do, no error
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -172,7 +196,8 @@ def test_what_a_kind_owns():
     assert nested.owns("state.json", False) and nested.owns("inner/data.json", False)
     assert nested.owns("inner/frames/000001.png", False) and nested.owns("inner/frames", True)
     assert nested.owns(f"inner/{MARKER_FILE}", False) and nested.owns(MARKER_FILE, False)
-    assert nested.owns(".state.json.123-abcd1234.tmp", False)  # a killed writer's temporary
+    assert nested.owns(".state.json.avatarmav-123-abcd1234.tmp", False)  # a killed writer's temporary
+    assert not nested.owns(".state.json.123-abcd1234.tmp", False)  # another program's
     assert not nested.owns("data.json", False)  # only inside inner/
     assert not nested.owns("inner/frames/a/b.png", False)  # * does not cross a /
     assert not nested.owns("inner/frames/notes.txt", False)

@@ -15,7 +15,7 @@ import torch
 from webpage import MEAN_POSE, SIZE, export_random_field, page_image, python_image
 
 from avatarmav.app.browser import chromium, page_report
-from avatarmav.app.webcam import installed
+from avatarmav.app.webcam import installed, load_assets
 from avatarmav.capture.prepare import PrepareConfig, prepare_dataset
 from avatarmav.capture.preprocess import PreprocessConfig
 from avatarmav.capture.tracking import STABLE_LANDMARKS, FaceModel, expression_signals
@@ -128,6 +128,17 @@ def test_the_page_drives_the_avatar_as_the_python_reference(sequence, tmp_path):
     assert psnr(mse(page_image(report), drawn)) >= 35.0
 
 
+@needs_browser
+def test_the_page_fetches_its_live_input_only_beside_itself(sequence, tmp_path):
+    """A test hook's address names another origin: the page refuses it rather than fetch from there."""
+    model, own, _, _, landmarks = sequence
+    folder = export_random_field(tmp_path / "web", "sum", torch.from_numpy(own[:20]).float(),
+                                 target=TransferTarget.of(model, own))
+    report, paths = page_report(folder, f"width={SIZE}&live_input=//attacker.example/landmarks.json")
+    assert any("live_input must be a file beside the page" in e for e in report["errors"]), report["errors"]
+    assert "live" not in report
+
+
 # ------------------------------------------------------------------------------ the webcam, from a shared clip
 FRAMES = 40  # of each clip: a few seconds
 # The fake camera shows each frame for HOLD_S seconds: the page (software WebGL, wasm) drives about one frame a
@@ -183,8 +194,8 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
 
     folder = export_random_field(tmp_path / "web", "sum", avatar.expressions[:20], expression_dim=avatar.expression_dim,
                                  target=target)
-    (folder / "face_mesh").symlink_to(installed(), target_is_directory=True)
-    report, paths = page_report(folder, f"width={SIZE}&live={LIVE_S}", camera=camera, timeout=600)
+    report, paths = page_report(folder, f"width={SIZE}&live={LIVE_S}", camera=camera, timeout=600,
+                                assets=load_assets())
     assert not report["errors"], report["errors"]
     assert all(r.startswith("http://127.0.0.1:") for r in report["resources"])
 

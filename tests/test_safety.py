@@ -125,7 +125,7 @@ def test_overwrite_refuses_folders_avatarmav_did_not_make(tmp_path, capsys):
 def test_overwrite_replaces_what_avatarmav_made(tmp_path, capsys):
     out = tmp_path / "out"
     assert cli(capsys, "synth", out, "--frames", 3, "--size", 16)[0] == 0
-    (out / f".dataset.json.{os.getpid() + 10**7}-abcd1234.tmp").write_text("a killed writer's leftover")
+    (out / f".dataset.json.avatarmav-{os.getpid() + 1}-abcd1234.tmp").write_text("a killed writer's leftover")
     assert cli(capsys, "synth", out, "--frames", 4, "--size", 16, "--overwrite")[0] == 0
     assert len(json.loads((out / "dataset.json").read_text())["frames"]) == 4
     assert json.loads((out / MARKER_FILE).read_text())["kind"] == "dataset"
@@ -340,9 +340,11 @@ def test_a_killed_runs_leftovers_are_cleaned_up(tiny_run, tmp_path, capsys):
     data, run = tiny_run
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
     proc.wait()
-    leftovers = [run / f".checkpoint.pt.{proc.pid}-abcd1234.tmp", data.parent / f".data.{proc.pid}-abcd1234.partial"]
+    leftovers = [run / f".checkpoint.pt.avatarmav-{proc.pid}-abcd1234.tmp",
+                 data.parent / f".data2.avatarmav-{proc.pid}-abcd1234.partial"]
     leftovers[0].write_bytes(b"x" * 10000)
     (leftovers[1] / "frames").mkdir(parents=True)
+    (leftovers[1] / MARKER_FILE).write_text('{"made_by": "avatarmav", "kind": "dataset"}')
     assert cli(capsys, "train", "--resume", run, "--iterations", 25, "--device", "cpu")[0] == 0
     assert not leftovers[0].exists()
     assert cli(capsys, "synth", data.parent / "data2", "--frames", 2, "--size", 16)[0] == 0

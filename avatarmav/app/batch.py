@@ -44,11 +44,15 @@ from ..core.fileio import (
     FolderKind,
     atomic_path,
     check_output_folder,
-    first_line,
+    check_replaceable,
+    check_tree,
     folder_kind,
     mark_folder,
+    one_line,
+    open_for_append,
     read_file,
     remove_owned_folder,
+    require_utf8_name,
     write_json,
 )
 from ..core.resources import OUT_OF_MEMORY, keep_freed_memory, usable_cores
@@ -108,6 +112,8 @@ def collect_videos(inputs: list[Path]) -> list[Path]:
             videos += [path.parent / line for line in lines if line]
         else:
             videos.append(path)
+    for video in videos:  # a name found in a folder or a list, before anything is made
+        require_utf8_name(video, AvatarMavError)
     missing = [str(v) for v in videos if not v.exists()]
     if missing:
         raise AvatarMavError(f"no such video: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
@@ -118,14 +124,14 @@ def collect_videos(inputs: list[Path]) -> list[Path]:
 
 
 def subject_names(videos: list[Path], known: dict[str, str]) -> dict[str, Path]:
-    """A folder name per video: its file name's stem (letters, digits, ``.-_``), numbered where two clash; the
-    names of a previous run (``known``: name -> video) kept."""
+    """A folder name per video: its file name's stem (letters, digits, ``.-_``, not starting with a dot, at most
+    MAX_NAME characters), numbered where two clash; the names of a previous run (``known``: name -> video) kept."""
     names = {name: Path(video) for name, video in known.items() if Path(video) in videos}
     taken = set(known)
     for video in videos:
         if video in names.values():
             continue
-        stem = re.sub(r"[^A-Za-z0-9._-]+", "_", video.stem).strip("._") or "video"
+        stem = re.sub(r"[^A-Za-z0-9._-]+", "_", video.stem).strip("._")[: MAX_NAME - 8] or "video"
         name, n = stem, 1
         while name in taken or name in RESERVED:
             n += 1
@@ -137,42 +143,78 @@ def subject_names(videos: list[Path], known: dict[str, str]) -> dict[str, Path]:
 
 # ---------------------------------------------------------------------------------------------- OUT
 
+MAX_NAME = 128
+# A subject's name is a folder and a log file in OUT: one name, never a path (no "/", no leading dot: not ".."),
+# and none of OUT's own files.
+SubjectName = Annotated[str, Field(pattern=rf"^[A-Za-z0-9_-][A-Za-z0-9._-]{{0,{MAX_NAME - 1}}}$")]
+
 
 @with_config(STRICT)
 class BatchState(TypedDict):
     """``batch.json``: the pipeline settings and the subjects (folder name -> video)."""
 
     pipeline: dict
-    subjects: dict[str, str]
+    subjects: dict[SubjectName, Annotated[str, Field(min_length=1, max_length=4096)]]
 
 
-def open_batch(out: Path, cfg: BatchConfig, videos: list[Path], overwrite: bool) -> dict[str, Path]:
-    """Make OUT or continue the batch in it; returns the subjects (name -> video). The pipeline settings must be
-    those of the first run (other videos may be added)."""
+def read_batch_state(path: Path) -> dict:
+    """The checked content of a ``batch.json``; AvatarMavError with one line when it is damaged or names a
+    subject as what is not one folder name of OUT."""
+    state = parse_json(BatchState, read_file(path, AvatarMavError), str(path), AvatarMavError)
+    reserved = sorted(set(state["subjects"]) & RESERVED)
+    if reserved:
+        raise AvatarMavError(f"{path} is not valid: subject {reserved[0]!r} is the name of one of the batch's files")
+    return dict(state)
+
+
+def plan_batch(out: Path, cfg: BatchConfig, videos: list[Path], overwrite: bool) -> tuple[dict[str, Path], dict]:
+    """The subjects of a batch in OUT (name -> video) and those a previous run of it named (name -> video), once
+    OUT is known to be new, empty, replaceable (``overwrite``) or a batch to continue with the same pipeline
+    settings (other videos may be added). Nothing is written."""
     out = Path(out)
     path = out / BATCH_FILE
-    settings = asdict(cfg.pipeline)
     known: dict[str, str] = {}
-    if out.is_dir() and any(out.iterdir()):
+    if out.is_dir() and not out.is_symlink() and any(out.iterdir()):
         if overwrite:
-            remove_owned_folder(out, BATCH_FOLDER, videos)
+            check_replaceable(out, BATCH_FOLDER, videos)
         elif folder_kind(out) != BATCH_FOLDER.name or not path.is_file():
             raise OutputError(f"{out} exists and was not made by avatarmav batch: choose a new folder")
         else:
-            state = parse_json(BatchState, read_file(path, AvatarMavError), str(path), AvatarMavError)
+            check_tree(out, OutputError)  # written into again: nothing in it may lead outside it
+            state = read_batch_state(path)
+            settings = asdict(cfg.pipeline)
             if state["pipeline"] != settings:
                 changed = ", ".join(differences(state["pipeline"], settings))
                 raise AvatarMavError(f"{out} was made with other settings (changed: {changed}); pass --overwrite "
                                      "to start again, or repeat the first command to continue it")
             known = dict(state["subjects"])
-            print(f"continuing in {out}: finished subjects are skipped")
+    else:
+        check_output_folder(out, BATCH_FOLDER, overwrite=None)
+    return subject_names(videos, known), known
+
+
+def write_batch(out: Path, cfg: BatchConfig, subjects: dict[str, Path], known: dict, overwrite: bool) -> None:
+    """Make OUT (in place of an old batch with ``overwrite``), or continue it: its marker, ``batch.json`` with
+    every subject, ``logs/``."""
+    out = Path(out)
+    if overwrite and out.is_dir() and any(out.iterdir()):
+        remove_owned_folder(out, BATCH_FOLDER, subjects.values())
+    elif known:
+        print(f"continuing in {out}: finished subjects are skipped")
     if not out.is_dir() or not any(out.iterdir()):
         check_output_folder(out, BATCH_FOLDER, overwrite=None)
         out.mkdir(parents=True, exist_ok=True)
         mark_folder(out, BATCH_FOLDER)
-    subjects = subject_names(videos, known)
-    write_json(path, {"pipeline": settings, "subjects": {**known, **{k: str(v) for k, v in subjects.items()}}})
+    write_json(out / BATCH_FILE, {"pipeline": asdict(cfg.pipeline),
+                                  "subjects": {**known, **{k: str(v) for k, v in subjects.items()}}})
     (out / LOGS_DIR).mkdir(exist_ok=True)
+
+
+def open_batch(out: Path, cfg: BatchConfig, videos: list[Path], overwrite: bool) -> dict[str, Path]:
+    """Make OUT or continue the batch in it (:func:`plan_batch`, then :func:`write_batch`); returns the subjects
+    (name -> video)."""
+    subjects, known = plan_batch(out, cfg, videos, overwrite)
+    write_batch(out, cfg, subjects, {} if overwrite else known, overwrite)
     return subjects
 
 
@@ -206,7 +248,7 @@ def subject_task(prepare_only: bool, video: str, out: str, log: str, cfg: Pipeli
 
     torch.set_num_threads(threads or usable_cores())
     keep_freed_memory()
-    with open(log, "a", encoding="utf-8", buffering=1) as file:
+    with open_for_append(Path(log)) as file:
         lines = LogLines(file)
         with contextlib.redirect_stdout(lines), contextlib.redirect_stderr(lines):
             print(f"== {'preprocessing' if prepare_only else 'training, eval, renders'} of {video} "
@@ -215,7 +257,7 @@ def subject_task(prepare_only: bool, video: str, out: str, log: str, cfg: Pipeli
                 run_pipeline(Path(video), Path(out), cfg, prepare_only=prepare_only)
             except AvatarMavError as exc:
                 print(f"avatarmav: error: {exc}")
-                return first_line(exc)
+                return one_line(exc)
             except (MemoryError, torch.OutOfMemoryError):
                 print(f"avatarmav: error: {OUT_OF_MEMORY}")
                 return OUT_OF_MEMORY
@@ -283,9 +325,9 @@ class Scheduler:
         try:
             return self.ray.get(ref)
         except self.ray.exceptions.RayTaskError as exc:  # a bug: the traceback is in the subject's log
-            return f"{type(exc.cause).__name__}: {first_line(exc.cause)}"
+            return f"{type(exc.cause).__name__}: {one_line(exc.cause)}"
         except self.ray.exceptions.RayError as exc:  # the worker died, and died again on every retry
-            return f"{WORKER_DIED} {self.cfg.retries + 1} times: {first_line(exc)}"
+            return f"{WORKER_DIED} {self.cfg.retries + 1} times: {one_line(exc)}"
 
     def run(self, todo: list[str], progress: bool) -> dict[str, str]:
         """Work through ``todo``; returns the one-line error of each subject that failed."""
@@ -315,17 +357,42 @@ class Scheduler:
         return self.errors
 
 
+# An HTTP/2 client's opening (its preface and an empty SETTINGS frame): a gRPC server, as Ray's GCS is, answers it
+# with a SETTINGS frame of its own (type 4 on stream 0).
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+
+
+def _answers_grpc(connection: socket.socket) -> bool:
+    connection.sendall(HTTP2_PREFACE)
+    header = b""
+    while len(header) < 9:
+        chunk = connection.recv(9 - len(header))
+        if not chunk:
+            return False
+        header += chunk
+    return header[3] == 4 and header[5:9] == b"\0\0\0\0"
+
+
 def check_reachable(address: str, timeout_s: float = 5.0) -> None:
-    """Refuse a ``HOST:PORT`` where nothing answers, at once: Ray itself retries for minutes. Ray's other forms
-    (``auto``, ``ray://...``) are left to Ray."""
-    host, _, port = address.rpartition(":")
-    if not host or not port.isdigit() or "://" in address:
+    """Refuse a ``HOST:PORT`` (or ``ray://HOST:PORT``, Ray's client) where no Ray cluster answers, at once: where
+    nothing answers, or what answers does not speak gRPC as Ray's head and its client server do (Ray itself would
+    retry for minutes). Ray's other forms (``auto``) are left to Ray."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit() or "://" in host:
         return
+    if not 0 < int(port) < 65536:
+        raise AvatarMavError(f"--address {address}: the port must be 1 to 65535")
     try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as connection:
+            grpc = _answers_grpc(connection)
+    except socket.timeout:
+        grpc = False
     except OSError as exc:
         raise AvatarMavError(f"no Ray cluster answers at {address} ({exc.strerror or exc}): start one there with "
                              "`ray start --head`, or leave --address out for a local Ray") from None
+    if not grpc:
+        raise AvatarMavError(f"what answers at {address} is not a Ray cluster (it does not speak gRPC, as Ray's head "
+                             "does on its port, 6379 by default): check the address `ray start --head` printed")
 
 
 @contextlib.contextmanager
@@ -341,7 +408,7 @@ def connected(cfg: BatchConfig):
     try:
         context = ray.init(log_to_driver=False, logging_level=logging.WARNING, **options)
     except (ConnectionError, ValueError, RuntimeError) as exc:
-        raise AvatarMavError(f"cannot start or join Ray ({cfg.address or 'local'}): {first_line(exc)}") from None
+        raise AvatarMavError(f"cannot start or join Ray ({cfg.address or 'local'}): {one_line(exc)}") from None
     try:
         if getattr(context, "dashboard_url", None):
             print(f"Ray dashboard: http://{context.dashboard_url}")
@@ -364,7 +431,7 @@ def subject_row(out: Path, name: str, video: Path, error: str | None) -> dict:
     try:
         stages = read_state(folder / STATE_FILE)["stages"]
     except AvatarMavError as exc:
-        return {**row, "status": "error", "error": error or first_line(exc)}
+        return {**row, "status": "error", "error": error or one_line(exc)}
     problems: list[str] = []
     summary = read_part(folder / RUN_DIR / EVAL_DIR / SUMMARY_FILE, EvalSummary, problems) or {}
     row.update({key: summary.get(key) for key in METRICS})
@@ -414,20 +481,24 @@ def write_summary(out: Path, rows: list[dict]) -> dict:
 def run_batch(inputs: list[Path], out: Path, cfg: BatchConfig = BatchConfig(), overwrite: bool = False,
               progress: bool = True) -> dict:
     """``avatarmav batch``: every video's pipeline into ``out/SUBJECT``, then the table; returns
-    ``summary.json``'s data."""
+    ``summary.json``'s data. Everything is checked, and Ray started or joined, before OUT is written."""
     out = Path(out)
     videos = collect_videos(inputs)
     if cfg.pipeline.drive_video is not None:
         check_video_file(Path(cfg.pipeline.drive_video))
         cfg = replace(cfg, pipeline=replace(cfg.pipeline, drive_video=str(Path(cfg.pipeline.drive_video).resolve())))
     if cfg.address:
-        check_reachable(cfg.address)  # before OUT is made
-    subjects = open_batch(out, cfg, videos, overwrite)
-    todo = [name for name in subjects if not finished(out / name)]
+        check_reachable(cfg.address)
+    subjects, known = plan_batch(out, cfg, videos, overwrite)
+    known = {} if overwrite else known
+    todo = [name for name in subjects if overwrite or not finished(out / name)]
     errors: dict[str, str] = {}
     if todo:
-        print(f"{len(subjects) - len(todo)} of {len(subjects)} subjects finished before; {len(todo)} to do "
-              f"(each subject's log: {out / LOGS_DIR})")
         with connected(cfg) as ray:
+            write_batch(out, cfg, subjects, known, overwrite)
+            print(f"{len(subjects) - len(todo)} of {len(subjects)} subjects finished before; {len(todo)} to do "
+                  f"(each subject's log: {out / LOGS_DIR})")
             errors = Scheduler(ray, cfg, out, subjects).run(todo, progress)
+    else:
+        write_batch(out, cfg, subjects, known, overwrite)
     return write_summary(out, [subject_row(out, name, video, errors.get(name)) for name, video in subjects.items()])

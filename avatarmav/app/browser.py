@@ -1,18 +1,22 @@
 """The viewer page in a headless browser, for the tests and the benchmarks: Debian's Chromium with its software
-WebGL2 (SwiftShader) loads an export served on 127.0.0.1, draws one view (``?report=1``, see
+WebGL2 (SwiftShader) loads an export served on 127.0.0.1 (serve.py's server), draws one view (``?report=1``, see
 use/web/index.html) and posts what it drew back to the server. A video file can stand in for the webcam
 (Chromium's fake camera plays a .y4m in a loop, core/video.py's ``write_y4m``)."""
 
 from __future__ import annotations
 
-import http.server
 import json
+import os
 import queue
 import shutil
 import subprocess
 import tempfile
 import threading
 from pathlib import Path
+
+from ..core.errors import AvatarMavError
+from ..core.fileio import read_file
+from .serve import PageServer
 
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                   "--no-first-run", "--disable-extensions")
@@ -23,27 +27,23 @@ def chromium() -> str | None:
     return shutil.which("chromium")
 
 
-def page_report(folder: Path, query: str, timeout: float = 300.0, camera: Path | None = None) -> tuple[dict, list[str]]:
+def folder_files(folder: Path) -> dict[str, bytes]:
+    """The regular files at the top of ``folder`` by name (links and other entries left out)."""
+    return {entry.name: read_file(Path(entry.path), AvatarMavError) for entry in os.scandir(folder)
+            if entry.is_file(follow_symlinks=False)}
+
+
+def page_report(folder: Path, query: str, timeout: float = 300.0, camera: Path | None = None,
+                assets: dict[str, bytes] | None = None) -> tuple[dict, list[str]]:
     """What the page ``folder/index.html?query&report=1`` posts (``width``, ``height``, base64 ``rgba`` rows from
     the top, ``errors``, ``resources``, ``ms_per_frame``, with ``&live`` the ``live`` frames), and every path the
-    server was asked for; ``camera``: a .y4m the page's webcam shows."""
+    server was asked for; ``camera``: a .y4m the page's webcam shows; ``assets``: files served under
+    ``face_mesh/`` (webcam.load_assets)."""
     reports, paths = queue.Queue(), []
-
-    class Handler(http.server.SimpleHTTPRequestHandler):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, directory=str(folder), **kwargs)
-
-        def do_POST(self):
-            reports.put(json.loads(self.rfile.read(int(self.headers["Content-Length"]))))
-            self.send_response(204)
-            self.end_headers()
-
-        def log_message(self, *args):
-            paths.append(self.path)
-
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    files = folder_files(folder) | {f"face_mesh/{name}": data for name, data in (assets or {}).items()}
+    server = PageServer(files, on_report=lambda body: reports.put(json.loads(body)), paths=paths)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    url = f"http://127.0.0.1:{server.server_port}/index.html?{query}&report=1"
+    url = server.url(query=f"{query}&report=1")
     with tempfile.TemporaryDirectory(prefix="avatarmav-chromium-") as profile:
         fake = [] if camera is None else ["--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
                                           f"--use-file-for-fake-video-capture={camera}"]

@@ -23,13 +23,13 @@ from ..capture.preprocess import PreprocessConfig
 from ..capture.talking import TalkingConfig
 from ..capture.tracking import TrackingConfig
 from ..core.errors import AvatarMavError
-from ..core.fileio import check_output_file
+from ..core.fileio import check_output_file, require_utf8_name
 from ..core.resources import OUT_OF_MEMORY, keep_freed_memory
 from ..use.evaluate import EvalConfig
 from ..use.export import ExportConfig
 from ..use.reenact import DriveConfig, OrbitConfig, RenderConfig, ViewConfig
 from .batch import BatchConfig
-from .options import ConfigOptions, positive_float
+from .options import ConfigOptions, port_number, positive_float
 from .pipeline import CPU_RENDER_WIDTH, DemoConfig, PipelineConfig
 
 EXIT_USER_ERROR = 2
@@ -222,25 +222,25 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    import tempfile
+    from ..use.export import export_files, run_export
+    from .serve import serve_page, stopped_by_signals
+    from .webcam import load_assets
 
-    from ..use.export import export_avatar
-    from .serve import serve_folder
-    from .webcam import require_assets
-
-    assets = require_assets() if args.webcam else None  # before the export: a missing face mesh fails at once
-    with tempfile.TemporaryDirectory(prefix="avatarmav-view-") as tmp:
-        web = Path(tmp) / "web"
-        export_avatar(Path(args.run), web, VIEW_EXPORT.build(args, single_file=False))
-        if assets:  # served through a link: 16 MB need no copy
-            (web / "face_mesh").symlink_to(assets, target_is_directory=True)
-        serve_folder(web, args.port, open_browser=not args.no_browser, query="webcam=1" if assets else "")
+    with stopped_by_signals():  # nothing is written to disk: a stop at any time leaves nothing behind
+        assets = load_assets() if args.webcam else {}  # before the export: a missing face mesh fails at once
+        files = export_files(*run_export(Path(args.run), VIEW_EXPORT.build(args, single_file=False)))
+        files |= {f"face_mesh/{name}": data for name, data in assets.items()}
+        serve_page(files, args.port, open_browser=not args.no_browser, query="webcam=1" if assets else "")
     return 0
 
 
 def cmd_get_face_mesh(args: argparse.Namespace) -> int:
-    from .webcam import PACKAGE, VERSION, install
+    from .webcam import PACKAGE, VERSION, install, installed
 
+    folder = installed()
+    if folder is not None and not args.tarball:
+        print(f"{PACKAGE} {VERSION} is already in {folder} (checked)")
+        return 0
     folder = install(Path(args.tarball) if args.tarball else None)
     print(f"{PACKAGE} {VERSION} is in {folder}: `avatarmav view RUN --webcam` serves it with the viewer")
     return 0
@@ -402,12 +402,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace OUT if avatarmav exported an avatar there")
 
     p = command("view", cmd_view, "open a trained avatar in the browser (served on this machine only)",
-                "Export RUN into a temporary folder, serve it on 127.0.0.1 and open the viewer in the default "
-                "browser: orbit, zoom and pan with the mouse or touch, expression sliders, a driving sequence to "
-                "play (--drive), live driving from the webcam (--webcam), a resolution choice and an fps readout. "
-                "Ctrl-C stops the server (docs/export-format.md).", VIEW_EXPORT)
+                "Export RUN in memory (nothing is written to disk), serve it on 127.0.0.1 (to its own page only) and "
+                "open the viewer in the default browser: orbit, zoom and pan with the mouse or touch, expression "
+                "sliders, a driving sequence to play (--drive), live driving from the webcam (--webcam), a resolution "
+                "choice and an fps readout. Ctrl-C stops the server (docs/export-format.md, docs/safety.md).",
+                VIEW_EXPORT)
     p.add_argument("run", metavar="RUN", help="run folder of a trained avatar")
-    p.add_argument("--port", type=int, default=0, metavar="N", help="port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--port", type=port_number, default=0, metavar="N", help="port on 127.0.0.1, 1 to 65535 (default: "
+                   "a free one)")
     p.add_argument("--no-browser", action="store_true", help="only serve it: print the address to open")
     p.add_argument("--webcam", action="store_true", help="drive the avatar from the webcam: serves mediapipe's face "
                    "mesh for the web beside the page (get it once with `avatarmav get-face-mesh`)")
@@ -415,7 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("get-face-mesh", cmd_get_face_mesh, "fetch mediapipe's face mesh for the web once (live driving)",
                 "Fetch the npm package @mediapipe/face_mesh (Apache-2.0, about 16 MB, its wasm and model inside) "
                 "from the npm registry, check it against the registry's published sha512 and keep the files the "
-                "page loads in ~/.cache/avatarmav (or $AVATARMAV_FACE_MESH). `avatarmav view RUN --webcam` serves "
+                "page loads in ~/.cache/avatarmav (or $AVATARMAV_FACE_MESH: a new or empty folder, or one it made; "
+                "a folder of yours is refused, never emptied). `avatarmav view RUN --webcam` checks them and serves "
                 "them on 127.0.0.1; the page fetches nothing from anywhere else.")
     p.add_argument("--from", dest="tarball", metavar="FILE.tgz", help="install from the package's tarball instead "
                    "(`npm pack @mediapipe/face_mesh@VERSION` on a machine with network)")
@@ -446,10 +449,19 @@ def _error(message: str) -> int:
     return EXIT_USER_ERROR
 
 
+def _require_utf8_arguments(args: argparse.Namespace) -> None:
+    """Every name given on the command line valid UTF-8 (fileio.require_utf8_name), before anything is made."""
+    for value in vars(args).values():
+        for item in value if isinstance(value, list) else [value]:
+            if isinstance(item, (str, Path)):
+                require_utf8_name(item)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     keep_freed_memory()
     try:
+        _require_utf8_arguments(args)
         return args.func(args)
     except AvatarMavError as exc:
         print(f"avatarmav: error: {exc}", file=sys.stderr)

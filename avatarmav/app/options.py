@@ -41,6 +41,17 @@ def positive_float(text: str) -> float:
     return value
 
 
+def port_number(text: str) -> int:
+    """A TCP port for a server: 1 to 65535, or 0 (the system picks a free one)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port from 1 to 65535 (or 0: a free one), got {text}")
+    return value
+
+
 PARSERS = {int: int, float: finite_float, str: str, Path: Path}  # a scalar field's flag value
 
 

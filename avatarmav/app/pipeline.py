@@ -27,7 +27,15 @@ from ..capture.preprocess import PreprocessConfig
 from ..capture.talking import TalkingConfig, write_talking_video
 from ..core.dataset import DEFAULT_EVAL_FRACTION
 from ..core.errors import AvatarMavError, OutputError
-from ..core.fileio import check_output_folder, folder_kind, mark_folder, read_json, remove_owned_folder, write_json
+from ..core.fileio import (
+    check_output_folder,
+    check_tree,
+    folder_kind,
+    mark_folder,
+    read_json,
+    remove_owned_folder,
+    write_json,
+)
 from ..core.resources import AUTO_DEVICE, resolve_device
 from ..core.validation import ImageSide, PositiveFloat, PositiveInt, Seed, config, differences
 from ..core.video import check_video_file
@@ -104,8 +112,10 @@ class Pipeline:
                 remove_owned_folder(self.out, PIPELINE_FOLDER, inputs)
             elif folder_kind(self.out) != PIPELINE_FOLDER.name:
                 raise OutputError(f"{self.out} exists and was not made by avatarmav run or demo: choose a new folder")
-            elif path.exists():
-                return self._continue(path)
+            else:
+                check_tree(self.out, OutputError)  # written into again: nothing in it may lead outside it
+                if path.exists():
+                    return self._continue(path)
         # else a pipeline's folder that stopped before its first record: start it there
         if self.out.is_symlink() or not self.out.is_dir() or not any(self.out.iterdir()):
             check_output_folder(self.out, PIPELINE_FOLDER, overwrite=None)

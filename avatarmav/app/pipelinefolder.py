@@ -22,7 +22,7 @@ from typing_extensions import TypedDict
 from ..avatar.runfolder import REPORT_FILE, RUN_FOLDER
 from ..core.dataset import DATASET_FOLDER
 from ..core.errors import AvatarMavError
-from ..core.fileio import FolderKind, read_file
+from ..core.fileio import FolderKind, folder_kind, read_file
 from ..core.validation import STRICT, NonNegativeFloat, parse_json
 
 STATE_FILE = "pipeline.json"
@@ -53,8 +53,10 @@ def read_state(path: Path) -> dict:
 
 
 def stage_timings(run_dir: Path) -> dict[str, float] | None:
-    """Seconds per stage of the pipeline that made ``run_dir``, or None when no pipeline did."""
-    path = Path(run_dir).resolve().parent / STATE_FILE
-    if Path(run_dir).name != RUN_DIR or not path.exists():
+    """Seconds per stage of the pipeline that made ``run_dir``, or None when no pipeline did (the folder above
+    it holds no pipeline's marker)."""
+    out = Path(run_dir).resolve().parent
+    if Path(run_dir).name != RUN_DIR or folder_kind(out) != PIPELINE_FOLDER.name or not (out / STATE_FILE).exists():
         return None
+    path = out / STATE_FILE
     return {name: record["seconds"] for name, record in read_state(path)["stages"].items()}

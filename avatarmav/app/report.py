@@ -17,6 +17,7 @@ import csv
 import html
 import io
 import json
+import os
 from pathlib import Path
 from urllib.parse import quote
 
@@ -35,10 +36,12 @@ from ..avatar.runfolder import (
     SUMMARY_FILE,
     load_run_config,
     read_metrics,
+    run_dataset_folder,
 )
 from ..core.dataset import CONTACT_SHEET_FILE, OVERLAY_FILE, PREPROCESS_REPORT_FILE, TrackedDataset, load_dataset
-from ..core.errors import AvatarMavError, DatasetError, RunError, VideoError
-from ..core.fileio import atomic_path, check_output_file, read_file
+from ..core.errors import AvatarMavError, DatasetError, RunError
+from ..core.fileio import atomic_path, check_output_file, file_sha256, open_regular, read_file
+from ..core.resources import format_bytes
 from ..core.validation import STRICT, parse_json
 from ..use.fidelity import FIELDS as FIDELITY_FIELDS
 from .pipelinefolder import stage_timings
@@ -118,10 +121,13 @@ class RenderEntry(TypedDict):
     fidelity: NotRequired[DrivenFidelity]  # how the render's eyes and mouth follow the driver's
 
 
+MAX_EMBEDDED_BYTES = 1 << 28  # an image or a video the page embeds; beyond, it is listed as too large
+
+
 def read_part(path: Path, kind, problems: list[str]):
     """The JSON in ``path`` once checked as ``kind``; None when it is absent, or damaged (then named in
     ``problems``)."""
-    if not path.exists():
+    if not (path.exists() or path.is_symlink()):
         return None
     try:
         data = read_file(path, AvatarMavError, max_bytes=1 << 26)
@@ -132,22 +138,37 @@ def read_part(path: Path, kind, problems: list[str]):
     return json.loads(data)  # all of it, for the page's embedded data
 
 
-def _existing(path: Path) -> str | None:
-    return str(path) if path.exists() else None
+def _embedded(path: Path | None, problems: list[str]) -> str | None:
+    """``path`` as a string when it is there to embed (a regular file within MAX_EMBEDDED_BYTES); a problem
+    named in ``problems`` otherwise (absent: nothing)."""
+    if path is None or not (path.exists() or path.is_symlink()):
+        return None
+    try:
+        with open_regular(path, AvatarMavError) as file:
+            size = os.fstat(file.fileno()).st_size
+    except AvatarMavError as exc:
+        problems.append(f"not shown: {exc}")
+        return None
+    if size > MAX_EMBEDDED_BYTES:
+        problems.append(f"not shown: {path} is larger than {format_bytes(MAX_EMBEDDED_BYTES)}")
+        return None
+    return str(path)
 
 
 def _frame_columns(path: Path, problems: list[str]) -> dict[str, list[float | None]]:
     """The numeric columns of ``eval/frames.csv``: ``psnr`` (every frame) and the fidelity measures (None
     where a frame lacks one); {} when the file is absent or damaged (then named in ``problems``)."""
-    if not path.exists():
+    if not (path.exists() or path.is_symlink()):
         return {}
     try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
+        rows = list(csv.DictReader(io.StringIO(read_file(path, AvatarMavError, max_bytes=1 << 26).decode("utf-8"))))
         columns = {"psnr": [float(row["psnr"]) for row in rows]}
         for name in FIDELITY_FIELDS:
             columns[name] = [float(row[name]) if row.get(name) else None for row in rows]
-    except (OSError, KeyError, TypeError, ValueError, UnicodeDecodeError, csv.Error):
+    except AvatarMavError as exc:
+        problems.append(str(exc))
+        return {}
+    except (KeyError, TypeError, ValueError, UnicodeDecodeError, csv.Error):
         problems.append(f"{path} is damaged: its columns cannot be read as numbers")
         return {}
     if not all(np.isfinite([v for values in columns.values() for v in values if v is not None])):
@@ -157,19 +178,25 @@ def _frame_columns(path: Path, problems: list[str]) -> dict[str, list[float | No
 
 
 def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray]:
-    """The original video frames behind dataset frames ``picks``, or [] when the video is not readable."""
+    """The original video frames behind dataset frames ``picks``, or [] when the video is not readable, or not
+    the one that made the dataset: ``dataset.json`` names it by a path, which only the SHA-256 it records of the
+    video's content binds to that video."""
     from ..core.video import read_frames
 
     source = dataset.extra.get("source")
-    frames = source.get("frames") if isinstance(source, dict) else None
-    if not (source.get("kind") == "video" and isinstance(source.get("video"), str) and Path(source["video"]).exists()
+    if not isinstance(source, dict):
+        return []
+    frames, video, digest = source.get("frames"), source.get("video"), source.get("sha256")
+    if not (source.get("kind") == "video" and isinstance(video, str) and isinstance(digest, str)
             and isinstance(frames, list) and len(frames) == dataset.num_frames
             and all(isinstance(f, int) and not isinstance(f, bool) and f >= 0 for f in frames)):
         return []
-    wanted = {frames[i] for i in picks}
     try:
-        return [rgb for index, rgb in read_frames(Path(source["video"]), 0, max(wanted) + 1) if index in wanted]
-    except VideoError:
+        if not Path(video).is_file() or file_sha256(Path(video), follow=True) != digest:
+            return []
+        wanted = {frames[i] for i in picks}
+        return [rgb for index, rgb in read_frames(Path(video), 0, max(wanted) + 1) if index in wanted]
+    except (AvatarMavError, OSError, ValueError):
         return []
 
 
@@ -178,23 +205,33 @@ def gather(run_dir: Path) -> dict:
     a damaged config or metrics file; other damaged files are listed under ``problems``."""
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
-    data_dir = Path(config.dataset)
     metrics = read_metrics(run_dir)
     eval_dir = run_dir / EVAL_DIR
     renders = run_dir / RENDERS_DIR
     problems: list[str] = []
+    try:
+        data_dir = run_dataset_folder(run_dir, config)
+    except AvatarMavError as exc:
+        data_dir = None
+        problems.append(str(exc))
     index = read_part(renders / RENDER_INDEX, dict[str, RenderEntry], problems) or {}
-    videos = [{"file": str(p), "caption": index.get(p.name, {}).get("caption", p.stem),
+    videos = [{"file": file, "caption": index.get(p.name, {}).get("caption", p.stem),
                "ms_per_frame": index.get(p.name, {}).get("ms_per_frame"),
-               "fidelity": index.get(p.name, {}).get("fidelity")} for p in sorted(renders.glob("*.mp4"))]
+               "fidelity": index.get(p.name, {}).get("fidelity")}
+              for p in sorted(renders.glob("*.mp4")) if (file := _embedded(p, problems))]
     try:
         stages = stage_timings(run_dir)
     except AvatarMavError as exc:
         stages = None
         problems.append(str(exc))
+
+    def dataset_file(name: str) -> Path | None:
+        return None if data_dir is None else data_dir / name
+
     return {
         "run": str(run_dir.resolve()),
-        "dataset": str(data_dir),
+        "dataset": config.dataset if data_dir is None else str(data_dir),
+        "dataset_bound": data_dir is not None,
         "config": config.to_json(),
         "training": {
             "steps": metrics[-1]["step"] if metrics else 0,
@@ -205,10 +242,10 @@ def gather(run_dir: Path) -> dict:
         },
         "eval": read_part(eval_dir / SUMMARY_FILE, EvalSummary, problems),
         "eval_frames": _frame_columns(eval_dir / FRAMES_FILE, problems),
-        "comparison": _existing(eval_dir / COMPARISON_FILE),
-        "preprocess": read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
-        "contact_sheet": _existing(data_dir / CONTACT_SHEET_FILE),
-        "overlay": _existing(data_dir / OVERLAY_FILE),
+        "comparison": _embedded(eval_dir / COMPARISON_FILE, problems),
+        "preprocess": data_dir and read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
+        "contact_sheet": _embedded(dataset_file(CONTACT_SHEET_FILE), problems),
+        "overlay": _embedded(dataset_file(OVERLAY_FILE), problems),
         "videos": videos,
         "stages": stages,
         "problems": problems,
@@ -231,12 +268,16 @@ def _image_uri(rgb: np.ndarray, height: int | None = None, fmt: str = "JPEG") ->
     return _data_uri(buffer.getvalue(), f"image/{fmt.lower()}")
 
 
+def _file_bytes(path: str) -> bytes:
+    return read_file(Path(path), AvatarMavError, max_bytes=MAX_EMBEDDED_BYTES)
+
+
 def _file_img(path: str, alt: str) -> str:
-    return f'<img alt="{html.escape(alt)}" src="{_data_uri(Path(path).read_bytes(), "image/png")}">'
+    return f'<img alt="{html.escape(alt)}" src="{_data_uri(_file_bytes(path), "image/png")}">'
 
 
 def _video(path: str, caption: str) -> str:
-    uri = _data_uri(Path(path).read_bytes(), "video/mp4")
+    uri = _data_uri(_file_bytes(path), "video/mp4")
     return (f'<figure><video controls loop muted autoplay playsinline src="{uri}"></video>'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
@@ -301,6 +342,8 @@ def _svg(fig) -> str:
 
 
 def _stills_section(data: dict) -> str:
+    if not data["dataset_bound"]:
+        return MISSING.format(html.escape(f"the run's dataset {data['dataset']} is not shown: see above"))
     try:
         dataset = load_dataset(Path(data["dataset"]), progress=False)
     except DatasetError as exc:

@@ -28,9 +28,19 @@ import torch
 from pydantic import with_config
 from typing_extensions import NotRequired, TypedDict
 
-from ..core.dataset import TrackedDataset, load_dataset
+from ..core.dataset import DATASET_FILE, TrackedDataset, fingerprint, load_dataset
 from ..core.errors import DatasetError, RunError
-from ..core.fileio import FolderKind, atomic_path, first_line, load_tensors, mark_folder, read_file, write_json
+from ..core.fileio import (
+    FolderKind,
+    append_line,
+    atomic_path,
+    check_tree,
+    load_tensors,
+    mark_folder,
+    one_line,
+    read_file,
+    write_json,
+)
 from ..core.validation import STRICT, NonNegativeFloat, PositiveInt, differences, parse_json
 from .model import AvatarField
 from .model.occupancy import OccupancyGrid
@@ -80,8 +90,7 @@ def save_checkpoint(run_dir: Path, state: dict) -> None:
 
 def append_metrics(run_dir: Path, record: dict) -> None:
     """Add one :class:`MetricsRecord` line to ``metrics.jsonl``."""
-    with open(Path(run_dir) / METRICS_FILE, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    append_line(Path(run_dir) / METRICS_FILE, json.dumps(record))
 
 
 def rewrite_metrics(run_dir: Path, records: list[dict]) -> None:
@@ -136,6 +145,7 @@ def load_run_config(run_dir: Path) -> RunConfig:
     path = run_dir / CONFIG_FILE
     if not path.exists():
         raise RunError(f"{run_dir} is not a run folder ({CONFIG_FILE} is missing)")
+    check_tree(run_dir, RunError)  # a shared run folder: nothing in it leads outside it
     return RunConfig.from_json(read_file(path, RunError, max_bytes=1 << 20), str(path))
 
 
@@ -214,26 +224,40 @@ def load_model_state(model: AvatarField, grid: OccupancyGrid, state: dict) -> No
         known = grid.state_dict().keys()
         grid.load_state_dict({k: v for k, v in grid_state.items() if k in known}, strict=False)
     except RuntimeError as exc:  # shapes that do not fit: PyTorch names them on the lines after the first
-        detail = next((line.strip() for line in str(exc).splitlines() if "mismatch" in line), first_line(exc))
+        detail = next((line.strip() for line in str(exc).splitlines() if "mismatch" in line), one_line(exc))
         raise RunError(f"the checkpoint does not fit the model: {detail[:200]}") from None
     if result.missing_keys or result.unexpected_keys:
         raise RunError(f"the checkpoint does not fit the model: missing {result.missing_keys}, unexpected "
                        f"{result.unexpected_keys}")
 
 
+def run_dataset_folder(run_dir: Path, config: RunConfig) -> Path:
+    """The folder of the dataset a run was made from, once its ``dataset.json`` is known to be the one the run
+    recorded. A run names its dataset by a path outside the run folder, which a shared ``config.json`` could
+    point anywhere: the fingerprint binds it to the very dataset it was trained on."""
+    path, config_file = Path(config.dataset), Path(run_dir) / CONFIG_FILE
+    if config.dataset_fingerprint is None:
+        raise RunError(f"{config_file} names its dataset without the fingerprint runs record since 2026-12-15: a run "
+                       "folder made before could name any folder as its dataset; train it again")
+    if not path.is_dir():
+        raise RunError(f"the run's dataset {path} is missing (moved or deleted?): {config_file} names it")
+    check_tree(path, RunError)
+    if fingerprint(read_file(path / DATASET_FILE, RunError)) != config.dataset_fingerprint:
+        raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it (its {path.name}/"
+                       f"{DATASET_FILE} differs), or is not the run's: train a new run on it")
+    return path
+
+
 def load_run_dataset(run_dir: Path, config: RunConfig, progress: bool = True) -> TrackedDataset:
-    """The dataset a run was made from, checked against the run: its fingerprint and expression size."""
-    path = Path(config.dataset)
-    if not path.exists():
-        raise RunError(f"the run's dataset {path} is missing (moved or deleted?): {Path(run_dir) / CONFIG_FILE} "
-                       "names it")
+    """The dataset a run was made from (:func:`run_dataset_folder`), checked against the run: its fingerprint
+    and expression size."""
+    path = run_dataset_folder(run_dir, config)
     try:
         dataset = load_dataset(path, progress=progress)
     except DatasetError as exc:
         raise RunError(f"cannot load the dataset of run {run_dir}: {exc}") from None
-    if config.dataset_fingerprint is not None and dataset.fingerprint != config.dataset_fingerprint:
-        raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it (its {path.name}/"
-                       "dataset.json differs): train a new run on it")
+    if dataset.fingerprint != config.dataset_fingerprint:  # changed while it was read
+        raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it: train a new run on it")
     check_expression_dim(dataset, config)
     return dataset
 

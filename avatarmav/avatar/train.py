@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from ..core.dataset import TrackedDataset, load_dataset
 from ..core.errors import DatasetError, RunError
-from ..core.fileio import atomic_path, check_output_folder, first_line
+from ..core.fileio import atomic_path, check_output_folder, one_line
 from ..core.geometry import pixel_grid
 from ..core.metrics import mse, psnr, spread
 from ..core.resources import CpuShare, require_memory, require_space
@@ -427,7 +427,7 @@ class Trainer:
             torch.set_rng_state(state["torch_rng"])
         except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
             raise RunError(f"{self.run_dir / CHECKPOINT_FILE} does not fit this run's model and optimiser: "
-                           f"{first_line(exc)}") from None
+                           f"{one_line(exc)}") from None
         self._check_optimizer_state()
         self.step, self.train_seconds = state["step"], float(state["train_seconds"])
         self.saved_step, self._pending = self.step, state.get("pending_log")

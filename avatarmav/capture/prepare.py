@@ -36,7 +36,7 @@ from ..core.dataset import (
     focus_boxes,
 )
 from ..core.errors import PreprocessError
-from ..core.fileio import atomic_folder, check_output_folder, write_json
+from ..core.fileio import atomic_folder, check_output_folder, file_sha256, write_json
 from ..core.geometry import project
 from ..core.resources import require_memory, require_space
 from ..core.validation import Fraction, config
@@ -149,8 +149,8 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         bbox_max=torch.from_numpy(bbox_max).float(),
         eval_fraction=cfg.eval_fraction,
         fps=info.fps / image_cfg.stride,
-        extra={"source": {"kind": "video", "video": str(video.resolve()), "frames": kept_index,
-                          "crop": crop.as_dict()}},
+        extra={"source": {"kind": "video", "video": str(video.resolve()), "sha256": file_sha256(video, follow=True),
+                          "frames": kept_index, "crop": crop.as_dict()}},
         focus_boxes=torch.from_numpy(focus_boxes(np.stack(landmarks), image_cfg.size, image_cfg.size)),
     )
     errors = tracked.reprojection_px

@@ -8,6 +8,7 @@ into one ``uint8`` tensor; resized copies for other training resolutions are mad
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 from collections.abc import Iterable
@@ -23,8 +24,8 @@ from tqdm import tqdm
 
 from .errors import DatasetError
 from .facemesh import EYES, LOWER_OUTER_LIP, UPPER_OUTER_LIP
-from .fileio import FolderKind, atomic_folder, read_file, write_json
-from .geometry import HeadPose, Intrinsics
+from .fileio import FolderKind, atomic_folder, check_tree, read_file, write_json
+from .geometry import HeadPose, Intrinsics, is_rotation
 from .resources import require_memory
 
 FORMAT_NAME = "avatarmav-tracked-dataset"
@@ -228,7 +229,8 @@ def _read_meta(root: Path) -> tuple[dict, bytes]:
     _require(root.exists(), f"dataset folder {root} does not exist")
     _require(root.is_dir(), f"{root} is not a folder (a dataset is a folder with {DATASET_FILE})")
     meta_path = root / DATASET_FILE
-    _require(meta_path.exists(), f"{meta_path} is missing: {root} is not a tracked dataset")
+    _require(meta_path.exists() or meta_path.is_symlink(), f"{meta_path} is missing: {root} is not a tracked dataset")
+    check_tree(root, DatasetError)  # a shared dataset: nothing in it leads outside it
     data = read_file(meta_path, DatasetError)
     try:
         meta = json.loads(data.decode("utf-8"))
@@ -277,10 +279,7 @@ def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
             _require(key in fr, f"{where}: field '{key}' is missing")
         _check_image_name(fr["image"], where)
         r = _number_array(fr["rotation"], (3, 3), f"{where}: rotation")
-        _require(
-            np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0,
-            f"{where}: rotation is not a rotation matrix (orthonormal, determinant +1)",
-        )
+        _require(is_rotation(r), f"{where}: rotation is not a rotation matrix (orthonormal, determinant +1)")
         rot.append(r)
         t = _number_array(fr["translation"], (3,), f"{where}: translation", POSE_LIMIT)
         _require(t[2] > 0, f"{where}: translation z is {t[2]:g}: the head must be in front of the camera (z > 0)")
@@ -362,10 +361,10 @@ def _parse_meta(meta: dict, root: Path) -> _Meta:
 
 def _decode_frame(root: Path, name: str, index: int, width: int, height: int) -> np.ndarray:
     path = root / name
-    _require(path.is_file(), f"frame {index}: image file {path} is missing")
-    _require(path.resolve().is_relative_to(root.resolve()), f"frame {index}: image {path} lies outside the dataset")
+    # A PNG of the frame's size is at most its raw pixels and a little more (zlib's worst case, the chunks).
+    data = read_file(path, DatasetError, f"frame {index}: image file {path}", max_bytes=2 * width * height * 4 + (1 << 16))
     try:
-        with Image.open(path) as img:
+        with Image.open(io.BytesIO(data)) as img:
             # The header's size first: a file that would decode to something else is not decoded at all.
             _require(img.size == (width, height),
                      f"frame {index}: image {path} is {img.size[0]}x{img.size[1]}, the dataset says {width}x{height}")

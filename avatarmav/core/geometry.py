@@ -7,10 +7,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 # A frontal, upright head: canonical y up -> camera -y, canonical z (out of the face) -> camera -z.
 FRONTAL_ROTATION = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
+
+
+ROTATION_TOLERANCE = 1e-4  # of R R^T against the identity: what float32 poses keep after a round trip
+
+
+def is_rotation(matrix: np.ndarray) -> bool:
+    """Whether a ``(3, 3)`` matrix is a rotation: orthonormal (within :data:`ROTATION_TOLERANCE`), determinant
+    +1."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    return (matrix.shape == (3, 3) and bool(np.isfinite(matrix).all())
+            and np.allclose(matrix @ matrix.T, np.eye(3), atol=ROTATION_TOLERANCE) and np.linalg.det(matrix) > 0)
 
 
 @dataclass(frozen=True)

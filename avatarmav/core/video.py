@@ -25,7 +25,7 @@ import av
 import numpy as np
 
 from .errors import VideoError
-from .fileio import atomic_path
+from .fileio import atomic_path, require_utf8_name
 
 # Codecs tried in order for writing: H.264 when this PyAV build has it, else the always-built-in MPEG-4 part 2.
 _WRITE_CODECS = ("libx264", "mpeg4")
@@ -83,11 +83,15 @@ def apply_rotation(rgb: np.ndarray, rotation: int) -> np.ndarray:
 
 
 def check_video_file(path: Path) -> None:
-    """Reject what cannot be a video before handing it to FFmpeg, whose messages are cryptic."""
+    """Reject what cannot be a video before handing it to FFmpeg, whose messages are cryptic: a name that is not
+    UTF-8 (it goes into JSON and HTML), a missing file, a folder, a pipe or device, an empty file."""
+    require_utf8_name(path, VideoError)
     if not path.exists():
         raise VideoError(f"video {path} does not exist")
     if path.is_dir():
         raise VideoError(f"{path} is a folder, not a video file")
+    if not path.is_file():
+        raise VideoError(f"{path} is not a regular file (a pipe or a device): give the video file itself")
     if path.stat().st_size == 0:
         raise VideoError(f"video {path} is empty (0 bytes)")
 

@@ -11,8 +11,10 @@ the tests measure what the quantisation costs and hold the page to the same imag
 from __future__ import annotations
 
 import base64
+import hashlib
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,19 +28,21 @@ from ..avatar.model import AvatarField, ModelConfig
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.runfolder import load_run_config
 from ..capture.tracking import STABLE_LANDMARKS, FaceModel
+from ..core.dataset import BOX_LIMIT, CAMERA_LIMIT, EXPRESSION_LIMIT, MAX_SIDE, POSE_LIMIT
 from ..core.errors import AvatarMavError, OutputError
 from ..core.facemesh import EYE_CORNERS, INNER_LIP_PAIRS, IRIS_CENTRES, LID_PAIRS, MOUTH_CORNERS, N_LANDMARKS
 from ..core.fileio import (
     FolderKind,
+    atomic_folder,
     atomic_path,
     check_output_file,
     check_output_folder,
-    mark_folder,
+    check_tree,
+    open_regular,
     read_file,
-    write_json,
 )
-from ..core.geometry import HeadPose, Intrinsics
-from ..core.resources import AUTO_DEVICE
+from ..core.geometry import HeadPose, Intrinsics, is_rotation
+from ..core.resources import AUTO_DEVICE, require_memory
 from ..core.validation import PositiveInt, config, parse_json
 from .reenact import SIGNAL_STEP, TRANSFER_STEPS, Avatar, DrivingSequence, TransferTarget, driving_sequence
 
@@ -48,12 +52,14 @@ SCRIPTS = ("viewer.js", "live.js")  # the viewer's scripts (use/web/)
 PAGE_FILES = ("index.html", *SCRIPTS)  # the viewer, copied beside the avatar
 WEB = Path(__file__).parent / "web"
 FORMAT = "avatarmav-export"
-VERSION = 1
+VERSION = 2  # 2: the manifest holds avatar.bin's SHA-256
 EXPORT_FOLDER = FolderKind("export", (MANIFEST_FILE, TENSORS_FILE, *PAGE_FILES))
 # Motion models the page draws: the two presets' (paper: concat, cpu: sum). The ablations are refused.
 EXPORTABLE_MOTIONS = ("sum", "concat")
 GRIDS = ("appearance", "motion.basis", "motion.mean")  # quantised; every other tensor of the field is float32
+MASKS = ("occupancy.occupied", "occupancy.appearance")  # booleans, as bits
 MAX_TENSORS_BYTES = 1 << 30  # an export that claims more is not an avatar of this tool
+MAX_MANIFEST_BYTES = 1 << 22
 
 
 class ExportError(AvatarMavError):
@@ -96,23 +102,37 @@ class TensorEntry:
 
 @config
 class Camera:
-    """The dataset's pinhole camera at the run's final training width (pixels, OpenCV convention)."""
+    """The dataset's pinhole camera at the run's final training width (pixels, OpenCV convention), its
+    principal point within the image (the page sizes its canvas by it: a head crop's camera, not any)."""
 
-    fx: float
-    fy: float
+    fx: Annotated[float, Field(gt=0, le=CAMERA_LIMIT)]
+    fy: Annotated[float, Field(gt=0, le=CAMERA_LIMIT)]
     cx: float
     cy: float
-    width: PositiveInt
-    height: PositiveInt
+    width: Annotated[int, Field(ge=1, le=MAX_SIDE)]
+    height: Annotated[int, Field(ge=1, le=MAX_SIDE)]
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
+            raise ValueError(f"the principal point ({self.cx:g}, {self.cy:g}) lies outside the {self.width}x"
+                             f"{self.height} image")
 
 
 @config
 class Pose:
-    """The avatar's mean head pose (canonical -> camera, docs/conventions.md)."""
+    """The avatar's mean head pose (canonical -> camera, docs/conventions.md): a rotation, the head in front of
+    the camera, within the magnitudes a dataset may hold (core/dataset.py)."""
 
     rotation: Annotated[list[Floats3], Field(min_length=3, max_length=3)]
     translation: Floats3
-    scale: Annotated[float, Field(gt=0)]
+    scale: Annotated[float, Field(gt=0, le=POSE_LIMIT)]
+
+    def __post_init__(self) -> None:
+        if not is_rotation(np.array(self.rotation)):
+            raise ValueError("the rotation is not a rotation matrix (orthonormal, determinant +1)")
+        if not (0 < self.translation[2] and max(map(abs, self.translation)) <= POSE_LIMIT):
+            raise ValueError(f"the translation {self.translation} does not put the head in front of the camera "
+                             f"(z > 0), within {POSE_LIMIT:g}")
 
 
 @config
@@ -152,7 +172,7 @@ class Manifest:
     """``avatar.json``."""
 
     format: Literal["avatarmav-export"]
-    version: Literal[1]
+    version: Literal[2]
     model: ModelConfig
     bbox_min: Floats3
     bbox_max: Floats3
@@ -162,8 +182,15 @@ class Manifest:
     fps: Annotated[float, Field(gt=0, le=1000)]
     occupancy_active: bool
     tensors: dict[str, TensorEntry]
+    tensors_sha256: Annotated[str, Field(pattern="^[0-9a-f]{64}$")]  # of avatar.bin: the manifest's own file
     drive: DriveInfo | None = None  # with ``export --drive``
     face: FaceInfo | None = None  # when the avatar's dataset has a face model: live driving
+
+    def __post_init__(self) -> None:
+        low, high = np.array(self.bbox_min), np.array(self.bbox_max)
+        if not ((low < high).all() and np.abs([low, high]).max() <= BOX_LIMIT):
+            raise ValueError(f"the box {self.bbox_min} .. {self.bbox_max} is not a head's (min below max on every "
+                             f"axis, within {BOX_LIMIT:g})")
 
 
 # ---------------------------------------------------------------------------------------------- writing
@@ -172,25 +199,30 @@ def export_avatar(run_dir: Path, out: Path, cfg: ExportConfig = ExportConfig(), 
     """Write the export of a run into the folder ``out`` (or, with ``cfg.single_file``, the HTML file ``out``);
     returns ``bytes`` (of every file written), ``seconds`` and ``out``."""
     started = time.perf_counter()
-    motion = load_run_config(Path(run_dir)).model.motion
-    if motion not in EXPORTABLE_MOTIONS:
-        raise ExportError(f"the browser viewer draws the {' and '.join(EXPORTABLE_MOTIONS)} motion models (the "
-                          f"presets'); this run was trained with --motion {motion}, an ablation: train it with one "
-                          "of those to view it in a browser")
     if cfg.single_file:
         out = check_output_file(Path(out), ".html")
         if out.exists() and not overwrite:
             raise OutputError(f"{out} already exists (pass --overwrite to replace it)")
     else:
         check_output_folder(Path(out), EXPORT_FOLDER, overwrite=overwrite)
-    avatar = Avatar.load(Path(run_dir), cfg.device, progress=progress)
+    manifest, blob = run_export(Path(run_dir), cfg, progress)
+    size = write_single_file(Path(out), manifest, blob) if cfg.single_file else write_export(Path(out), manifest,
+                                                                                             blob, overwrite)
+    return {"bytes": size, "seconds": time.perf_counter() - started, "out": str(out)}
+
+
+def run_export(run_dir: Path, cfg: ExportConfig = ExportConfig(), progress: bool = True) -> tuple[Manifest, bytes]:
+    """The manifest and the tensors' bytes of a run's avatar (:func:`build_export`), in memory."""
+    motion = load_run_config(run_dir).model.motion
+    if motion not in EXPORTABLE_MOTIONS:
+        raise ExportError(f"the browser viewer draws the {' and '.join(EXPORTABLE_MOTIONS)} motion models (the "
+                          f"presets'); this run was trained with --motion {motion}, an ablation: train it with one "
+                          "of those to view it in a browser")
+    avatar = Avatar.load(run_dir, cfg.device, progress=progress)
     sequence = None if cfg.drive is None else driving_sequence(avatar, cfg.drive, cfg.drive_frames,
                                                                 cfg.drive_head_motion, progress=progress)
-    manifest, blob = build_export(avatar.field, avatar.grid, avatar.intrinsics(None), avatar.mean_pose,
-                                  avatar.samples, float(avatar.dataset.fps), cfg.grid_bits, sequence,
-                                  avatar.transfer_target())
-    size = (write_single_file if cfg.single_file else write_export)(Path(out), manifest, blob)
-    return {"bytes": size, "seconds": time.perf_counter() - started, "out": str(out)}
+    return build_export(avatar.field, avatar.grid, avatar.intrinsics(None), avatar.mean_pose, avatar.samples,
+                        float(avatar.dataset.fps), cfg.grid_bits, sequence, avatar.transfer_target())
 
 
 def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose: HeadPose, samples_per_ray: int,
@@ -210,24 +242,28 @@ def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose
         camera=Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height),
         mean_pose=Pose(pose.rotation.tolist(), pose.translation.tolist(), float(pose.scale)),
         samples_per_ray=samples_per_ray, fps=fps, occupancy_active=grid.active, tensors=tensors,
-        drive=drive and DriveInfo(len(drive.indices), drive.fps, drive.mode, drive.head_motion),
+        tensors_sha256=hashlib.sha256(blob).hexdigest(), drive=drive and DriveInfo(len(drive.indices), drive.fps, drive.mode, drive.head_motion),
         face=target and _face_info(target),
     )
     return manifest, blob
 
 
-def write_export(out: Path, manifest: Manifest, blob: bytes) -> int:
-    """The export as a folder (checked by the caller): the page, ``avatar.bin``, then ``avatar.json``; returns
-    the bytes written."""
-    out.mkdir(parents=True, exist_ok=True)
-    mark_folder(out, EXPORT_FOLDER)
-    for name in PAGE_FILES:
-        with atomic_path(out / name) as tmp:
-            tmp.write_bytes((WEB / name).read_bytes())
-    with atomic_path(out / TENSORS_FILE) as tmp:
-        tmp.write_bytes(blob)
-    write_json(out / MANIFEST_FILE, asdict(manifest))  # last: a folder without it is not an export yet
-    return sum((out / name).stat().st_size for name in (MANIFEST_FILE, TENSORS_FILE, *PAGE_FILES))
+def export_files(manifest: Manifest, blob: bytes) -> dict[str, bytes]:
+    """The files of an export folder by name: the page's, ``avatar.bin`` and ``avatar.json``."""
+    files = {name: (WEB / name).read_bytes() for name in PAGE_FILES}
+    files[TENSORS_FILE] = blob
+    files[MANIFEST_FILE] = (json.dumps(asdict(manifest), indent=2) + "\n").encode()
+    return files
+
+
+def write_export(out: Path, manifest: Manifest, blob: bytes, overwrite: bool = False) -> int:
+    """The export as a folder, which appears (or replaces one avatarmav exported, with ``overwrite``) only once
+    complete: never the new tensors beside the old manifest. Returns the bytes written."""
+    files = export_files(manifest, blob)
+    with atomic_folder(out, EXPORT_FOLDER, overwrite=overwrite) as tmp:
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+    return sum(map(len, files.values()))
 
 
 def write_single_file(out: Path, manifest: Manifest, blob: bytes) -> int:
@@ -338,21 +374,29 @@ class ExportedAvatar:
 
 
 def load_export(folder: Path) -> ExportedAvatar:
-    """Read and check an export (nothing in it runs code): the manifest's types and ranges, every tensor the
-    model needs with its shape, within ``avatar.bin`` and finite."""
+    """Read and check an export (nothing in it runs code, nothing is allocated before its size is known): the
+    manifest's types and ranges, ``avatar.bin`` the file it describes (its SHA-256), every tensor the model needs
+    with its shape and type, aligned, apart from the others, within the file and finite."""
     folder = Path(folder)
-    manifest = parse_json(Manifest, read_file(folder / MANIFEST_FILE, ExportError, max_bytes=1 << 22),
-                          str(folder / MANIFEST_FILE), ExportError)
+    manifest = _read_manifest(folder / MANIFEST_FILE)
+    check_tree(folder, ExportError)
     if manifest.model.motion not in EXPORTABLE_MOTIONS:
         raise ExportError(f"{folder}: motion {manifest.model.motion!r} is not one an export holds")
-    blob = read_file(folder / TENSORS_FILE, ExportError, max_bytes=MAX_TENSORS_BYTES)
-    field = AvatarField(manifest.model, torch.tensor(manifest.bbox_min), torch.tensor(manifest.bbox_max))
-    grid = OccupancyGrid(manifest.model.occupancy_resolution, field.bbox_min, field.bbox_max)
-    wanted = {name: tuple(like.shape) for name, like in _exported_tensors(field, grid).items()}
+    with torch.device("meta"):  # the shapes the model has, without its memory
+        wanted = {name: tuple(t.shape) for name, t in _exported_tensors(*_empty_model(manifest)).items()}
     wanted |= _extra_shapes(manifest)
     if set(manifest.tensors) != set(wanted):
         missing, extra = sorted(set(wanted) - set(manifest.tensors)), sorted(set(manifest.tensors) - set(wanted))
         raise ExportError(f"{folder / MANIFEST_FILE} does not fit its model: missing {missing}, unexpected {extra}")
+    with open_regular(folder / TENSORS_FILE, ExportError) as file:
+        require_memory(os.fstat(file.fileno()).st_size, f"reading {folder / TENSORS_FILE}", torch.device("cpu"))
+    blob = read_file(folder / TENSORS_FILE, ExportError, max_bytes=MAX_TENSORS_BYTES)
+    if hashlib.sha256(blob).hexdigest() != manifest.tensors_sha256:
+        raise ExportError(f"{folder / TENSORS_FILE} is not the file {MANIFEST_FILE} describes (its SHA-256 "
+                          "differs): a damaged or mixed export; export the avatar again")
+    _check_layout(manifest, wanted, len(blob), folder / TENSORS_FILE)
+    require_memory(4 * sum(map(math.prod, wanted.values())), f"the model of {folder}", torch.device("cpu"))
+    field, grid = _empty_model(manifest)
     state = {name: _unpack(name, manifest.tensors[name], blob, shape, folder) for name, shape in wanted.items()}
     grid.occupied.copy_(state.pop("occupancy.occupied"))
     grid.appearance.copy_(state.pop("occupancy.appearance"))
@@ -363,6 +407,7 @@ def load_export(folder: Path) -> ExportedAvatar:
     field.load_state_dict(state, strict=False)
     avatar = ExportedAvatar(manifest, field.eval(), grid)
     if manifest.drive:
+        _check_drive(extras, folder / TENSORS_FILE)
         avatar.drive_poses = [HeadPose(r, t, float(s)) for r, t, s in
                               zip(extras["drive.rotations"], extras["drive.translations"], extras["drive.scales"])]
         avatar.drive_expressions = extras["drive.expressions"]
@@ -373,14 +418,69 @@ def load_export(folder: Path) -> ExportedAvatar:
     return avatar
 
 
+def _read_manifest(path: Path) -> Manifest:
+    """``avatar.json``, checked; an export of another format version is named as such."""
+    data = read_file(path, ExportError, max_bytes=MAX_MANIFEST_BYTES)
+    try:
+        version = json.loads(data).get("version")
+    except (ValueError, RecursionError, AttributeError):
+        version = VERSION  # not JSON, or not an object: the parser below says which
+    if version != VERSION and isinstance(version, int) and not isinstance(version, bool):
+        raise ExportError(f"{path} is an export of format version {version}; this avatarmav reads version "
+                          f"{VERSION}: export the run again")
+    return parse_json(Manifest, data, str(path), ExportError)
+
+
+def _empty_model(manifest: Manifest) -> tuple[AvatarField, OccupancyGrid]:
+    """A field and an occupancy grid of the manifest's model, their values still to be loaded."""
+    field = AvatarField(manifest.model, torch.tensor(manifest.bbox_min), torch.tensor(manifest.bbox_max))
+    return field, OccupancyGrid(manifest.model.occupancy_resolution, field.bbox_min, field.bbox_max)
+
+
+def _stored_as(name: str) -> tuple[str, ...]:
+    """The types a tensor of ``name`` is stored as (build_export's _pack)."""
+    return ("uint8", "uint16") if name in GRIDS else ("bits",) if name in MASKS else ("float32",)
+
+
+def _check_layout(manifest: Manifest, wanted: dict[str, tuple[int, ...]], size: int, where: Path) -> None:
+    """Each tensor of ``wanted`` as the manifest places it: the model's shape, its type, its bytes 4-byte aligned,
+    within the file of ``size`` bytes and apart from every other tensor's."""
+    spans = []
+    for name, shape in wanted.items():
+        entry = manifest.tensors[name]
+        if tuple(entry.shape) != shape:
+            raise ExportError(f"{where}: {name} has shape {entry.shape}, the model's is {list(shape)}")
+        if entry.dtype not in _stored_as(name):
+            raise ExportError(f"{where}: {name} is stored as {entry.dtype}; an export stores it as "
+                              f"{' or '.join(_stored_as(name))}")
+        count = math.prod(shape)
+        sizes = {"float32": 4 * count, "uint8": count, "uint16": 2 * count, "bits": -(-count // 8)}
+        if entry.length != sizes[entry.dtype] or entry.offset % 4 or entry.offset + entry.length > size:
+            raise ExportError(f"{where}: {name} does not fit the file ({entry.length} bytes at {entry.offset} of "
+                              f"{size}, 4-byte aligned)")
+        spans.append((entry.offset, entry.offset + entry.length, name))
+    spans.sort()
+    for (_, end, first), (start, _, second) in zip(spans, spans[1:]):
+        if start < end:
+            raise ExportError(f"{where}: {first} and {second} overlap")
+
+
+def _check_drive(extras: dict[str, torch.Tensor], where: Path) -> None:
+    """The driving sequence's poses and expressions within what a dataset may hold (core/dataset.py)."""
+    rotations, translations = extras["drive.rotations"].double().numpy(), extras["drive.translations"]
+    if not all(is_rotation(r) for r in rotations):
+        raise ExportError(f"{where}: a pose of the driving sequence is not a rotation")
+    if not ((translations[:, 2] > 0).all() and translations.abs().max() <= POSE_LIMIT
+            and (extras["drive.scales"] > 0).all() and extras["drive.scales"].max() <= POSE_LIMIT):
+        raise ExportError(f"{where}: a pose of the driving sequence does not put the head in front of the camera")
+    if extras["drive.expressions"].abs().max() > EXPRESSION_LIMIT:
+        raise ExportError(f"{where}: an expression of the driving sequence is beyond {EXPRESSION_LIMIT:g}")
+
+
 def _unpack(name: str, entry: TensorEntry, blob: bytes, shape: tuple[int, ...], folder: Path) -> torch.Tensor:
+    """The tensor ``name`` of ``blob`` (its place checked by :func:`_check_layout`), finite."""
     where = f"{folder / TENSORS_FILE}: {name}"
-    if tuple(entry.shape) != shape:
-        raise ExportError(f"{where} has shape {entry.shape}, the model's is {list(shape)}")
     count = math.prod(shape)
-    sizes = {"float32": 4 * count, "uint8": count, "uint16": 2 * count, "bits": -(-count // 8)}
-    if entry.length != sizes[entry.dtype] or entry.offset + entry.length > len(blob):
-        raise ExportError(f"{where} does not fit the file ({entry.length} bytes at {entry.offset} of {len(blob)})")
     data = blob[entry.offset : entry.offset + entry.length]
     if entry.dtype == "bits":
         return torch.from_numpy(np.unpackbits(np.frombuffer(data, np.uint8))[:count].astype(bool)).view(shape)
@@ -398,6 +498,9 @@ def _dequantise(q: np.ndarray, entry: TensorEntry, shape: tuple[int, ...], where
         raise ExportError(f"{where}: a quantised tensor needs {shape[0]} low and high values")
     levels = 255 if entry.dtype == "uint8" else 65535
     low, high = torch.tensor(entry.low)[:, None], torch.tensor(entry.high)[:, None]
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all() and (low <= high).all()):
+        raise ExportError(f"{where}: a quantised tensor's low and high values must be finite numbers in float32, "
+                          "low at most high")
     rows = torch.from_numpy(q.astype(np.float32)).view(shape[0], -1)
     span = torch.where(high > low, high - low, torch.ones_like(high))
     return (low + rows * (span / levels)).view(shape)
