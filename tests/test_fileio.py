@@ -274,6 +274,24 @@ def test_atomic_folder_replaces_only_at_the_end_and_marks_the_folder(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary left beside it
 
 
+def test_a_replacement_that_fails_at_its_last_step_puts_the_old_folder_back(tmp_path, monkeypatch):
+    folder = owned(tmp_path / "out")
+    before = snapshot(folder)
+    replace = os.replace
+
+    def interrupted(source, target):
+        if Path(target) == folder:
+            raise KeyboardInterrupt  # Ctrl-C between the old folder's move aside and the new one's move in
+        return replace(source, target)
+
+    monkeypatch.setattr(os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_folder(folder, KIND, overwrite=True) as tmp:
+            (tmp / "data.json").write_text("new")
+    monkeypatch.undo()
+    assert snapshot(folder) == before and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
 def test_a_folder_that_cannot_be_written_is_found_before_any_work(locked_folder):
     with pytest.raises(OutputError, match=f"cannot write to {locked_folder}"):
         require_writable(locked_folder / "out")

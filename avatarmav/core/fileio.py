@@ -27,6 +27,7 @@ import json
 import os
 import pickle
 import re
+import secrets
 import shutil
 import stat
 import tempfile
@@ -497,9 +498,15 @@ def atomic_folder(path: Path, kind: FolderKind, overwrite: bool = False, inputs:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes owner-only folders; give the usual permissions
         check_output_folder(path, kind, overwrite, inputs)  # again now: files may have come since
         if path.is_dir() and any(path.iterdir()):
-            old = Path(tempfile.mkdtemp(prefix=_temporary_prefix(path), suffix=".partial", dir=path.parent))
-            os.replace(path, old)  # onto the empty temporary folder: a rename
-            os.replace(tmp, path)
+            # aside under a temporary's name (its marker goes with it): a kill from here on leaves a stale
+            # temporary the next write removes, never an empty folder or a half-replaced one
+            old = path.parent / f"{_temporary_prefix(path)}{secrets.token_hex(4)}.partial"
+            os.rename(path, old)
+            try:
+                os.replace(tmp, path)
+            except BaseException:
+                os.rename(old, path)  # the old folder back, whole
+                raise
             shutil.rmtree(old)
         else:
             if path.is_dir():
