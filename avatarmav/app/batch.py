@@ -59,7 +59,7 @@ from ..core.resources import OUT_OF_MEMORY, keep_freed_memory, usable_cores
 from ..core.validation import STRICT, NonNegativeFloat, NonNegativeInt, PositiveFloat, config, differences, parse_json
 from ..core.video import VIDEO_SUFFIXES, check_video_file
 from .pipeline import PipelineConfig, finished, run_pipeline
-from .pipelinefolder import PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state
+from .pipelinefolder import MAX_STATE_BYTES, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state
 from .report import EvalSummary, read_part, render_batch_html
 
 BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, LOGS_DIR = "batch.json", "summary.csv", "summary.json", "logs"
@@ -160,7 +160,8 @@ class BatchState(TypedDict):
 def read_batch_state(path: Path) -> dict:
     """The checked content of a ``batch.json``; AvatarMavError with one line when it is damaged or names a
     subject as what is not one folder name of OUT."""
-    state = parse_json(BatchState, read_file(path, AvatarMavError), str(path), AvatarMavError)
+    state = parse_json(BatchState, read_file(path, AvatarMavError, max_bytes=MAX_STATE_BYTES), str(path),
+                       AvatarMavError)
     reserved = sorted(set(state["subjects"]) & RESERVED)
     if reserved:
         raise AvatarMavError(f"{path} is not valid: subject {reserved[0]!r} is the name of one of the batch's files")
@@ -214,7 +215,7 @@ def open_batch(out: Path, cfg: BatchConfig, videos: list[Path], overwrite: bool)
     """Make OUT or continue the batch in it (:func:`plan_batch`, then :func:`write_batch`); returns the subjects
     (name -> video)."""
     subjects, known = plan_batch(out, cfg, videos, overwrite)
-    write_batch(out, cfg, subjects, {} if overwrite else known, overwrite)
+    write_batch(out, cfg, subjects, known, overwrite)
     return subjects
 
 
@@ -383,13 +384,15 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
     if not 0 < int(port) < 65536:
         raise AvatarMavError(f"--address {address}: the port must be 1 to 65535")
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as connection:
-            grpc = _answers_grpc(connection)
-    except socket.timeout:
-        grpc = False
+        connection = socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s)
     except OSError as exc:
         raise AvatarMavError(f"no Ray cluster answers at {address} ({exc.strerror or exc}): start one there with "
                              "`ray start --head`, or leave --address out for a local Ray") from None
+    with connection:
+        try:
+            grpc = _answers_grpc(connection)
+        except OSError:  # silent until the timeout, or the connection dropped: not a gRPC server
+            grpc = False
     if not grpc:
         raise AvatarMavError(f"what answers at {address} is not a Ray cluster (it does not speak gRPC, as Ray's head "
                              "does on its port, 6379 by default): check the address `ray start --head` printed")
@@ -490,15 +493,12 @@ def run_batch(inputs: list[Path], out: Path, cfg: BatchConfig = BatchConfig(), o
     if cfg.address:
         check_reachable(cfg.address)
     subjects, known = plan_batch(out, cfg, videos, overwrite)
-    known = {} if overwrite else known
     todo = [name for name in subjects if overwrite or not finished(out / name)]
     errors: dict[str, str] = {}
-    if todo:
-        with connected(cfg) as ray:
-            write_batch(out, cfg, subjects, known, overwrite)
+    with connected(cfg) if todo else contextlib.nullcontext() as ray:  # Ray first: a refusal leaves no OUT
+        write_batch(out, cfg, subjects, known, overwrite)
+        if todo:
             print(f"{len(subjects) - len(todo)} of {len(subjects)} subjects finished before; {len(todo)} to do "
                   f"(each subject's log: {out / LOGS_DIR})")
             errors = Scheduler(ray, cfg, out, subjects).run(todo, progress)
-    else:
-        write_batch(out, cfg, subjects, known, overwrite)
     return write_summary(out, [subject_row(out, name, video, errors.get(name)) for name, video in subjects.items()])

@@ -26,6 +26,7 @@ from ..core.fileio import FolderKind, folder_kind, read_file
 from ..core.validation import STRICT, NonNegativeFloat, parse_json
 
 STATE_FILE = "pipeline.json"
+MAX_STATE_BYTES = 1 << 24  # of pipeline.json and batch.json: settings and a record per stage or subject
 INPUT_VIDEO, DRIVER_VIDEO = "input.mp4", "driver.mp4"  # the demo's clips
 RUN_DIR, DATA_DIR, DRIVER_DIR = "run", "data", "driver"
 PIPELINE_FOLDER = (
@@ -49,7 +50,8 @@ class PipelineState(TypedDict):
 
 def read_state(path: Path) -> dict:
     """The checked content of a ``pipeline.json``; AvatarMavError with one line when it is damaged."""
-    return dict(parse_json(PipelineState, read_file(path, AvatarMavError), str(path), AvatarMavError))
+    data = read_file(path, AvatarMavError, max_bytes=MAX_STATE_BYTES)
+    return dict(parse_json(PipelineState, data, str(path), AvatarMavError))
 
 
 def stage_timings(run_dir: Path) -> dict[str, float] | None:

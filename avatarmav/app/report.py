@@ -127,7 +127,7 @@ MAX_EMBEDDED_BYTES = 1 << 28  # an image or a video the page embeds; beyond, it 
 def read_part(path: Path, kind, problems: list[str]):
     """The JSON in ``path`` once checked as ``kind``; None when it is absent, or damaged (then named in
     ``problems``)."""
-    if not (path.exists() or path.is_symlink()):
+    if not os.path.lexists(path):
         return None
     try:
         data = read_file(path, AvatarMavError, max_bytes=1 << 26)
@@ -141,7 +141,7 @@ def read_part(path: Path, kind, problems: list[str]):
 def _embedded(path: Path | None, problems: list[str]) -> str | None:
     """``path`` as a string when it is there to embed (a regular file within MAX_EMBEDDED_BYTES); a problem
     named in ``problems`` otherwise (absent: nothing)."""
-    if path is None or not (path.exists() or path.is_symlink()):
+    if path is None or not os.path.lexists(path):
         return None
     try:
         with open_regular(path, AvatarMavError) as file:
@@ -158,7 +158,7 @@ def _embedded(path: Path | None, problems: list[str]) -> str | None:
 def _frame_columns(path: Path, problems: list[str]) -> dict[str, list[float | None]]:
     """The numeric columns of ``eval/frames.csv``: ``psnr`` (every frame) and the fidelity measures (None
     where a frame lacks one); {} when the file is absent or damaged (then named in ``problems``)."""
-    if not (path.exists() or path.is_symlink()):
+    if not os.path.lexists(path):
         return {}
     try:
         rows = list(csv.DictReader(io.StringIO(read_file(path, AvatarMavError, max_bytes=1 << 26).decode("utf-8"))))
@@ -192,11 +192,11 @@ def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray
             and all(isinstance(f, int) and not isinstance(f, bool) and f >= 0 for f in frames)):
         return []
     try:
-        if not Path(video).is_file() or file_sha256(Path(video), follow=True) != digest:
+        if file_sha256(Path(video), follow=True) != digest:
             return []
         wanted = {frames[i] for i in picks}
         return [rgb for index, rgb in read_frames(Path(video), 0, max(wanted) + 1) if index in wanted]
-    except (AvatarMavError, OSError, ValueError):
+    except AvatarMavError:  # missing, not a file, not a readable video
         return []
 
 

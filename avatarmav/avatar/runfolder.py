@@ -231,33 +231,44 @@ def load_model_state(model: AvatarField, grid: OccupancyGrid, state: dict) -> No
                        f"{result.unexpected_keys}")
 
 
-def run_dataset_folder(run_dir: Path, config: RunConfig) -> Path:
-    """The folder of the dataset a run was made from, once its ``dataset.json`` is known to be the one the run
-    recorded. A run names its dataset by a path outside the run folder, which a shared ``config.json`` could
-    point anywhere: the fingerprint binds it to the very dataset it was trained on."""
+def _named_dataset(run_dir: Path, config: RunConfig) -> Path:
+    """The folder ``config.json`` names as the run's dataset, when the run recorded its fingerprint and it is
+    there. A run names its dataset by a path outside the run folder, which a shared ``config.json`` could point
+    anywhere: only the fingerprint binds it to the very dataset the run was trained on."""
     path, config_file = Path(config.dataset), Path(run_dir) / CONFIG_FILE
     if config.dataset_fingerprint is None:
         raise RunError(f"{config_file} names its dataset without the fingerprint runs record since 2026-12-15: a run "
                        "folder made before could name any folder as its dataset; train it again")
     if not path.is_dir():
         raise RunError(f"the run's dataset {path} is missing (moved or deleted?): {config_file} names it")
+    return path
+
+
+def _changed(path: Path, run_dir: Path) -> RunError:
+    return RunError(f"the dataset {path} has changed since run {run_dir} was made on it (its {path.name}/"
+                    f"{DATASET_FILE} differs), or is not the run's: train a new run on it")
+
+
+def run_dataset_folder(run_dir: Path, config: RunConfig) -> Path:
+    """The folder of the dataset a run was made from (:func:`_named_dataset`), once it holds no link
+    (fileio.check_tree) and its ``dataset.json`` has the run's fingerprint, without loading its frames."""
+    path = _named_dataset(run_dir, config)
     check_tree(path, RunError)
     if fingerprint(read_file(path / DATASET_FILE, RunError)) != config.dataset_fingerprint:
-        raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it (its {path.name}/"
-                       f"{DATASET_FILE} differs), or is not the run's: train a new run on it")
+        raise _changed(path, run_dir)
     return path
 
 
 def load_run_dataset(run_dir: Path, config: RunConfig, progress: bool = True) -> TrackedDataset:
-    """The dataset a run was made from (:func:`run_dataset_folder`), checked against the run: its fingerprint
-    and expression size."""
-    path = run_dataset_folder(run_dir, config)
+    """The dataset a run was made from (:func:`_named_dataset`, checked by its loader), bound to the run: its
+    fingerprint and expression size."""
+    path = _named_dataset(run_dir, config)
     try:
         dataset = load_dataset(path, progress=progress)
     except DatasetError as exc:
         raise RunError(f"cannot load the dataset of run {run_dir}: {exc}") from None
-    if dataset.fingerprint != config.dataset_fingerprint:  # changed while it was read
-        raise RunError(f"the dataset {path} has changed since run {run_dir} was made on it: train a new run on it")
+    if dataset.fingerprint != config.dataset_fingerprint:
+        raise _changed(path, run_dir)
     check_expression_dim(dataset, config)
     return dataset
 

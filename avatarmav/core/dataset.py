@@ -11,6 +11,7 @@ import hashlib
 import io
 import json
 import math
+import os
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -229,7 +230,7 @@ def _read_meta(root: Path) -> tuple[dict, bytes]:
     _require(root.exists(), f"dataset folder {root} does not exist")
     _require(root.is_dir(), f"{root} is not a folder (a dataset is a folder with {DATASET_FILE})")
     meta_path = root / DATASET_FILE
-    _require(meta_path.exists() or meta_path.is_symlink(), f"{meta_path} is missing: {root} is not a tracked dataset")
+    _require(os.path.lexists(meta_path), f"{meta_path} is missing: {root} is not a tracked dataset")
     check_tree(root, DatasetError)  # a shared dataset: nothing in it leads outside it
     data = read_file(meta_path, DatasetError)
     try:
@@ -362,7 +363,8 @@ def _parse_meta(meta: dict, root: Path) -> _Meta:
 def _decode_frame(root: Path, name: str, index: int, width: int, height: int) -> np.ndarray:
     path = root / name
     # A PNG of the frame's size is at most its raw pixels and a little more (zlib's worst case, the chunks).
-    data = read_file(path, DatasetError, f"frame {index}: image file {path}", max_bytes=2 * width * height * 4 + (1 << 16))
+    limit = 2 * width * height * 4 + (1 << 16)
+    data = read_file(path, DatasetError, f"frame {index}: image file {path}", max_bytes=limit)
     try:
         with Image.open(io.BytesIO(data)) as img:
             # The header's size first: a file that would decode to something else is not decoded at all.

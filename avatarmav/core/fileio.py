@@ -202,15 +202,22 @@ def open_regular(path: Path, error: type[AvatarMavError] = AvatarMavError, what:
         yield file
 
 
+LARGE_READ_BYTES = 1 << 26  # a read above this size is checked against the free memory first
+
+
 def read_file(path: Path, error: type[AvatarMavError] = AvatarMavError, what: str | None = None,
               max_bytes: int = 1 << 30, follow: bool = False) -> bytes:
     """The bytes of the regular file ``path`` (:func:`open_regular`). ``error`` with one line (naming ``what``,
-    default the path) when it is missing, not such a file, unreadable or larger than ``max_bytes``."""
+    default the path) when it is missing, not such a file, unreadable or larger than ``max_bytes``; a
+    ResourceError when it does not fit in the free memory."""
     what = what or str(path)
     try:
         with open_regular(path, error, what, follow) as file:
-            if os.fstat(file.fileno()).st_size > max_bytes:
+            size = os.fstat(file.fileno()).st_size
+            if size > max_bytes:
                 raise error(f"{what} is larger than {format_bytes(max_bytes)}: not a file avatarmav wrote")
+            if size > LARGE_READ_BYTES:
+                require_memory(size, f"reading {what}", torch.device("cpu"))
             data = file.read(max_bytes + 1)
     except OSError as exc:
         raise error(f"cannot read {what}: {exc.strerror or exc}") from None

@@ -14,7 +14,6 @@ import base64
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -38,7 +37,6 @@ from ..core.fileio import (
     check_output_file,
     check_output_folder,
     check_tree,
-    open_regular,
     read_file,
 )
 from ..core.geometry import HeadPose, Intrinsics, is_rotation
@@ -128,11 +126,21 @@ class Pose:
     scale: Annotated[float, Field(gt=0, le=POSE_LIMIT)]
 
     def __post_init__(self) -> None:
-        if not is_rotation(np.array(self.rotation)):
-            raise ValueError("the rotation is not a rotation matrix (orthonormal, determinant +1)")
-        if not (0 < self.translation[2] and max(map(abs, self.translation)) <= POSE_LIMIT):
-            raise ValueError(f"the translation {self.translation} does not put the head in front of the camera "
-                             f"(z > 0), within {POSE_LIMIT:g}")
+        problem = pose_problem(np.array(self.rotation), np.array(self.translation), self.scale)
+        if problem:
+            raise ValueError(problem)
+
+
+def pose_problem(rotation: np.ndarray, translation: np.ndarray, scale: float) -> str | None:
+    """What makes a ``(3, 3)`` rotation, ``(3,)`` translation and scale not a head pose a dataset may hold
+    (core/dataset.py: a rotation, the head in front of the camera, magnitudes within POSE_LIMIT); None if
+    nothing."""
+    if not is_rotation(rotation):
+        return "the rotation is not a rotation matrix (orthonormal, determinant +1)"
+    if not (translation[2] > 0 and np.abs(translation).max() <= POSE_LIMIT and 0 < scale <= POSE_LIMIT):
+        return (f"the translation {translation.tolist()} and scale {scale:g} do not put the head in front of the "
+                f"camera (z > 0), within {POSE_LIMIT:g}")
+    return None
 
 
 @config
@@ -242,7 +250,8 @@ def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose
         camera=Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height),
         mean_pose=Pose(pose.rotation.tolist(), pose.translation.tolist(), float(pose.scale)),
         samples_per_ray=samples_per_ray, fps=fps, occupancy_active=grid.active, tensors=tensors,
-        tensors_sha256=hashlib.sha256(blob).hexdigest(), drive=drive and DriveInfo(len(drive.indices), drive.fps, drive.mode, drive.head_motion),
+        tensors_sha256=hashlib.sha256(blob).hexdigest(),
+        drive=drive and DriveInfo(len(drive.indices), drive.fps, drive.mode, drive.head_motion),
         face=target and _face_info(target),
     )
     return manifest, blob
@@ -388,8 +397,6 @@ def load_export(folder: Path) -> ExportedAvatar:
     if set(manifest.tensors) != set(wanted):
         missing, extra = sorted(set(wanted) - set(manifest.tensors)), sorted(set(manifest.tensors) - set(wanted))
         raise ExportError(f"{folder / MANIFEST_FILE} does not fit its model: missing {missing}, unexpected {extra}")
-    with open_regular(folder / TENSORS_FILE, ExportError) as file:
-        require_memory(os.fstat(file.fileno()).st_size, f"reading {folder / TENSORS_FILE}", torch.device("cpu"))
     blob = read_file(folder / TENSORS_FILE, ExportError, max_bytes=MAX_TENSORS_BYTES)
     if hashlib.sha256(blob).hexdigest() != manifest.tensors_sha256:
         raise ExportError(f"{folder / TENSORS_FILE} is not the file {MANIFEST_FILE} describes (its SHA-256 "
@@ -466,13 +473,13 @@ def _check_layout(manifest: Manifest, wanted: dict[str, tuple[int, ...]], size: 
 
 
 def _check_drive(extras: dict[str, torch.Tensor], where: Path) -> None:
-    """The driving sequence's poses and expressions within what a dataset may hold (core/dataset.py)."""
-    rotations, translations = extras["drive.rotations"].double().numpy(), extras["drive.translations"]
-    if not all(is_rotation(r) for r in rotations):
-        raise ExportError(f"{where}: a pose of the driving sequence is not a rotation")
-    if not ((translations[:, 2] > 0).all() and translations.abs().max() <= POSE_LIMIT
-            and (extras["drive.scales"] > 0).all() and extras["drive.scales"].max() <= POSE_LIMIT):
-        raise ExportError(f"{where}: a pose of the driving sequence does not put the head in front of the camera")
+    """The driving sequence's poses (:func:`pose_problem`) and expressions within what a dataset may hold."""
+    poses = zip(extras["drive.rotations"].double().numpy(), extras["drive.translations"].double().numpy(),
+                extras["drive.scales"].tolist())
+    for frame, pose in enumerate(poses):
+        problem = pose_problem(*pose)
+        if problem:
+            raise ExportError(f"{where}: frame {frame} of the driving sequence: {problem}")
     if extras["drive.expressions"].abs().max() > EXPRESSION_LIMIT:
         raise ExportError(f"{where}: an expression of the driving sequence is beyond {EXPRESSION_LIMIT:g}")
 
