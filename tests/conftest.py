@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import base64
+import dataclasses
 import hashlib
 import io
 import os
@@ -16,7 +16,6 @@ import pytest
 from helpers import copy_run, make_run
 
 from avatarmav.app import webcam
-from avatarmav.core.fileio import FolderKind
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +65,7 @@ def locked_folder(tmp_path):
 def fake_face_mesh(tmp_path, monkeypatch) -> tuple[Path, dict[str, bytes]]:
     """A tarball standing in for mediapipe's face mesh for the web (its hashes pinned in the package's place), and
     its files by name; with a member that would land outside any folder it was extracted into."""
-    files = {name: f"the content of {name}".encode() * 10 for name in webcam.FILES}
+    files = {name: f"the content of {name}".encode() * 10 for name in webcam.FACE_MESH.files}
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w:gz") as archive:
         for name, data in {**files, "../../escaped.txt": b"written anywhere?"}.items():
@@ -75,8 +74,7 @@ def fake_face_mesh(tmp_path, monkeypatch) -> tuple[Path, dict[str, bytes]]:
             archive.addfile(info, io.BytesIO(data))
     tarball = tmp_path / "package.tgz"
     tarball.write_bytes(buffer.getvalue())
-    monkeypatch.setattr(webcam, "INTEGRITY", "sha512-" + base64.b64encode(hashlib.sha512(buffer.getvalue()).digest())
-                        .decode())
-    monkeypatch.setattr(webcam, "FILES", {name: hashlib.sha256(data).hexdigest() for name, data in files.items()})
-    monkeypatch.setattr(webcam, "FACE_MESH_FOLDER", FolderKind("face-mesh", tuple(files)))
+    pinned = {name: (f"package/{name}", hashlib.sha256(data).hexdigest()) for name, data in files.items()}
+    monkeypatch.setattr(webcam, "FACE_MESH", dataclasses.replace(
+        webcam.FACE_MESH, sha256=hashlib.sha256(buffer.getvalue()).hexdigest(), files=pinned))
     return tarball, files

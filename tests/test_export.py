@@ -219,8 +219,8 @@ def test_export_with_a_driving_sequence_carries_its_poses_and_expressions(tiny_r
 def test_webcam_driving_without_the_face_mesh_says_how_to_get_it(tiny_run, tmp_path, capsys, monkeypatch):
     _, run = tiny_run
     monkeypatch.setenv("AVATARMAV_FACE_MESH", str(tmp_path / "nothing"))
-    assert_refused(cli(capsys, "view", run, "--webcam", "--no-browser"), "avatarmav get-face-mesh")
+    assert_refused(cli(capsys, "view", run, "--webcam", "--no-browser"), "avatarmav get-models")
     bad = tmp_path / "package.tgz"
     bad.write_bytes(b"not a tarball")
-    assert_refused(cli(capsys, "get-face-mesh", "--from", bad), "sha512 differs")
+    assert_refused(cli(capsys, "get-models", "--from", bad), "SHA-256 matches none of theirs")
     assert not (tmp_path / "nothing").exists()

@@ -270,10 +270,10 @@ def test_random_damage_to_the_face_mesh_cache_is_refused(fake_face_mesh, tiny_ru
 
     tarball, files = fake_face_mesh
     cache = tmp_path / "cache"
-    monkeypatch.setenv(webcam.ENV_FOLDER, str(cache))
+    monkeypatch.setenv(webcam.FACE_MESH.env, str(cache))
     rng = random.Random("avatarmav-face-mesh")
     for case in range(CASES_PER_FILE):
-        webcam.install(tarball)
+        webcam.FACE_MESH.install(tarball.read_bytes())
         name = rng.choice(sorted(files))
         path, kind = cache / name, rng.choice(["flip", "cut", "append", "empty", "link", "fifo", "folder", "gone"])
         data = bytearray(files[name])

@@ -15,7 +15,7 @@ import torch
 from webpage import MEAN_POSE, SIZE, export_random_field, page_image, python_image
 
 from avatarmav.app.browser import chromium, page_report
-from avatarmav.app.webcam import installed, load_assets
+from avatarmav.app.webcam import FACE_MESH
 from avatarmav.capture.prepare import PrepareConfig, prepare_dataset
 from avatarmav.capture.preprocess import PreprocessConfig
 from avatarmav.capture.tracking import STABLE_LANDMARKS, FaceModel, expression_signals
@@ -172,7 +172,7 @@ def decoded_y4m(path: Path) -> list[np.ndarray]:
 
 @needs_browser
 @pytest.mark.skipif(not VIDEOS.is_dir(), reason="../shared/data/videos not present")
-@pytest.mark.skipif(installed() is None, reason="needs the face mesh for the web (avatarmav get-face-mesh; .ci/run)")
+@pytest.mark.skipif(FACE_MESH.installed() is None, reason="needs the face mesh for the web (avatarmav get-models; .ci/run)")
 def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
     """lp_d3's avatar driven by mt_wojtek: mt_wojtek's frames played by Chromium's fake camera, the page's face
     mesh and live.js against render --drive's transfer of mt_wojtek's tracked dataset, frame by frame (each
@@ -195,7 +195,7 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
     folder = export_random_field(tmp_path / "web", "sum", avatar.expressions[:20], expression_dim=avatar.expression_dim,
                                  target=target)
     report, paths = page_report(folder, f"width={SIZE}&live={LIVE_S}", camera=camera, timeout=600,
-                                assets=load_assets())
+                                assets=FACE_MESH.load())
     assert not report["errors"], report["errors"]
     assert all(r.startswith("http://127.0.0.1:") for r in report["resources"])
 

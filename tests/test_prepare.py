@@ -24,8 +24,11 @@ from avatarmav.capture.tracking import (
     crop_intrinsics,
     expression_signals,
 )
-from avatarmav.core.dataset import FACE_MODEL_FILE, load_dataset
+from avatarmav.core.arkit import INDEX
+from avatarmav.core.blendshapes import BlendshapeScorer
+from avatarmav.core.dataset import FACE_MODEL_FILE, load_arkit, load_dataset
 from avatarmav.core.errors import AvatarMavError
+from avatarmav.core.geometry import head_rotations
 from avatarmav.core.video import probe_video, read_frames, write_video
 
 VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"
@@ -73,6 +76,23 @@ def test_wojtek_gives_a_valid_dataset_and_report(wojtek):
     assert torch.allclose(std[:6], torch.ones(6), atol=0.02)
     assert (std[6:12] < 1.0).all() and (std[6:12].diff() <= 1e-3).all()
     assert len(ds.focus_boxes) == 80 and ds.focus_boxes.shape[1:] == (3, 4)
+
+
+@needs_videos
+def test_every_frame_gets_its_arkit_blendshapes(wojtek):
+    out, _ = wojtek
+    ds = load_dataset(out, progress=False)
+    take = load_arkit(out, ds.num_frames)
+    assert take.fps == ds.fps and take.present.all() and json.loads((out / "report.json").read_text())[
+        "arkit_missing"] == 0
+    jaw, blink = take.scores[:, INDEX["jawOpen"]], take.scores[:, INDEX["eyeBlinkLeft"]]
+    assert np.ptp(jaw) > 0.05 and np.ptp(blink) > 0.05  # he talks and his lids move
+    assert np.all(take.scores[:, INDEX["tongueOut"]] == 0)  # the model does not score it
+    np.testing.assert_allclose(head_rotations(take.head), ds.rotations.numpy(), atol=1e-4)
+    # the scores are those of the frames as the dataset holds them, in order (video mode)
+    with BlendshapeScorer(ds.fps) as scorer:
+        again = np.stack([scorer(ds.images[i, ..., :3].numpy()) for i in range(ds.num_frames)])
+    np.testing.assert_allclose(again, take.scores, atol=1e-5)
 
 
 @needs_videos

@@ -19,25 +19,30 @@ from avatarmav.avatar.runconfig import RunConfig, TrainConfig
 from avatarmav.avatar.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.capture.tracking import FaceModel, expression_signals
-from avatarmav.core.dataset import TrackedDataset
+from avatarmav.core.arkit import INDEX, ArkitTake, write_csv
+from avatarmav.core.dataset import ARKIT_FILE, TrackedDataset, load_dataset
 from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
 from avatarmav.core.video import probe_video
 from avatarmav.use import reenact
 from avatarmav.use.reenact import (
     FACE_MODEL_FILE,
+    ArkitDriveConfig,
     Avatar,
     DriveConfig,
     OrbitConfig,
     ViewConfig,
     driven_poses,
+    driving_sequence,
     mean_pose,
     orbit_angles,
+    render_arkit,
     render_driven,
     render_orbit,
     render_view,
     transfer_expressions,
     view_pose,
+    write_driver_arkit,
 )
 
 SIZE = 24
@@ -325,7 +330,10 @@ def parse(*argv) -> argparse.Namespace:
 @pytest.mark.parametrize(
     "extra, message",
     [
-        ([], "exactly one of --drive DATASET, --orbit and --view"),
+        ([], "exactly one of --drive DATASET, --arkit FILE.csv, --orbit and --view"),
+        (["--arkit", "t.csv", "--frames", "all"], "--frames cannot be used with --arkit"),
+        (["--orbit", "--fps", "30"], "--fps cannot be used with --orbit"),
+        (["--orbit", "--write-arkit", "t.csv"], "--write-arkit cannot be used with --orbit"),
         (["--view", "--views", "5"], "--views cannot be used with --view"),
         (["--orbit", "--drive", "D"], "exactly one of"),
         (["--orbit", "--frames", "all", "--side-by-side"], "--frames, --side-by-side cannot be used with --orbit"),
@@ -370,3 +378,55 @@ def test_command_renders_one_free_view(trained, tmp_path):
     assert np.abs(image.astype(int) - (expected.numpy() * 255).round().astype(int)).max() <= 1
     with pytest.raises(AvatarMavError, match="must be a .png"):
         cmd_render(parse(run, "--view", "--out", tmp_path / "view.mp4"))
+
+
+# ---------------------------------------------------------------------------------------------- ARKit
+
+
+def semantic_take(expressions: np.ndarray, neutral: float, gain: float, fps: float, seed: int) -> ArkitTake:
+    """The synthetic head's known semantics as scores (theta_0 the jaw, theta_1 the brows, theta_2 the blink,
+    theta_3 the cheeks), with a person's own ``neutral`` and ``gain`` and a little noise elsewhere."""
+    rng = np.random.default_rng(seed)
+    scores = rng.uniform(0, 0.02, (len(expressions), 52))
+    for k, names in enumerate((("jawOpen",), ("browInnerUp",), ("eyeBlinkLeft", "eyeBlinkRight"), ("cheekPuff",))):
+        for name in names:
+            scores[:, INDEX[name]] = neutral + gain * expressions[:, k]
+    return ArkitTake(np.clip(scores, 0, 1).astype(np.float32), np.ones(52, bool), None, fps)
+
+
+def test_another_synthetic_face_drives_the_avatar_through_arkit(trained, tmp_path):
+    dataset, run = trained
+    avatar_data = load_dataset(dataset, progress=False)
+    driver = write_driver(tmp_path / "driver", active=0)  # only the jaw moves
+    driver_data = load_dataset(driver, progress=False)
+    write_csv(driver / ARKIT_FILE, semantic_take(driver_data.expressions.numpy(), 0.3, 0.15, 5.0, seed=3))
+    try:
+        write_csv(dataset / ARKIT_FILE, semantic_take(avatar_data.expressions.numpy(), 0.45, 0.08, 5.0, seed=4))
+        report = render_driven(run, driver, tmp_path / "drive.mp4", DriveConfig(head_motion=False, **CPU))
+        with pytest.raises(AvatarMavError, match="driver/face_model.npz is missing"):
+            render_driven(run, driver, tmp_path / "x.mp4", DriveConfig(through="face-models", **CPU))
+        avatar = Avatar.load(run, "cpu", progress=False)
+        theta = driving_sequence(avatar, driver, progress=False).expressions.numpy()
+        write_driver_arkit(driver, tmp_path / "driver.csv")
+        by_csv = render_arkit(run, tmp_path / "driver.csv", tmp_path / "csv.mp4", ArkitDriveConfig(**CPU))
+    finally:
+        (dataset / ARKIT_FILE).unlink()
+    assert report["expressions"] == "arkit" and by_csv["expressions"] == "arkit"
+    jaw = driver_data.expressions[:, 0].numpy()
+    assert np.corrcoef(theta[:, 0], jaw)[0, 1] > 0.95  # the avatar's jaw follows the driver's
+    own_std = avatar_data.expressions.numpy()[avatar_data.train_indices].std(0)
+    assert np.all(theta[:, 1:].std(0) < 0.25 * own_std[1:])  # and nothing else moves much
+    assert by_csv["frames"] == report["frames"] == driver_data.num_frames
+
+
+def test_driving_by_arkit_needs_the_avatars_own_scores(trained, tmp_path):
+    _, run = trained
+    rng = np.random.default_rng(0)
+    write_csv(tmp_path / "take.csv", ArkitTake(rng.uniform(0, 1, (15, 52)).astype(np.float32), np.ones(52, bool),
+                                               None, 5.0))
+    with pytest.raises(AvatarMavError, match="driver/arkit.csv is missing .* preprocess its video again"):
+        render_driven(run, write_driver(tmp_path / "driver", active=0), tmp_path / "x.mp4",
+                      DriveConfig(through="arkit", **CPU))
+    with pytest.raises(AvatarMavError, match="has no arkit.csv .* preprocess its video again"):
+        render_arkit(run, tmp_path / "take.csv", tmp_path / "x.mp4", ArkitDriveConfig(**CPU))
+    assert not (tmp_path / "x.mp4").exists()

@@ -38,7 +38,15 @@ from ..avatar.runfolder import (
     read_metrics,
     run_dataset_folder,
 )
-from ..core.dataset import CONTACT_SHEET_FILE, OVERLAY_FILE, PREPROCESS_REPORT_FILE, TrackedDataset, load_dataset
+from ..capture.prepare import arkit_figure
+from ..core.dataset import (
+    CONTACT_SHEET_FILE,
+    OVERLAY_FILE,
+    PREPROCESS_REPORT_FILE,
+    TrackedDataset,
+    load_arkit,
+    load_dataset,
+)
 from ..core.errors import AvatarMavError, DatasetError, RunError
 from ..core.fileio import atomic_path, check_output_file, file_sha256, open_regular, read_file
 from ..core.resources import format_bytes
@@ -246,10 +254,23 @@ def gather(run_dir: Path) -> dict:
         "preprocess": data_dir and read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
         "contact_sheet": _embedded(dataset_file(CONTACT_SHEET_FILE), problems),
         "overlay": _embedded(dataset_file(OVERLAY_FILE), problems),
+        "arkit": _arkit_curves(data_dir, problems),
         "videos": videos,
         "stages": stages,
         "problems": problems,
     }
+
+
+def _arkit_curves(data_dir: Path | None, problems: list[str]) -> str | None:
+    """The dataset's main ARKit scores over time as inline SVG, or None without them."""
+    if data_dir is None:
+        return None
+    try:
+        take = load_arkit(data_dir, None)  # the frames are counted where the run loads its dataset
+    except AvatarMavError as exc:
+        problems.append(str(exc))
+        return None
+    return None if take is None else _svg(arkit_figure(take, width_inches=9.0))
 
 
 # ---------------------------------------------------------------------------------------------- HTML parts
@@ -378,6 +399,9 @@ def _preprocess_section(data: dict) -> str:
                      + _file_img(data["contact_sheet"], "contact sheet"))
     if data["overlay"]:
         parts.append(_video(data["overlay"], "Tracking overlay of every frame"))
+    if data["arkit"]:
+        parts.append("<p>What the face does: ARKit blendshapes read from each frame (docs/arkit.md)</p>"
+                     + data["arkit"])
     return "".join(parts)
 
 

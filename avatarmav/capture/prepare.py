@@ -7,7 +7,7 @@ Runs the stages in order, each through its own module, and writes everything int
     tracking.py    person-specific face model, head poses and expressions; the canonical head box
     dataset.py     the tracked dataset (dataset.json + frames/)
 
-plus ``face_model.npz``, ``landmarks.npz``, ``report.json``, ``contact_sheet.png`` and ``overlay.mp4``.
+plus ``arkit.csv`` (each frame's ARKit blendshapes, core/blendshapes.py), ``face_model.npz``, ``landmarks.npz``, ``report.json``, ``contact_sheet.png`` and ``overlay.mp4``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,10 @@ import torch
 from pydantic import Field
 from tqdm import tqdm
 
+from ..core.arkit import INDEX, NAMES, ArkitTake, write_csv
+from ..core.blendshapes import LANDMARKER_MODEL, MODEL_FILE, BlendshapeScorer, fill_missing
 from ..core.dataset import (
+    ARKIT_FILE,
     CONTACT_SHEET_FILE,
     DATASET_FOLDER,
     DEFAULT_EVAL_FRACTION,
@@ -37,7 +40,7 @@ from ..core.dataset import (
 )
 from ..core.errors import PreprocessError
 from ..core.fileio import atomic_folder, check_output_folder, file_sha256, write_json
-from ..core.geometry import project
+from ..core.geometry import head_angles, project
 from ..core.resources import require_memory, require_space
 from ..core.validation import Fraction, config
 from ..core.video import VideoInfo, probe_video, read_frames, write_video
@@ -98,6 +101,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
     check_output_folder(out, DATASET_FOLDER, overwrite, inputs=[video])
     timer = StageTimer()
     image_cfg = cfg.image
+    LANDMARKER_MODEL.read(MODEL_FILE)  # a missing model fails at once, not after the first pass
     with timer.stage("probe"):
         info = probe_video(video)
     total = _expected_frames(info, image_cfg)
@@ -117,8 +121,9 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
                       disable=not progress)
         crop, _ = find_head_crop(frames, image_cfg, source=str(video))
 
-    kept_index, images, landmarks, dropped = [], [], [], []
-    with timer.stage("frames"), FrameProcessor(image_cfg) as processor:
+    kept_index, images, landmarks, scores, dropped = [], [], [], [], []
+    fps = info.fps / image_cfg.stride
+    with timer.stage("frames"), FrameProcessor(image_cfg) as processor, BlendshapeScorer(fps) as scorer:
         frames = tqdm(_frames(video, image_cfg), total=total, desc="matting and landmarks", unit="frame",
                       disable=not progress)
         for index, rgb in frames:
@@ -129,6 +134,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             kept_index.append(index)
             images.append(result.rgba)
             landmarks.append(result.landmarks)
+            scores.append(scorer(result.rgba[..., :3]))  # the frame the avatar is trained on, as the dataset has it
     frames_in = len(kept_index) + len(dropped)
     require_enough_frames(len(kept_index), frames_in, image_cfg, source=str(video))
 
@@ -148,17 +154,20 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         bbox_min=torch.from_numpy(bbox_min).float(),
         bbox_max=torch.from_numpy(bbox_max).float(),
         eval_fraction=cfg.eval_fraction,
-        fps=info.fps / image_cfg.stride,
+        fps=fps,
         extra={"source": {"kind": "video", "video": str(video.resolve()), "sha256": file_sha256(video, follow=True),
                           "frames": kept_index, "crop": crop.as_dict()}},
         focus_boxes=torch.from_numpy(focus_boxes(np.stack(landmarks), image_cfg.size, image_cfg.size)),
     )
+    arkit, arkit_missing = fill_missing(scores)
+    take = ArkitTake(arkit, np.ones(len(NAMES), bool), head_angles(tracked.rotations), fps)
     errors = tracked.reprojection_px
     report = {
         "video": asdict(info),
         "frames_in": frames_in,
         "frames_kept": len(kept_index),
         "dropped": dropped,
+        "arkit_missing": arkit_missing,
         "reprojection_px": {"median": float(np.median(errors)), "p95": float(np.percentile(errors, 95)),
                             "per_frame": [round(float(e), 3) for e in errors]},
         "camera": {"fov_degrees": cfg.tracking.fov_degrees, **asdict(tracked.intrinsics)},
@@ -171,12 +180,14 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         with timer.stage("writing"):
             dataset.write_into(tmp)
             tracked.face_model.save(tmp / FACE_MODEL_FILE)
+            write_csv(tmp / ARKIT_FILE, take)
             np.savez(tmp / LANDMARKS_FILE, detected=np.stack(landmarks), projected=tracked.projected,
                      frames=np.asarray(kept_index))
         with timer.stage("checks"):
             overlay = lambda i: _overlay(dataset, i, landmarks[i], tracked.projected[i])  # noqa: E731
             picks = np.linspace(0, len(images) - 1, cfg.contact_sheet_frames).round().astype(int)
             sheet = _contact_sheet([overlay(i) for i in sorted(set(picks.tolist()))])
+            sheet = np.concatenate([sheet, _figure_rgb(arkit_figure(take), sheet.shape[1])], axis=0)
             cv2.imwrite(str(tmp / CONTACT_SHEET_FILE), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
             if cfg.overlay_video:
                 write_video(tmp / OVERLAY_FILE, (overlay(i) for i in range(len(images))), dataset.fps)
@@ -206,6 +217,40 @@ def _overlay(dataset: TrackedDataset, i: int, detected: np.ndarray, projected: n
     for end, colour in zip(uv[1:], ((255, 0, 0), (0, 200, 0), (0, 0, 255))):  # x red, y green, z blue
         cv2.line(image, origin, tuple(int(round(c)) for c in end), colour, 2, cv2.LINE_AA)
     return image
+
+
+MAIN_SCORES = ("eyeBlinkLeft", "eyeBlinkRight", "jawOpen", "mouthSmileLeft", "mouthSmileRight")
+
+
+def arkit_figure(take: ArkitTake, width_inches: float = 10.0):
+    """A matplotlib figure of a take's main scores (:data:`MAIN_SCORES`: the blinks, the jaw, the smiles)
+    against time: what the contact sheet and the report show of a video's expressions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(width_inches, 2.2), dpi=100)
+    seconds = np.arange(len(take)) / take.fps
+    for name in MAIN_SCORES:
+        ax.plot(seconds, take.scores[:, INDEX[name]], lw=1.1, label=name)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("seconds")
+    ax.set_title("ARKit blendshapes", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=7, ncol=len(MAIN_SCORES))
+    fig.tight_layout()
+    return fig
+
+
+def _figure_rgb(fig, width: int) -> np.ndarray:
+    """A matplotlib figure as an ``(H, width, 3)`` uint8 image (closed afterwards)."""
+    import matplotlib.pyplot as plt
+
+    fig.canvas.draw()
+    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    plt.close(fig)
+    return cv2.resize(rgb, (width, round(rgb.shape[0] * width / rgb.shape[1])), interpolation=cv2.INTER_AREA)
 
 
 def _contact_sheet(frames: list[np.ndarray], columns: int = 4, tile: int = 256) -> np.ndarray:

@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from PIL import Image
 from tqdm import tqdm
 
+from .arkit import ArkitError, ArkitTake, read_csv
 from .errors import DatasetError
 from .facemesh import EYES, LOWER_OUTER_LIP, UPPER_OUTER_LIP
 from .fileio import FolderKind, atomic_folder, check_tree, read_file, write_json
@@ -36,13 +37,14 @@ FRAMES_DIR = "frames"
 DEFAULT_EVAL_FRACTION = 0.15
 # Files `avatarmav preprocess` adds to a dataset (docs/preprocessing.md).
 FACE_MODEL_FILE = "face_model.npz"
+ARKIT_FILE = "arkit.csv"  # each frame's ARKit blendshapes and head angles (core/arkit.py's Live Link Face layout)
 LANDMARKS_FILE = "landmarks.npz"
 PREPROCESS_REPORT_FILE = "report.json"
 CONTACT_SHEET_FILE = "contact_sheet.png"
 OVERLAY_FILE = "overlay.mp4"
 DATASET_FOLDER = FolderKind("dataset", (
-    DATASET_FILE, f"{FRAMES_DIR}/*.png", FACE_MODEL_FILE, LANDMARKS_FILE, PREPROCESS_REPORT_FILE, CONTACT_SHEET_FILE,
-    OVERLAY_FILE,
+    DATASET_FILE, f"{FRAMES_DIR}/*.png", ARKIT_FILE, FACE_MODEL_FILE, LANDMARKS_FILE, PREPROCESS_REPORT_FILE,
+    CONTACT_SHEET_FILE, OVERLAY_FILE,
 ))
 
 
@@ -420,6 +422,23 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
         fingerprint=fingerprint(meta_bytes),
         focus_boxes=torch.from_numpy(arrays["focus"]).float() if "focus" in arrays else None,
     )
+
+
+def load_arkit(path: Path, num_frames: int | None) -> ArkitTake | None:
+    """The dataset's ARKit take (:data:`ARKIT_FILE`, one row per frame), or None when it has none (made
+    before 2026-12-22, or synthetic without one). :class:`DatasetError` when it cannot be read, has no clock,
+    or (unless ``num_frames`` is None) does not match the ``num_frames`` frames."""
+    file = Path(path) / ARKIT_FILE
+    if not os.path.lexists(file):
+        return None
+    try:
+        take = read_csv(file, follow=False)
+    except ArkitError as exc:
+        raise DatasetError(f"the dataset's {ARKIT_FILE}: {exc}") from None
+    if (num_frames is not None and len(take) != num_frames) or take.fps is None:
+        raise DatasetError(f"{file} has {len(take)} rows{'' if take.fps else ' and no timecode'}; the dataset "
+                           f"{num_frames} frames")
+    return take
 
 
 # Margins of the focus boxes around the eyes' lids and irises (of the eye's width) and around the lips (of the

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 # A frontal, upright head: canonical y up -> camera -y, canonical z (out of the face) -> camera -z.
 FRONTAL_ROTATION = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
@@ -117,6 +118,19 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(skew)
     s, c = torch.sin(angle)[..., None], torch.cos(angle)[..., None]
     return eye + s * skew + (1 - c) * (skew @ skew)
+
+
+def head_angles(rotations: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` head rotations (canonical -> camera) -> ``(N, 3)`` yaw, pitch, roll in radians of the head
+    relative to the frontal, upright pose, about the head's own axes: ``R = FRONTAL @ R_y(yaw) R_x(pitch)
+    R_z(roll)`` (docs/conventions.md, "Head angles")."""
+    relative = np.asarray(FRONTAL_ROTATION).T @ np.asarray(rotations, dtype=np.float64)
+    return Rotation.from_matrix(relative).as_euler("YXZ")
+
+
+def head_rotations(angles: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`head_angles`: ``(N, 3)`` yaw, pitch, roll (radians) -> ``(N, 3, 3)`` rotations."""
+    return np.asarray(FRONTAL_ROTATION) @ Rotation.from_euler("YXZ", np.asarray(angles, np.float64)).as_matrix()
 
 
 def ray_box_intersect(

@@ -5,8 +5,9 @@ Driving (``render_driven``):
 - **Self reenactment**: the driver is the run's own dataset. Its frames (by default the held-out ones) are
   rendered with their own poses and expressions, the frames an evaluation compares with the ground truth.
 - **Another sequence**: expressions are transferred through the two face models when both datasets have a
-  ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`transfer_shapes`. When
-  either has none (synthetic datasets), the coefficients are passed through unchanged, which needs equal
+  ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`transfer_shapes`, or through
+  ARKit's blendshapes (``arkit.csv``, :mod:`~avatarmav.use.semantic`), as :class:`DriveConfig`'s ``through``
+  says. When neither is there (synthetic datasets), the coefficients are passed through unchanged, which needs equal
   expression dims: every synthetic dataset shares the same expression semantics (theta_0 jaw, theta_1 brows,
   theta_2 blink, theta_3 cheeks). The head stays at the avatar's mean pose unless ``head_motion``, which
   applies the driver's motion relative to its own mean pose (:func:`driven_poses`).
@@ -40,14 +41,16 @@ from ..avatar.render import render_image, require_render_memory, to_uint8
 from ..avatar.runconfig import RunConfig
 from ..avatar.runfolder import load_run
 from ..capture.tracking import FaceModel, expression_signals
-from ..core.dataset import FACE_MODEL_FILE, TrackedDataset, load_dataset
+from ..core.arkit import ArkitTake, read_csv, write_csv
+from ..core.dataset import ARKIT_FILE, FACE_MODEL_FILE, TrackedDataset, load_arkit, load_dataset
 from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
-from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix
+from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix, head_rotations
 from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
 from ..core.validation import PositiveInt, config
 from ..core.video import write_video
 from .fidelity import fidelity_meter, summarise
+from .semantic import Calibration, ScoreMap, retarget
 
 # Weight of the prior that keeps a transferred expression among the avatar's own (transfer_shapes),
 # relative to the mean squared norm of the avatar's basis vectors.
@@ -78,12 +81,25 @@ class DriveConfig(RenderConfig):
 
     # the driver's held-out frames or all of them; None: eval for self reenactment, all for another driver
     frames: Literal["eval", "all"] | None = None
+    # how another person's expressions become the avatar's: their ARKit blendshapes (docs/arkit.md), the two
+    # face models (docs/rendering.md), or auto: the face models where both datasets have them (they follow the
+    # mouth more closely, docs/arkit.md "Measured"), else the blendshapes
+    through: Literal["auto", "arkit", "face-models"] = "auto"
     # apply the driver's head motion; None: yes for self reenactment, no (the avatar's mean pose) for another
     head_motion: bool | None = None
     side_by_side: bool = False  # the driver's frame on the left, resized to the render's size
     max_frames: PositiveInt | None = None  # render only the first this many of the selected frames
     # measure how the render's eyes and mouth follow the driver's (docs/evaluation.md, "Expression fidelity")
     fidelity: bool = False
+
+
+@config
+class ArkitDriveConfig(RenderConfig):
+    """Settings of :func:`render_arkit`."""
+
+    head_motion: bool = True  # turn the head as the take's head angles do (relative to their mean), when it has them
+    max_frames: PositiveInt | None = None  # render only the first this many of the take's frames
+    fps: Annotated[float, Field(gt=0, le=1000)] | None = None  # the take's frame rate; None: the file's own clock
 
 
 Angle = Annotated[float, Field(ge=-180, le=180)]  # degrees: beyond a half turn the views repeat
@@ -138,15 +154,21 @@ def driven_poses(avatar_mean: HeadPose, driver: TrackedDataset, indices: list[in
     """
     drv = dataset_mean_pose(driver, list(range(driver.num_frames)))
     depth_ratio = float(avatar_mean.translation[2] / drv.translation[2])
-    rot_to_avatar = drv.rotation.T @ avatar_mean.rotation
+    rotations = relative_rotations(avatar_mean, driver.rotations[indices], drv.rotation)
     return [
         HeadPose(
-            driver.rotations[i] @ rot_to_avatar,
+            rotation,
             avatar_mean.translation + (driver.translations[i] - drv.translation) * depth_ratio,
             avatar_mean.scale * float(driver.scales[i]) / drv.scale,
         )
-        for i in indices
+        for i, rotation in zip(indices, rotations)
     ]
+
+
+def relative_rotations(avatar_mean: HeadPose, rotations: torch.Tensor, driver_mean: torch.Tensor) -> torch.Tensor:
+    """``(N, 3, 3)`` driver rotations turned relative to the driver's mean rotation ``(3, 3)`` and applied on
+    the avatar's mean: ``R_i R_mean^T R_avatar`` (:func:`driven_poses`)."""
+    return rotations @ (driver_mean.T @ avatar_mean.rotation)
 
 
 def view_pose(mean: HeadPose, yaw_degrees: float, pitch_degrees: float) -> HeadPose:
@@ -377,6 +399,30 @@ class Avatar:
                            f"avatar {self.dataset.expression_dim}")
         return TransferTarget.of(model, self.dataset.expressions[self.dataset.train_indices].numpy())
 
+    @cached_property
+    def own_arkit(self) -> ArkitTake | None:
+        """Its dataset's ARKit take (``arkit.csv``), or None for a dataset made without one."""
+        return load_arkit(self.dataset_dir, self.dataset.num_frames)
+
+    def score_map(self) -> ScoreMap | None:
+        """Its coefficients from its scores (:class:`~avatarmav.use.semantic.ScoreMap`), fitted on its training
+        frames; None without its ARKit take."""
+        if self.own_arkit is None:
+            return None
+        train = self.dataset.train_indices
+        return ScoreMap.fit(self.own_arkit.scores[train], self.dataset.expressions[train].numpy())
+
+    def drive_by_scores(self, scores: np.ndarray) -> torch.Tensor:
+        """``(N, E)`` expressions for another person's ``(N, 52)`` ARKit scores, calibrated by their own (the
+        take's) and this avatar's (module :mod:`~avatarmav.use.semantic`)."""
+        score_map = self.score_map()
+        if score_map is None:
+            raise RunError(f"the avatar's dataset {self.dataset_dir} has no {ARKIT_FILE} (made before ARKit "
+                           "blendshapes were stored): preprocess its video again to drive it by blendshapes")
+        own = self.own_arkit.scores[self.dataset.train_indices]
+        mine = retarget(scores, Calibration.of(scores), Calibration.of(own))
+        return torch.from_numpy(score_map(mine)).float()
+
     def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
         """``(H, W, 3)`` float image in [0, 1] over white, on the CPU."""
         pose = HeadPose(pose.rotation.to(self.device), pose.translation.to(self.device), pose.scale)
@@ -424,19 +470,30 @@ def _frame_selection(driver: TrackedDataset, frames: str) -> list[int]:
     return driver.eval_indices
 
 
-def driving_expressions(
-    avatar: Avatar, driver: TrackedDataset, driver_dir: Path, same: bool
-) -> tuple[torch.Tensor, str]:
-    """The avatar's ``(N, E)`` expressions for every driver frame, and how they were obtained."""
+def driving_expressions(avatar: Avatar, driver: TrackedDataset, driver_dir: Path, same: bool,
+                        through: str = "auto") -> tuple[torch.Tensor, str]:
+    """The avatar's ``(N, E)`` expressions for every driver frame, and how they were obtained: its own; through
+    ARKit's blendshapes (``arkit``, docs/arkit.md); through the two face models (``face models``); or passed
+    through (synthetic datasets). ``through`` chooses (:class:`DriveConfig`)."""
     if same:
         return driver.expressions, "own"
     drv_model, target = _face_model(driver_dir), avatar.transfer_target()
-    if drv_model is not None and target is not None:
+    models = drv_model is not None and target is not None
+    if through == "arkit" or (through == "auto" and not models):
+        driver_take = load_arkit(driver_dir, driver.num_frames)
+        if driver_take is not None and avatar.own_arkit is not None:
+            return avatar.drive_by_scores(driver_take.scores), "arkit"
+        if through == "arkit":
+            missing = driver_dir if driver_take is None else avatar.dataset_dir
+            raise RunError(f"{missing / ARKIT_FILE} is missing (a dataset made before ARKit blendshapes were "
+                           "stored): preprocess its video again, or drive through the face models")
+    if models:
         shapes = drv_model.shape(driver.expressions.numpy().astype(np.float64))
-        theta = transfer_shapes(target, drv_model.neutral, shapes)
-        return torch.from_numpy(theta).float(), "face models"
+        return torch.from_numpy(transfer_shapes(target, drv_model.neutral, shapes)).float(), "face models"
+    missing = driver_dir if drv_model is None else avatar.dataset_dir
+    if through == "face-models":
+        raise RunError(f"{missing / FACE_MODEL_FILE} is missing: this dataset cannot be driven through face models")
     if driver.expression_dim != avatar.dataset.expression_dim:
-        missing = driver_dir if drv_model is None else avatar.dataset_dir
         raise RunError(
             f"the driving dataset has {driver.expression_dim} expression coefficients and the avatar "
             f"{avatar.dataset.expression_dim}, and they cannot be mapped: {missing / FACE_MODEL_FILE} is missing"
@@ -462,13 +519,13 @@ class DrivingSequence:
 
 def driving_sequence(avatar: Avatar, drive_dataset_dir: Path, frames: str | None = None,
                      head_motion: bool | None = None, max_frames: int | None = None,
-                     progress: bool = True) -> DrivingSequence:
+                     progress: bool = True, through: str = "auto") -> DrivingSequence:
     """The avatar driven by a tracked dataset (module docstring), with :class:`DriveConfig`'s ``frames``,
-    ``head_motion`` and ``max_frames`` and their defaults."""
+    ``head_motion``, ``max_frames`` and ``through`` and their defaults."""
     same = Path(drive_dataset_dir).resolve() == avatar.dataset_dir.resolve()
     driver = avatar.dataset if same else load_dataset(Path(drive_dataset_dir), progress=progress)
     indices = _frame_selection(driver, frames or ("eval" if same else "all"))[:max_frames]
-    expressions, mode = driving_expressions(avatar, driver, Path(drive_dataset_dir), same)
+    expressions, mode = driving_expressions(avatar, driver, Path(drive_dataset_dir), same, through)
     head_motion = same if head_motion is None else head_motion
     if not head_motion:
         poses = [avatar.mean_pose] * len(indices)
@@ -482,37 +539,84 @@ def driving_sequence(avatar: Avatar, drive_dataset_dir: Path, frames: str | None
 def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: DriveConfig = DriveConfig()) -> dict:
     """Render the avatar driven by a tracked sequence into an mp4 at the driver's fps (module docstring).
 
-    Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``, ``expressions`` (``own``, ``face models`` or
-    ``passed through``) and ``head_motion``; with ``cfg.fidelity`` also ``fidelity``, the sequence measures
-    of :func:`~avatarmav.use.fidelity.summarise` of every render against its driving frame (another person's
-    landmarks are not the avatar's: the landmark error is left out then).
+    Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``, ``expressions`` (``own``, ``arkit``, ``face
+    models`` or ``passed through``) and ``head_motion``; with ``cfg.fidelity`` also ``fidelity``, the sequence
+    measures of :func:`~avatarmav.use.fidelity.summarise` of every render against its driving frame (another
+    person's landmarks are not the avatar's: the landmark error is left out then).
     """
     out_path = check_output_file(out_path, ".mp4")
     avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
     sequence = driving_sequence(avatar, Path(drive_dataset_dir), cfg.frames, cfg.head_motion, cfg.max_frames,
-                                cfg.progress)
-    driver, indices, same = sequence.driver, sequence.indices, sequence.mode == "own"
+                                cfg.progress, cfg.through)
+    return _render_sequence(avatar, intr, sequence, out_path, cfg, cfg.side_by_side, cfg.fidelity)
 
+
+def render_arkit(run_dir: Path, csv_path: Path, out_path: Path, cfg: ArkitDriveConfig = ArkitDriveConfig()) -> dict:
+    """Render the avatar driven by an ARKit take (a Live Link Face or plain CSV, docs/arkit.md) into an mp4 at
+    the take's frame rate (``cfg.fps`` where it has none). Returns what :func:`render_driven` does, without
+    ``fidelity`` (a CSV has no frames to compare with)."""
+    out_path = check_output_file(out_path, ".mp4")
+    take = read_csv(Path(csv_path)).with_fps(cfg.fps)
+    avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
+    intr = avatar.intrinsics(cfg.resolution)
+    return _render_sequence(avatar, intr, arkit_sequence(avatar, take, cfg.head_motion, cfg.max_frames), out_path,
+                            cfg)
+
+
+def arkit_sequence(avatar: Avatar, take: ArkitTake, head_motion: bool = True,
+                   max_frames: int | None = None) -> DrivingSequence:
+    """The avatar driven by an ARKit take: its scores calibrated by the whole take (:meth:`Avatar.drive_by_scores`),
+    its head's turns relative to their mean on top of the avatar's mean pose when ``head_motion`` and the take
+    has head angles (the head does not move across the image: a take has no translation)."""
+    count = len(take) if max_frames is None else min(len(take), max_frames)
+    expressions = avatar.drive_by_scores(take.scores)[:count]
+    moves = head_motion and take.head is not None
+    poses = [avatar.mean_pose] * count
+    if moves:
+        rotations = torch.from_numpy(head_rotations(take.head)).float()
+        mean = mean_pose(rotations, torch.zeros(len(take), 3), torch.ones(len(take))).rotation
+        poses = [HeadPose(r, avatar.mean_pose.translation, avatar.mean_pose.scale)
+                 for r in relative_rotations(avatar.mean_pose, rotations[:count], mean)]
+    return DrivingSequence(None, list(range(count)), poses, expressions, "arkit", moves, float(take.fps))
+
+
+def _render_sequence(avatar: Avatar, intr: Intrinsics, sequence: DrivingSequence, out_path: Path,
+                     cfg: RenderConfig, side_by_side: bool = False, fidelity: bool = False) -> dict:
+    """Render ``sequence`` into ``out_path``; ``side_by_side`` and ``fidelity`` need its driver's frames."""
+    driver, same = sequence.driver, sequence.mode == "own"
     pairs = []  # (render, driving frame) for the fidelity measure
 
     def frames() -> Iterator[tuple[int, np.ndarray]]:
-        for i, pose, expression in zip(indices, sequence.poses, sequence.expressions):
+        for i, pose, expression in zip(sequence.indices, sequence.poses, sequence.expressions):
             rgb = to_uint8(avatar.render(intr, pose, expression))
-            if not (cfg.side_by_side or cfg.fidelity):
+            if not (side_by_side or fidelity):
                 yield i, rgb
                 continue
             truth = cv2.resize(driver.images[i, ..., :3].numpy(), (intr.width, intr.height),
                                interpolation=cv2.INTER_AREA)
-            if cfg.fidelity:
+            if fidelity:
                 pairs.append((rgb, truth))
-            yield i, np.concatenate([truth, rgb], axis=1) if cfg.side_by_side else rgb
+            yield i, np.concatenate([truth, rgb], axis=1) if side_by_side else rgb
 
-    report = {**_write_frames(frames(), len(indices), out_path, sequence.fps, cfg), "expressions": sequence.mode,
-              "head_motion": sequence.head_motion}
-    if cfg.fidelity:
+    report = {**_write_frames(frames(), len(sequence.indices), out_path, sequence.fps, cfg),
+              "expressions": sequence.mode, "head_motion": sequence.head_motion}
+    if fidelity:
         report["fidelity"] = measure_sequence(pairs, landmarks=same)
     return report
+
+
+def write_driver_arkit(dataset_dir: Path, out_path: Path) -> int:
+    """Write a tracked dataset's ARKit take (its video's scores and head angles) as a Live Link Face CSV, so
+    that one capture drives many avatars and other tools read it; returns the rows written."""
+    out_path = check_output_file(out_path, ".csv")
+    dataset = load_dataset(Path(dataset_dir), progress=False)
+    take = load_arkit(Path(dataset_dir), dataset.num_frames)
+    if take is None:
+        raise AvatarMavError(f"{dataset_dir} has no {ARKIT_FILE} (made before ARKit blendshapes were stored): "
+                             "preprocess its video again")
+    write_csv(out_path, take)
+    return len(take)
 
 
 def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool = True) -> dict:
