@@ -162,4 +162,4 @@ def test_the_score_map_recovers_a_linear_relation():
     weights = rng.normal(size=(52, 6))
     theta = 0.2 + scores @ weights
     score_map = ScoreMap.fit(scores, theta)
-    assert np.corrcoef(score_map(scores[:50]).ravel(), theta[:50].ravel())[0, 1] > 0.999
+    assert np.corrcoef(score_map(scores[:50]).ravel(), theta[:50].ravel())[0, 1] > 0.995

@@ -113,6 +113,8 @@ def test_the_report_embeds_its_images_and_videos(demo):
     assert page.count('src="data:image/png;base64,') == 2  # contact sheet, comparison grid
     assert page.count('src="data:image/jpeg;base64,') == 12  # input and matted stills
     assert "<svg" in page  # the training curve
+    arkit = page.index("What the face does: ARKit blendshapes")  # and the dataset's blendshapes over time
+    assert all(name in page[arkit:arkit + 200_000] for name in ("eyeBlinkLeft", "jawOpen", "mouthSmileRight"))
     assert not re.search(r'src="(?!data:)', page)  # nothing refers to a file beside the page
 
     class Checker(HTMLParser):

@@ -89,9 +89,11 @@ def test_every_frame_gets_its_arkit_blendshapes(wojtek):
     assert np.ptp(jaw) > 0.05 and np.ptp(blink) > 0.05  # he talks and his lids move
     assert np.all(take.scores[:, INDEX["tongueOut"]] == 0)  # the model does not score it
     np.testing.assert_allclose(head_rotations(take.head), ds.rotations.numpy(), atol=1e-4)
-    # the scores are those of the frames as the dataset holds them, in order (video mode)
-    with BlendshapeScorer(ds.fps) as scorer:
-        again = np.stack([scorer(ds.images[i, ..., :3].numpy()) for i in range(ds.num_frames)])
+    # the scores are those of the video's whole frames, each on its own
+    kept = ds.extra["source"]["frames"]
+    frames = dict(read_frames(VIDEOS / "mt_wojtek.mp4", 0, max(kept) + 1, 1, None))
+    with BlendshapeScorer() as scorer:
+        again = np.stack([scorer(frames[i]) for i in kept])
     np.testing.assert_allclose(again, take.scores, atol=1e-5)
 
 

@@ -19,7 +19,7 @@ from avatarmav.avatar.runconfig import RunConfig, TrainConfig
 from avatarmav.avatar.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.capture.tracking import FaceModel, expression_signals
-from avatarmav.core.arkit import INDEX, ArkitTake, write_csv
+from avatarmav.core.arkit import INDEX, ArkitTake, read_csv, write_csv
 from avatarmav.core.dataset import ARKIT_FILE, TrackedDataset, load_dataset
 from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
@@ -42,7 +42,6 @@ from avatarmav.use.reenact import (
     render_view,
     transfer_expressions,
     view_pose,
-    write_driver_arkit,
 )
 
 SIZE = 24
@@ -407,7 +406,8 @@ def test_another_synthetic_face_drives_the_avatar_through_arkit(trained, tmp_pat
             render_driven(run, driver, tmp_path / "x.mp4", DriveConfig(through="face-models", **CPU))
         avatar = Avatar.load(run, "cpu", progress=False)
         theta = driving_sequence(avatar, driver, progress=False).expressions.numpy()
-        write_driver_arkit(driver, tmp_path / "driver.csv")
+        assert cmd_render(parse(run, "--drive", driver, "--write-arkit", tmp_path / "driver.csv")) == 0  # no video
+        assert not (tmp_path / "x.mp4").exists() and len(read_csv(tmp_path / "driver.csv")) == driver_data.num_frames
         by_csv = render_arkit(run, tmp_path / "driver.csv", tmp_path / "csv.mp4", ArkitDriveConfig(**CPU))
     finally:
         (dataset / ARKIT_FILE).unlink()

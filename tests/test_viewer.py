@@ -14,10 +14,12 @@ import torch
 from webpage import SIZE, export_random_field, page_image, python_image
 
 from avatarmav.app.browser import chromium, page_report
+from avatarmav.core.arkit import INDEX as ARKIT_INDEX
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, axis_angle_to_matrix
 from avatarmav.core.metrics import mse, psnr
 from avatarmav.use.export import MANIFEST_FILE, TENSORS_FILE, load_export, write_single_file
 from avatarmav.use.reenact import DrivingSequence
+from avatarmav.use.semantic import Calibration, ScoreMap
 
 pytestmark = pytest.mark.skipif(chromium() is None, reason="needs Debian's chromium (.ci/run installs it)")
 VIEWS = [(0.0, 0.0, [0.0, 0.0, 0.0, 0.0]), (25.0, -10.0, [1.5, -0.5, 0.0, 0.8]), (-40.0, 15.0, [-1.0, 2.0, 0.5, 0.0])]
@@ -91,6 +93,30 @@ def test_playback_draws_the_sequence_frame_as_the_python_renderer_does(exported)
 
 def test_moving_the_sliders_changes_the_image_as_the_python_renderer_does(exported):
     report, _ = page_report(exported, f"width={SIZE}&slide=0:-1&slide=1:1.5")
+    assert report["sliders"] == [f"expression {i}" for i in range(4)]  # no blendshapes in this export
     drawn = page_image(report)
     assert psnr(mse(drawn, python_image(exported, 0.0, 0.0, [-1.0, 1.5, 0.0, 0.0]))) >= 35.0
     assert psnr(mse(drawn, python_image(exported, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0]))) < 30.0
+
+
+def test_named_sliders_move_the_blendshapes_through_the_avatars_map(tmp_path):
+    """An export with the avatar's map from ARKit scores: the sliders are blendshapes, the ones that moved most in
+    its video first, and the image is the Python renderer's at the map's coefficients."""
+    rng = np.random.default_rng(0)
+    own = rng.uniform(0, 0.3, (60, 52))
+    own[:, ARKIT_INDEX["jawOpen"]] = rng.uniform(0, 0.9, 60)  # the jaw moves most, then the left blink
+    own[:, ARKIT_INDEX["eyeBlinkLeft"]] = rng.uniform(0, 0.6, 60)
+    theta = torch.from_numpy(own[:, :4] * 3 - 0.5 + own[:, [ARKIT_INDEX["jawOpen"]]] * 2).float()
+    score_map, calibration = ScoreMap.fit(own, theta.numpy()), Calibration.of(own)
+    folder = export_random_field(tmp_path / "web", "sum", theta[:12], score_map=score_map, calibration=calibration)
+    assert load_export(folder).score_map.weights.shape == (104, 4)
+    report, _ = page_report(folder, f"width={SIZE}&slide=0:0.95")
+    assert report["sliders"][:2] == ["jawOpen", "eyeBlinkLeft"] and len(report["sliders"]) == 8
+    scores = calibration.neutral.copy()
+    scores[ARKIT_INDEX["jawOpen"]] = 0.95
+    expected = score_map(scores[None])[0]
+    assert not report["errors"], report["errors"]
+    np.testing.assert_allclose(report["theta"], expected, atol=1e-4)
+    drawn = page_image(report)
+    assert psnr(mse(drawn, python_image(folder, 0.0, 0.0, expected))) >= 35.0
+    assert psnr(mse(drawn, python_image(folder, 0.0, 0.0, score_map(calibration.neutral[None])[0]))) < 30.0

@@ -37,10 +37,10 @@ def page_report(folder: Path, query: str, timeout: float = 300.0, camera: Path |
                 assets: dict[str, bytes] | None = None) -> tuple[dict, list[str]]:
     """What the page ``folder/index.html?query&report=1`` posts (``width``, ``height``, base64 ``rgba`` rows from
     the top, ``errors``, ``resources``, ``ms_per_frame``, with ``&live`` the ``live`` frames), and every path the
-    server was asked for; ``camera``: a .y4m the page's webcam shows; ``assets``: files served under
-    ``face_mesh/`` (webcam.load_assets)."""
+    server was asked for; ``camera``: a .y4m the page's webcam shows; ``assets``: more files served beside
+    the page, by path (webcam.webcam_files)."""
     reports, paths = queue.Queue(), []
-    files = folder_files(folder) | {f"face_mesh/{name}": data for name, data in (assets or {}).items()}
+    files = folder_files(folder) | (assets or {})
     server = PageServer(files, on_report=lambda body: reports.put(json.loads(body)), paths=paths)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     url = server.url(query=f"{query}&report=1")

@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 
 HOST = "127.0.0.1"
 CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-                 ".json": "application/json", ".wasm": "application/wasm"}
+                 ".mjs": "text/javascript; charset=utf-8", ".json": "application/json", ".wasm": "application/wasm"}
 HEADERS = {
     "X-Content-Type-Options": "nosniff",
     "Cache-Control": "no-store",

@@ -7,7 +7,8 @@ Runs the stages in order, each through its own module, and writes everything int
     tracking.py    person-specific face model, head poses and expressions; the canonical head box
     dataset.py     the tracked dataset (dataset.json + frames/)
 
-plus ``arkit.csv`` (each frame's ARKit blendshapes, core/blendshapes.py), ``face_model.npz``, ``landmarks.npz``, ``report.json``, ``contact_sheet.png`` and ``overlay.mp4``.
+plus ``arkit.csv`` (each frame's ARKit blendshapes, core/blendshapes.py), ``face_model.npz``, ``landmarks.npz``,
+``report.json``, ``contact_sheet.png`` and ``overlay.mp4``.
 """
 
 from __future__ import annotations
@@ -123,7 +124,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
 
     kept_index, images, landmarks, scores, dropped = [], [], [], [], []
     fps = info.fps / image_cfg.stride
-    with timer.stage("frames"), FrameProcessor(image_cfg) as processor, BlendshapeScorer(fps) as scorer:
+    with timer.stage("frames"), FrameProcessor(image_cfg) as processor, BlendshapeScorer() as scorer:
         frames = tqdm(_frames(video, image_cfg), total=total, desc="matting and landmarks", unit="frame",
                       disable=not progress)
         for index, rgb in frames:
@@ -134,7 +135,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             kept_index.append(index)
             images.append(result.rgba)
             landmarks.append(result.landmarks)
-            scores.append(scorer(result.rgba[..., :3]))  # the frame the avatar is trained on, as the dataset has it
+            scores.append(scorer(rgb))  # the whole frame, as a webcam or a phone would see the face (docs/arkit.md)
     frames_in = len(kept_index) + len(dropped)
     require_enough_frames(len(kept_index), frames_in, image_cfg, source=str(video))
 

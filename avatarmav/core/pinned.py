@@ -15,6 +15,8 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tqdm import tqdm
+
 from .errors import AvatarMavError
 from .fileio import FolderKind, atomic_folder, check_output_folder, read_file
 
@@ -109,15 +111,21 @@ class PinnedFiles:
         return folder
 
     def _download(self, progress: bool) -> bytes:
-        if progress:
-            print(f"fetching {self.url}", flush=True)
         try:
             with urllib.request.urlopen(self.url, timeout=60) as response:
-                return response.read(MAX_ARCHIVE_BYTES + 1)
+                size = int(response.headers.get("Content-Length") or 0) or None
+                bar = tqdm(total=size, unit="B", unit_scale=True, desc=f"fetching {self.url.rsplit('/', 1)[-1]}",
+                           disable=not progress)
+                chunks, got = [], 0
+                while got <= MAX_ARCHIVE_BYTES and (chunk := response.read(1 << 20)):
+                    chunks.append(chunk)
+                    got += len(chunk)
+                    bar.update(len(chunk))
+                bar.close()
+                return b"".join(chunks)
         except OSError as exc:
             raise MissingFilesError(f"cannot fetch {self.url} ({exc}); fetch it elsewhere and run `{GET_COMMAND} "
                                     "--from FILE`") from None
-
 
 
 def _members(archive: bytes, url: str, paths: set[str]) -> dict[str, bytes]:

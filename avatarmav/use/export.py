@@ -15,7 +15,7 @@ import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -27,6 +27,7 @@ from ..avatar.model import AvatarField, ModelConfig
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.runfolder import load_run_config
 from ..capture.tracking import STABLE_LANDMARKS, FaceModel
+from ..core.arkit import NAMES as ARKIT_NAMES
 from ..core.dataset import BOX_LIMIT, CAMERA_LIMIT, EXPRESSION_LIMIT, MAX_SIDE, POSE_LIMIT
 from ..core.errors import AvatarMavError, OutputError
 from ..core.facemesh import EYE_CORNERS, INNER_LIP_PAIRS, IRIS_CENTRES, LID_PAIRS, MOUTH_CORNERS, N_LANDMARKS
@@ -43,6 +44,7 @@ from ..core.geometry import HeadPose, Intrinsics, is_rotation
 from ..core.resources import AUTO_DEVICE, require_memory
 from ..core.validation import PositiveInt, config, parse_json
 from .reenact import SIGNAL_STEP, TRANSFER_STEPS, Avatar, DrivingSequence, TransferTarget, driving_sequence
+from .semantic import LIVE_WINDOW, MIN_SPREAD, SPREAD_PERCENTILES, Calibration, ScoreMap
 
 MANIFEST_FILE = "avatar.json"
 TENSORS_FILE = "avatar.bin"
@@ -150,7 +152,7 @@ class DriveInfo:
 
     frames: PositiveInt
     fps: Annotated[float, Field(gt=0, le=1000)]
-    expressions: Literal["own", "face models", "passed through"]
+    expressions: Literal["own", "arkit", "face models", "passed through"]
     head_motion: bool
 
 
@@ -176,6 +178,23 @@ class FaceInfo:
 
 
 @config
+class ArkitInfo:
+    """The named sliders' and the blendshapes' side of the page (tensors ``arkit.*``: the avatar's map from
+    ARKit scores to its coefficients and its calibration, use/semantic.py): the order of the sliders, the names
+    that move most in the avatar's own video first."""
+
+    sliders: Annotated[list[Annotated[int, Field(ge=0, lt=len(ARKIT_NAMES))]], Field(max_length=len(ARKIT_NAMES))]
+    # a live driver's calibration (semantic.Calibration, LiveScores): its percentiles, floor and window
+    spread_percentiles: Annotated[list[Annotated[float, Field(ge=0, le=100)]], Field(min_length=2, max_length=2)]
+    min_spread: Annotated[float, Field(gt=0, le=1)]
+    live_window: Annotated[int, Field(ge=1, le=100_000)]
+
+    def __post_init__(self) -> None:
+        if len(set(self.sliders)) != len(self.sliders):
+            raise ValueError("a blendshape has two sliders")
+
+
+@config
 class Manifest:
     """``avatar.json``."""
 
@@ -193,8 +212,12 @@ class Manifest:
     tensors_sha256: Annotated[str, Field(pattern="^[0-9a-f]{64}$")]  # of avatar.bin: the manifest's own file
     drive: DriveInfo | None = None  # with ``export --drive``
     face: FaceInfo | None = None  # when the avatar's dataset has a face model: live driving
+    arkit_names: list[str] = field(default_factory=lambda: list(ARKIT_NAMES))  # ARKit's 52, in the scores' order
+    arkit: ArkitInfo | None = None  # when the avatar's dataset has its blendshapes: named sliders
 
     def __post_init__(self) -> None:
+        if tuple(self.arkit_names) != ARKIT_NAMES:
+            raise ValueError("arkit_names are not ARKit's 52 blendshapes in their order")
         low, high = np.array(self.bbox_min), np.array(self.bbox_max)
         if not ((low < high).all() and np.abs([low, high]).max() <= BOX_LIMIT):
             raise ValueError(f"the box {self.bbox_min} .. {self.bbox_max} is not a head's (min below max on every "
@@ -230,19 +253,23 @@ def run_export(run_dir: Path, cfg: ExportConfig = ExportConfig(), progress: bool
     sequence = None if cfg.drive is None else driving_sequence(avatar, cfg.drive, cfg.drive_frames,
                                                                 cfg.drive_head_motion, progress=progress)
     return build_export(avatar.field, avatar.grid, avatar.intrinsics(None), avatar.mean_pose, avatar.samples,
-                        float(avatar.dataset.fps), cfg.grid_bits, sequence, avatar.transfer_target())
+                        float(avatar.dataset.fps), cfg.grid_bits, sequence, avatar.transfer_target(),
+                        avatar.score_map(), avatar.calibration())
 
 
 def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose: HeadPose, samples_per_ray: int,
                  fps: float, grid_bits: int = 8, drive: DrivingSequence | None = None,
-                 target: TransferTarget | None = None) -> tuple[Manifest, bytes]:
+                 target: TransferTarget | None = None, score_map: ScoreMap | None = None,
+                 calibration: Calibration | None = None) -> tuple[Manifest, bytes]:
     """The manifest and the tensors' bytes of a field and its occupancy grid, seen through ``intr`` from
-    ``pose``; with a driving sequence to play, and with the avatar's transfer target for live driving."""
+    ``pose``; with a driving sequence to play, with the avatar's transfer target for live driving, and with its
+    map from ARKit scores and their calibration (both or neither) for named sliders."""
     if field.cfg.mlp_depth != 1 or field.cfg.interp_levels != 3:
         raise ExportError("the browser viewer draws MLPs of one hidden layer and 3 interpolation levels (the "
                           f"paper's); this avatar has {field.cfg.mlp_depth} and {field.cfg.interp_levels}")
     extras = {**(_drive_tensors(drive.poses, drive.expressions) if drive else {}),
-              **(_target_tensors(target) if target else {})}
+              **(_target_tensors(target) if target else {}),
+              **(_arkit_tensors(score_map, calibration) if score_map else {})}
     tensors, blob = _pack({**_exported_tensors(field, grid), **extras}, grid_bits)
     manifest = Manifest(
         format=FORMAT, version=VERSION, model=field.cfg,
@@ -253,6 +280,8 @@ def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose
         tensors_sha256=hashlib.sha256(blob).hexdigest(),
         drive=drive and DriveInfo(len(drive.indices), drive.fps, drive.mode, drive.head_motion),
         face=target and _face_info(target),
+        arkit=score_map and ArkitInfo(np.argsort(-calibration.spread, kind="stable").tolist(),
+                                      list(SPREAD_PERCENTILES), MIN_SPREAD, LIVE_WINDOW),
     )
     return manifest, blob
 
@@ -333,6 +362,16 @@ def _target_tensors(target: TransferTarget) -> dict[str, torch.Tensor]:
     return {name: torch.from_numpy(np.asarray(value, np.float32)) for name, value in arrays.items()}
 
 
+MAP_ARRAYS = ("feature_mean", "weights", "mean", "low", "high")  # arkit.*, of the ScoreMap
+CALIBRATION_ARRAYS = ("neutral", "spread")  # arkit.*, of the Calibration
+
+
+def _arkit_tensors(score_map: ScoreMap, calibration: Calibration) -> dict[str, torch.Tensor]:
+    arrays = {**{name: getattr(score_map, name) for name in MAP_ARRAYS},
+              **{name: getattr(calibration, name) for name in CALIBRATION_ARRAYS}}
+    return {f"arkit.{name}": torch.from_numpy(np.asarray(value, np.float32)) for name, value in arrays.items()}
+
+
 def _face_info(target: TransferTarget) -> FaceInfo:
     return FaceInfo(
         stable=list(STABLE_LANDMARKS), lid_pairs=[[list(p) for p in eye] for eye in LID_PAIRS],
@@ -354,6 +393,10 @@ def _extra_shapes(manifest: Manifest) -> dict[str, tuple[int, ...]]:
         shapes |= {"face.neutral": (N_LANDMARKS, 3), "face.basis": (e, N_LANDMARKS, 3), "transfer.mean": (e,),
                    "transfer.prior": (e, e), "transfer.neutral_signals": signals, "transfer.signal_low": signals,
                    "transfer.signal_high": signals, "transfer.low": (e,), "transfer.high": (e,)}
+    if manifest.arkit:
+        k, f = (len(ARKIT_NAMES),), (2 * len(ARKIT_NAMES),)  # scores, features (semantic.features)
+        shapes |= {"arkit.feature_mean": f, "arkit.weights": (*f, e), "arkit.mean": (e,), "arkit.low": (e,),
+                   "arkit.high": (e,), "arkit.neutral": k, "arkit.spread": k}
     return shapes
 
 
@@ -380,6 +423,8 @@ class ExportedAvatar:
     drive_poses: list[HeadPose] | None = None  # the driving sequence, with export --drive
     drive_expressions: torch.Tensor | None = None  # (N, E)
     target: TransferTarget | None = None  # for live driving, when the avatar's dataset had a face model
+    score_map: ScoreMap | None = None  # for the named sliders, when the avatar's dataset had its blendshapes
+    calibration: Calibration | None = None
 
 
 def load_export(folder: Path) -> ExportedAvatar:
@@ -422,6 +467,10 @@ def load_export(folder: Path) -> ExportedAvatar:
         model = FaceModel(extras["face.neutral"].numpy(), extras["face.basis"].numpy())
         arrays = {name: extras[f"transfer.{name}"].double().numpy() for name in TARGET_ARRAYS}
         avatar.target = TransferTarget(model=model, signal_weight=manifest.face.signal_weight, **arrays)
+    if manifest.arkit:
+        arrays = {name: extras[f"arkit.{name}"].double().numpy() for name in (*MAP_ARRAYS, *CALIBRATION_ARRAYS)}
+        avatar.score_map = ScoreMap(**{name: arrays[name] for name in MAP_ARRAYS})
+        avatar.calibration = Calibration(**{name: arrays[name] for name in CALIBRATION_ARRAYS})
     return avatar
 
 

@@ -82,8 +82,8 @@ class DriveConfig(RenderConfig):
     # the driver's held-out frames or all of them; None: eval for self reenactment, all for another driver
     frames: Literal["eval", "all"] | None = None
     # how another person's expressions become the avatar's: their ARKit blendshapes (docs/arkit.md), the two
-    # face models (docs/rendering.md), or auto: the face models where both datasets have them (they follow the
-    # mouth more closely, docs/arkit.md "Measured"), else the blendshapes
+    # face models (docs/rendering.md), or auto: the blendshapes where both datasets have them (they follow the
+    # eyes and the mouth more closely, docs/arkit.md "Measured"), else the face models
     through: Literal["auto", "arkit", "face-models"] = "auto"
     # apply the driver's head motion; None: yes for self reenactment, no (the avatar's mean pose) for another
     head_motion: bool | None = None
@@ -412,6 +412,10 @@ class Avatar:
         train = self.dataset.train_indices
         return ScoreMap.fit(self.own_arkit.scores[train], self.dataset.expressions[train].numpy())
 
+    def calibration(self) -> Calibration | None:
+        """Its own neutral and range of each ARKit score (its training frames), or None without its take."""
+        return None if self.own_arkit is None else Calibration.of(self.own_arkit.scores[self.dataset.train_indices])
+
     def drive_by_scores(self, scores: np.ndarray) -> torch.Tensor:
         """``(N, E)`` expressions for another person's ``(N, 52)`` ARKit scores, calibrated by their own (the
         take's) and this avatar's (module :mod:`~avatarmav.use.semantic`)."""
@@ -419,8 +423,7 @@ class Avatar:
         if score_map is None:
             raise RunError(f"the avatar's dataset {self.dataset_dir} has no {ARKIT_FILE} (made before ARKit "
                            "blendshapes were stored): preprocess its video again to drive it by blendshapes")
-        own = self.own_arkit.scores[self.dataset.train_indices]
-        mine = retarget(scores, Calibration.of(scores), Calibration.of(own))
+        mine = retarget(scores, Calibration.of(scores), self.calibration())
         return torch.from_numpy(score_map(mine)).float()
 
     def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
@@ -477,9 +480,7 @@ def driving_expressions(avatar: Avatar, driver: TrackedDataset, driver_dir: Path
     through (synthetic datasets). ``through`` chooses (:class:`DriveConfig`)."""
     if same:
         return driver.expressions, "own"
-    drv_model, target = _face_model(driver_dir), avatar.transfer_target()
-    models = drv_model is not None and target is not None
-    if through == "arkit" or (through == "auto" and not models):
+    if through != "face-models":
         driver_take = load_arkit(driver_dir, driver.num_frames)
         if driver_take is not None and avatar.own_arkit is not None:
             return avatar.drive_by_scores(driver_take.scores), "arkit"
@@ -487,7 +488,8 @@ def driving_expressions(avatar: Avatar, driver: TrackedDataset, driver_dir: Path
             missing = driver_dir if driver_take is None else avatar.dataset_dir
             raise RunError(f"{missing / ARKIT_FILE} is missing (a dataset made before ARKit blendshapes were "
                            "stored): preprocess its video again, or drive through the face models")
-    if models:
+    drv_model, target = _face_model(driver_dir), avatar.transfer_target()
+    if drv_model is not None and target is not None:
         shapes = drv_model.shape(driver.expressions.numpy().astype(np.float64))
         return torch.from_numpy(transfer_shapes(target, drv_model.neutral, shapes)).float(), "face models"
     missing = driver_dir if drv_model is None else avatar.dataset_dir

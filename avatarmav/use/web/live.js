@@ -247,3 +247,51 @@ function faceSize(shape) {  // RMS distance of the points from their centroid (u
   for (let i = 0; i < n; i++) for (let k = 0; k < 3; k++) sum += (shape[3 * i + k] - c[k]) ** 2;
   return Math.sqrt(sum / n);
 }
+
+// ------------------------------------------------------------------------------------------ ARKit blendshapes
+// An avatar's coefficients from ARKit scores and its own calibration (tensors arkit.*; use/semantic.py's ScoreMap
+// and Calibration, the reference): theta = mean + (features - feature_mean) @ weights, clipped to [low, high],
+// the features the scores and their square roots.
+class ScoreMap {
+  constructor(manifest, bin) {
+    const get = (name) => Array.from(tensor(manifest, bin, `arkit.${name}`).values);
+    this.featureMean = get("feature_mean"); this.weights = get("weights"); this.mean = get("mean");
+    this.low = get("low"); this.high = get("high"); this.neutral = get("neutral"); this.spread = get("spread");
+  }
+
+  theta(scores) {  // 52 scores -> E coefficients
+    const E = this.mean.length, features = [...scores, ...scores.map((s) => Math.sqrt(Math.max(0, s)))];
+    return this.mean.map((m, k) => {
+      let v = m;
+      for (let j = 0; j < features.length; j++) v += (features[j] - this.featureMean[j]) * this.weights[j * E + k];
+      return Math.min(this.high[k], Math.max(this.low[k], v));
+    });
+  }
+}
+
+// A webcam's scores, one frame at a time, into the avatar's coefficients (use/semantic.py, LiveScores): each frame
+// calibrated by the frames seen since the start or the last reset (at most manifest.arkit.live_window)
+class LiveScores {
+  constructor(scoreMap, info) { this.map = scoreMap; this.info = info; this.reset(); }
+
+  reset() { this.seen = []; }
+
+  step(scores) {  // 52 scores -> E coefficients
+    this.seen.push(scores);
+    if (this.seen.length > this.info.live_window) this.seen.shift();
+    const [low, high] = this.info.spread_percentiles;
+    const mine = scores.map((score, j) => {
+      const column = this.seen.map((frame) => frame[j]).sort((a, b) => a - b);
+      const spread = Math.max(percentile(column, high) - percentile(column, low), this.info.min_spread);
+      const value = this.map.neutral[j] + (score - percentile(column, 50)) / spread * this.map.spread[j];
+      return Math.min(1, Math.max(0, value));
+    });
+    return this.map.theta(mine);
+  }
+}
+
+function percentile(sorted, p) {  // numpy's percentile (linear) of a sorted list
+  const x = (sorted.length - 1) * p / 100, i = Math.floor(x), f = x - i;
+  return i + 1 < sorted.length ? sorted[i] + f * (sorted[i + 1] - sorted[i]) : sorted[i];
+}
+
