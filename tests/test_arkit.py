@@ -8,6 +8,7 @@ import io
 import zipfile
 
 import numpy as np
+import torch
 import pytest
 from helpers import assert_refused, cli
 
@@ -163,3 +164,24 @@ def test_the_score_map_recovers_a_linear_relation():
     theta = 0.2 + scores @ weights
     score_map = ScoreMap.fit(scores, theta)
     assert np.corrcoef(score_map(scores[:50]).ravel(), theta[:50].ravel())[0, 1] > 0.995
+
+
+def test_a_datasets_take_has_its_rows_and_its_frame_rate(tmp_path):
+    from avatarmav.core.dataset import ARKIT_FILE, TrackedDataset, load_arkit, load_dataset
+    from avatarmav.core.errors import DatasetError
+    from avatarmav.core.geometry import FRONTAL_ROTATION, Intrinsics
+
+    frames = 5  # a fifth of a second at 25 fps: its timecodes alone tell no frame rate
+    rotations = torch.tensor(FRONTAL_ROTATION).expand(frames, 3, 3)
+    translations = torch.tensor([0.0, 0.0, 4.0]).expand(frames, 3)
+    TrackedDataset(Intrinsics(8.0, 8.0, 4.0, 4.0, 8, 8), torch.full((frames, 8, 8, 4), 255, dtype=torch.uint8),
+                   rotations, translations, torch.ones(frames), torch.zeros(frames, 3), torch.full((3,), -1.0),
+                   torch.ones(3), eval_fraction=0.2, fps=25.0).save(tmp_path / "data")
+    dataset = load_dataset(tmp_path / "data", progress=False)
+    assert load_arkit(tmp_path / "data", dataset) is None  # made without one
+    write_csv(tmp_path / "data" / ARKIT_FILE, random_take(frames, fps=25.0))
+    assert read_csv(tmp_path / "data" / ARKIT_FILE).fps is None
+    assert load_arkit(tmp_path / "data", dataset).fps == 25.0
+    write_csv(tmp_path / "data" / ARKIT_FILE, random_take(frames + 1, fps=25.0))
+    with pytest.raises(DatasetError, match="has 6 rows, the dataset 5 frames"):
+        load_arkit(tmp_path / "data", dataset)

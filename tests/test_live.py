@@ -188,7 +188,7 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
     avatar = load_dataset(avatar_data, progress=False)
     train = avatar.train_indices
     target = TransferTarget.of(FaceModel.load(avatar_data / FACE_MODEL_FILE), avatar.expressions[train].numpy())
-    own, driver_scores = load_arkit(avatar_data, avatar.num_frames).scores, load_arkit(driver_data, None).scores
+    own, driver_scores = load_arkit(avatar_data, avatar).scores, load_arkit(driver_data).scores
     score_map, calibration = ScoreMap.fit(own[train], avatar.expressions[train].numpy()), Calibration.of(own[train])
     # what render --drive gives the avatar for each of the driver's frames (through the blendshapes, its default)
     reference = score_map(retarget(driver_scores, Calibration.of(driver_scores), calibration))

@@ -82,7 +82,7 @@ def test_wojtek_gives_a_valid_dataset_and_report(wojtek):
 def test_every_frame_gets_its_arkit_blendshapes(wojtek):
     out, _ = wojtek
     ds = load_dataset(out, progress=False)
-    take = load_arkit(out, ds.num_frames)
+    take = load_arkit(out, ds)
     assert take.fps == ds.fps and take.present.all() and json.loads((out / "report.json").read_text())[
         "arkit_missing"] == 0
     jaw, blink = take.scores[:, INDEX["jawOpen"]], take.scores[:, INDEX["eyeBlinkLeft"]]

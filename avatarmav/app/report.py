@@ -38,7 +38,7 @@ from ..avatar.runfolder import (
     read_metrics,
     run_dataset_folder,
 )
-from ..capture.prepare import arkit_figure
+from ..capture.prepare import arkit_figure, main_scores
 from ..core.dataset import (
     CONTACT_SHEET_FILE,
     OVERLAY_FILE,
@@ -254,23 +254,23 @@ def gather(run_dir: Path) -> dict:
         "preprocess": data_dir and read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
         "contact_sheet": _embedded(dataset_file(CONTACT_SHEET_FILE), problems),
         "overlay": _embedded(dataset_file(OVERLAY_FILE), problems),
-        "arkit": _arkit_curves(data_dir, problems),
+        "arkit": _arkit_scores(data_dir, problems),
         "videos": videos,
         "stages": stages,
         "problems": problems,
     }
 
 
-def _arkit_curves(data_dir: Path | None, problems: list[str]) -> str | None:
-    """The dataset's main ARKit scores over time as inline SVG, or None without them."""
+def _arkit_scores(data_dir: Path | None, problems: list[str]) -> dict | None:
+    """The dataset's main ARKit scores over time (prepare.main_scores), or None without them."""
     if data_dir is None:
         return None
     try:
-        take = load_arkit(data_dir, None)  # the frames are counted where the run loads its dataset
+        take = load_arkit(data_dir)  # the frames are counted where the run loads its dataset
     except AvatarMavError as exc:
         problems.append(str(exc))
         return None
-    return None if take is None else _svg(arkit_figure(take, width_inches=9.0))
+    return None if take is None else main_scores(take)
 
 
 # ---------------------------------------------------------------------------------------------- HTML parts
@@ -401,7 +401,7 @@ def _preprocess_section(data: dict) -> str:
         parts.append(_video(data["overlay"], "Tracking overlay of every frame"))
     if data["arkit"]:
         parts.append("<p>What the face does: ARKit blendshapes read from each frame (docs/arkit.md)</p>"
-                     + data["arkit"])
+                     + _svg(arkit_figure(data["arkit"], width_inches=9.0)))
     return "".join(parts)
 
 

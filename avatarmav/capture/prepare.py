@@ -188,7 +188,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             overlay = lambda i: _overlay(dataset, i, landmarks[i], tracked.projected[i])  # noqa: E731
             picks = np.linspace(0, len(images) - 1, cfg.contact_sheet_frames).round().astype(int)
             sheet = _contact_sheet([overlay(i) for i in sorted(set(picks.tolist()))])
-            sheet = np.concatenate([sheet, _figure_rgb(arkit_figure(take), sheet.shape[1])], axis=0)
+            sheet = np.concatenate([sheet, _figure_rgb(arkit_figure(main_scores(take)), sheet.shape[1])], axis=0)
             cv2.imwrite(str(tmp / CONTACT_SHEET_FILE), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
             if cfg.overlay_video:
                 write_video(tmp / OVERLAY_FILE, (overlay(i) for i in range(len(images))), dataset.fps)
@@ -223,23 +223,27 @@ def _overlay(dataset: TrackedDataset, i: int, detected: np.ndarray, projected: n
 MAIN_SCORES = ("eyeBlinkLeft", "eyeBlinkRight", "jawOpen", "mouthSmileLeft", "mouthSmileRight")
 
 
-def arkit_figure(take: ArkitTake, width_inches: float = 10.0):
-    """A matplotlib figure of a take's main scores (:data:`MAIN_SCORES`: the blinks, the jaw, the smiles)
-    against time: what the contact sheet and the report show of a video's expressions."""
+def main_scores(take: ArkitTake) -> dict:
+    """A take's main scores (:data:`MAIN_SCORES`: the blinks, the jaw, the smiles) by name, and its ``fps``
+    (None without a clock): what the contact sheet and the report plot (:func:`arkit_figure`)."""
+    return {"fps": take.fps, "scores": {name: take.scores[:, INDEX[name]].round(4).tolist() for name in MAIN_SCORES}}
+
+
+def arkit_figure(main: dict, width_inches: float = 10.0):
+    """A matplotlib figure of :func:`main_scores` against time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(width_inches, 2.2), dpi=100)
-    seconds = np.arange(len(take)) / take.fps
-    for name in MAIN_SCORES:
-        ax.plot(seconds, take.scores[:, INDEX[name]], lw=1.1, label=name)
+    for name, values in main["scores"].items():
+        ax.plot(np.arange(len(values)) / (main["fps"] or 1.0), values, lw=1.1, label=name)  # no clock: by frame
     ax.set_ylim(-0.02, 1.02)
-    ax.set_xlabel("seconds")
+    ax.set_xlabel("seconds" if main["fps"] else "frame")
     ax.set_title("ARKit blendshapes", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=7, ncol=len(MAIN_SCORES))
+    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7)  # beside the curves, not over them
     fig.tight_layout()
     return fig
 

@@ -424,10 +424,11 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
     )
 
 
-def load_arkit(path: Path, num_frames: int | None) -> ArkitTake | None:
-    """The dataset's ARKit take (:data:`ARKIT_FILE`, one row per frame), or None when it has none (made
-    before 2026-12-22, or synthetic without one). :class:`DatasetError` when it cannot be read, has no clock,
-    or (unless ``num_frames`` is None) does not match the ``num_frames`` frames."""
+def load_arkit(path: Path, dataset: TrackedDataset | None = None) -> ArkitTake | None:
+    """The ARKit take of the dataset in ``path`` (:data:`ARKIT_FILE`, one row per frame), or None when it has
+    none (made before 2026-12-22, or synthetic without one). With its ``dataset``: the row count checked against
+    its frames and the frame rate its own (a take shorter than two seconds has no clock in its timecodes).
+    :class:`DatasetError` when it cannot be read or does not match."""
     file = Path(path) / ARKIT_FILE
     if not os.path.lexists(file):
         return None
@@ -435,10 +436,11 @@ def load_arkit(path: Path, num_frames: int | None) -> ArkitTake | None:
         take = read_csv(file, follow=False)
     except ArkitError as exc:
         raise DatasetError(f"the dataset's {ARKIT_FILE}: {exc}") from None
-    if (num_frames is not None and len(take) != num_frames) or take.fps is None:
-        raise DatasetError(f"{file} has {len(take)} rows{'' if take.fps else ' and no timecode'}; the dataset "
-                           f"{num_frames} frames")
-    return take
+    if dataset is None:
+        return take
+    if len(take) != dataset.num_frames:
+        raise DatasetError(f"{file} has {len(take)} rows, the dataset {dataset.num_frames} frames")
+    return take.with_fps(dataset.fps)
 
 
 # Margins of the focus boxes around the eyes' lids and irises (of the eye's width) and around the lips (of the

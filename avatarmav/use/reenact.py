@@ -402,7 +402,7 @@ class Avatar:
     @cached_property
     def own_arkit(self) -> ArkitTake | None:
         """Its dataset's ARKit take (``arkit.csv``), or None for a dataset made without one."""
-        return load_arkit(self.dataset_dir, self.dataset.num_frames)
+        return load_arkit(self.dataset_dir, self.dataset)
 
     def score_map(self) -> ScoreMap | None:
         """Its coefficients from its scores (:class:`~avatarmav.use.semantic.ScoreMap`), fitted on its training
@@ -481,7 +481,7 @@ def driving_expressions(avatar: Avatar, driver: TrackedDataset, driver_dir: Path
     if same:
         return driver.expressions, "own"
     if through != "face-models":
-        driver_take = load_arkit(driver_dir, driver.num_frames)
+        driver_take = load_arkit(driver_dir, driver)
         if driver_take is not None and avatar.own_arkit is not None:
             return avatar.drive_by_scores(driver_take.scores), "arkit"
         if through == "arkit":
@@ -613,7 +613,7 @@ def write_driver_arkit(dataset_dir: Path, out_path: Path) -> int:
     that one capture drives many avatars and other tools read it; returns the rows written."""
     out_path = check_output_file(out_path, ".csv")
     dataset = load_dataset(Path(dataset_dir), progress=False)
-    take = load_arkit(Path(dataset_dir), dataset.num_frames)
+    take = load_arkit(Path(dataset_dir), dataset)
     if take is None:
         raise AvatarMavError(f"{dataset_dir} has no {ARKIT_FILE} (made before ARKit blendshapes were stored): "
                              "preprocess its video again")
