@@ -47,8 +47,10 @@ def page_report(folder: Path, query: str, timeout: float = 300.0, camera: Path |
     with tempfile.TemporaryDirectory(prefix="avatarmav-chromium-") as profile:
         fake = [] if camera is None else ["--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
                                           f"--use-file-for-fake-video-capture={camera}"]
+        # its own temporary folders too (org.chromium.Chromium.*) inside the profile, which goes with it
         browser = subprocess.Popen([chromium(), *CHROMIUM_FLAGS, *fake, f"--user-data-dir={profile}", url],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                   env={**os.environ, "TMPDIR": profile})
         try:
             return reports.get(timeout=timeout), paths
         finally:
