@@ -399,6 +399,7 @@ def test_another_synthetic_face_drives_the_avatar_through_arkit(trained, tmp_pat
     driver = write_driver(tmp_path / "driver", active=0)  # only the jaw moves
     driver_data = load_dataset(driver, progress=False)
     write_csv(driver / ARKIT_FILE, semantic_take(driver_data.expressions.numpy(), 0.3, 0.15, 5.0, seed=3))
+    assert not (dataset / ARKIT_FILE).exists()  # the finally below removes only what this test writes
     try:
         write_csv(dataset / ARKIT_FILE, semantic_take(avatar_data.expressions.numpy(), 0.45, 0.08, 5.0, seed=4))
         report = render_driven(run, driver, tmp_path / "drive.mp4", DriveConfig(head_motion=False, **CPU))

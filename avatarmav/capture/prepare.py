@@ -135,7 +135,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             kept_index.append(index)
             images.append(result.rgba)
             landmarks.append(result.landmarks)
-            scores.append(scorer(crop.crop(rgb, image_cfg.size)))  # the head crop, unmatted (docs/arkit.md)
+            scores.append(scorer(result.crop))  # the head crop, unmatted (docs/arkit.md)
     frames_in = len(kept_index) + len(dropped)
     require_enough_frames(len(kept_index), frames_in, image_cfg, source=str(video))
 

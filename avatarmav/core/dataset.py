@@ -426,21 +426,35 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
 
 def load_arkit(path: Path, dataset: TrackedDataset | None = None) -> ArkitTake | None:
     """The ARKit take of the dataset in ``path`` (:data:`ARKIT_FILE`, one row per frame), or None when it has
-    none (made before 2026-12-22, or synthetic without one). With its ``dataset``: the row count checked against
-    its frames and the frame rate its own (a take shorter than two seconds has no clock in its timecodes).
-    :class:`DatasetError` when it cannot be read or does not match."""
-    file = Path(path) / ARKIT_FILE
+    none (made before 2026-12-22, or synthetic without one); ``dataset``: the dataset already loaded from
+    ``path``, else its ``dataset.json`` is read (and the folder checked), not its frames. Its row count is
+    checked against the frames, and its frame rate is the dataset's (a take shorter than two seconds has no
+    clock in its timecodes). :class:`DatasetError` when it cannot be read or does not match."""
+    root = Path(path)
+    if dataset is None:
+        meta, _ = _read_meta(root)
+        frames, fps = len(meta["frames"]), _parse_meta(meta, root).fps
+    else:
+        frames, fps = dataset.num_frames, dataset.fps
+    file = root / ARKIT_FILE
     if not os.path.lexists(file):
         return None
     try:
-        take = read_csv(file, follow=False)
+        take = read_csv(file, follow=False)  # a regular file, no link (read_file); the folder's tree checked
     except ArkitError as exc:
         raise DatasetError(f"the dataset's {ARKIT_FILE}: {exc}") from None
-    if dataset is None:
-        return take
-    if len(take) != dataset.num_frames:
-        raise DatasetError(f"{file} has {len(take)} rows, the dataset {dataset.num_frames} frames")
-    return take.with_fps(dataset.fps)
+    if len(take) != frames:
+        raise DatasetError(f"{file} has {len(take)} rows, the dataset {frames} frames")
+    return take.with_fps(fps)
+
+
+def require_arkit(path: Path, dataset: TrackedDataset | None = None) -> ArkitTake:
+    """:func:`load_arkit`, or a :class:`DatasetError` saying how to get the take when the dataset has none."""
+    take = load_arkit(path, dataset)
+    if take is None:
+        raise DatasetError(f"{Path(path) / ARKIT_FILE} is missing (the dataset has no {ARKIT_FILE} of its ARKit "
+                           "blendshapes, which datasets made before 2026-12-22 lack): preprocess its video again")
+    return take
 
 
 # Margins of the focus boxes around the eyes' lids and irises (of the eye's width) and around the lips (of the

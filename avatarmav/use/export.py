@@ -254,7 +254,7 @@ def run_export(run_dir: Path, cfg: ExportConfig = ExportConfig(), progress: bool
                                                                 cfg.drive_head_motion, progress=progress)
     return build_export(avatar.field, avatar.grid, avatar.intrinsics(None), avatar.mean_pose, avatar.samples,
                         float(avatar.dataset.fps), cfg.grid_bits, sequence, avatar.transfer_target(),
-                        avatar.score_map(), avatar.calibration())
+                        avatar.score_map, avatar.calibration)
 
 
 def build_export(field: AvatarField, grid: OccupancyGrid, intr: Intrinsics, pose: HeadPose, samples_per_ray: int,

@@ -42,7 +42,7 @@ from ..avatar.runconfig import RunConfig
 from ..avatar.runfolder import load_run
 from ..capture.tracking import FaceModel, expression_signals
 from ..core.arkit import ArkitTake, read_csv, write_csv
-from ..core.dataset import ARKIT_FILE, FACE_MODEL_FILE, TrackedDataset, load_arkit, load_dataset
+from ..core.dataset import FACE_MODEL_FILE, TrackedDataset, load_arkit, load_dataset, require_arkit
 from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
 from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix, head_rotations
@@ -133,12 +133,18 @@ class OrbitConfig(ViewConfig):
 def mean_pose(rotations: torch.Tensor, translations: torch.Tensor, scales: torch.Tensor) -> HeadPose:
     """The average of ``(N, 3, 3)`` rotations, ``(N, 3)`` translations and ``(N,)`` scales.
 
-    The mean rotation is the rotation nearest (Frobenius norm) to the mean matrix: its SVD projection.
+    The mean rotation is :func:`mean_rotation`.
     """
+    return HeadPose(mean_rotation(rotations), translations.mean(0), float(scales.mean()))
+
+
+def mean_rotation(rotations: torch.Tensor) -> torch.Tensor:
+    """The ``(3, 3)`` rotation nearest (Frobenius norm) to the mean of ``(N, 3, 3)`` rotations: its SVD
+    projection."""
     u, _, vh = torch.linalg.svd(rotations.double().mean(0))
     fix = torch.ones(3, dtype=torch.float64)
     fix[2] = torch.linalg.det(u @ vh).sign()  # a reflection would have determinant -1
-    return HeadPose((u * fix @ vh).float(), translations.mean(0), float(scales.mean()))
+    return (u * fix @ vh).float()
 
 
 def dataset_mean_pose(dataset: TrackedDataset, indices: list[int]) -> HeadPose:
@@ -404,6 +410,7 @@ class Avatar:
         """Its dataset's ARKit take (``arkit.csv``), or None for a dataset made without one."""
         return load_arkit(self.dataset_dir, self.dataset)
 
+    @cached_property
     def score_map(self) -> ScoreMap | None:
         """Its coefficients from its scores (:class:`~avatarmav.use.semantic.ScoreMap`), fitted on its training
         frames; None without its ARKit take."""
@@ -412,6 +419,7 @@ class Avatar:
         train = self.dataset.train_indices
         return ScoreMap.fit(self.own_arkit.scores[train], self.dataset.expressions[train].numpy())
 
+    @cached_property
     def calibration(self) -> Calibration | None:
         """Its own neutral and range of each ARKit score (its training frames), or None without its take."""
         return None if self.own_arkit is None else Calibration.of(self.own_arkit.scores[self.dataset.train_indices])
@@ -419,12 +427,9 @@ class Avatar:
     def drive_by_scores(self, scores: np.ndarray) -> torch.Tensor:
         """``(N, E)`` expressions for another person's ``(N, 52)`` ARKit scores, calibrated by their own (the
         take's) and this avatar's (module :mod:`~avatarmav.use.semantic`)."""
-        score_map = self.score_map()
-        if score_map is None:
-            raise RunError(f"the avatar's dataset {self.dataset_dir} has no {ARKIT_FILE} (made before ARKit "
-                           "blendshapes were stored): preprocess its video again to drive it by blendshapes")
-        mine = retarget(scores, Calibration.of(scores), self.calibration())
-        return torch.from_numpy(score_map(mine)).float()
+        require_arkit(self.dataset_dir, self.dataset)  # the avatar's own: a missing one says how to get it
+        mine = retarget(scores, Calibration.of(scores), self.calibration)
+        return torch.from_numpy(self.score_map(mine)).float()
 
     def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
         """``(H, W, 3)`` float image in [0, 1] over white, on the CPU."""
@@ -480,14 +485,12 @@ def driving_expressions(avatar: Avatar, driver: TrackedDataset, driver_dir: Path
     through (synthetic datasets). ``through`` chooses (:class:`DriveConfig`)."""
     if same:
         return driver.expressions, "own"
-    if through != "face-models":
+    if through == "arkit":
+        return avatar.drive_by_scores(require_arkit(driver_dir, driver).scores), "arkit"
+    if through == "auto" and avatar.own_arkit is not None:
         driver_take = load_arkit(driver_dir, driver)
-        if driver_take is not None and avatar.own_arkit is not None:
+        if driver_take is not None:
             return avatar.drive_by_scores(driver_take.scores), "arkit"
-        if through == "arkit":
-            missing = driver_dir if driver_take is None else avatar.dataset_dir
-            raise RunError(f"{missing / ARKIT_FILE} is missing (a dataset made before ARKit blendshapes were "
-                           "stored): preprocess its video again, or drive through the face models")
     drv_model, target = _face_model(driver_dir), avatar.transfer_target()
     if drv_model is not None and target is not None:
         shapes = drv_model.shape(driver.expressions.numpy().astype(np.float64))
@@ -577,9 +580,8 @@ def arkit_sequence(avatar: Avatar, take: ArkitTake, head_motion: bool = True,
     poses = [avatar.mean_pose] * count
     if moves:
         rotations = torch.from_numpy(head_rotations(take.head)).float()
-        mean = mean_pose(rotations, torch.zeros(len(take), 3), torch.ones(len(take))).rotation
         poses = [HeadPose(r, avatar.mean_pose.translation, avatar.mean_pose.scale)
-                 for r in relative_rotations(avatar.mean_pose, rotations[:count], mean)]
+                 for r in relative_rotations(avatar.mean_pose, rotations[:count], mean_rotation(rotations))]
     return DrivingSequence(None, list(range(count)), poses, expressions, "arkit", moves, float(take.fps))
 
 
@@ -612,11 +614,7 @@ def write_driver_arkit(dataset_dir: Path, out_path: Path) -> int:
     """Write a tracked dataset's ARKit take (its video's scores and head angles) as a Live Link Face CSV, so
     that one capture drives many avatars and other tools read it; returns the rows written."""
     out_path = check_output_file(out_path, ".csv")
-    dataset = load_dataset(Path(dataset_dir), progress=False)
-    take = load_arkit(Path(dataset_dir), dataset)
-    if take is None:
-        raise AvatarMavError(f"{dataset_dir} has no {ARKIT_FILE} (made before ARKit blendshapes were stored): "
-                             "preprocess its video again")
+    take = require_arkit(Path(dataset_dir))  # its dataset.json is read, not its frames
     write_csv(out_path, take)
     return len(take)
 

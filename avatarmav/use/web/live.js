@@ -208,8 +208,9 @@ class LiveDriver {
     return theta.map((v, e) => Math.min(Math.max(v, this.low[e]), this.high[e]));
   }
 
-  // One frame's (478, 3) landmarks in camera-image pixels -> {pose, theta, aligned} (use/live.py, LiveDriver.step)
-  step(landmarks) {
+  // One frame's (478, 3) landmarks in camera-image pixels -> {pose, theta, aligned} (use/live.py, LiveDriver.step);
+  // without `expression` theta is null (another source gives it: the transfer is the costly part)
+  step(landmarks, expression = true) {
     const stable = this.face.stable;
     const neutral = (i) => [this.neutral[3 * i], this.neutral[3 * i + 1], this.neutral[3 * i + 2]];
     const { s, R, t } = similarity(stable.map((i) => landmarks[i]), stable.map(neutral));
@@ -223,7 +224,7 @@ class LiveDriver {
     for (let a = 0; a < 4; a++) for (let b = 0; b < 4; b++) this.quaternionMoment[a * 4 + b] += q[a] * q[b];
     this.centreSum[0] += centre[0]; this.centreSum[1] += centre[1];
     this.sizeSum += size;
-    const theta = this.transfer(aligned, this.shapeSum.map((v) => v / this.count));
+    const theta = expression ? this.transfer(aligned, this.shapeSum.map((v) => v / this.count)) : null;
     return { pose: this.pose(head, centre, size), theta, aligned };
   }
 
