@@ -8,6 +8,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from avatarmav.app.cli import main
@@ -65,3 +66,8 @@ def assert_refused(result: tuple[int, str], *fragments: str) -> str:
 def snapshot(*folders: Path) -> dict[str, bytes]:
     """Every file under ``folders`` with its bytes: equal snapshots, unchanged folders."""
     return {str(p): p.read_bytes() for folder in folders for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def centred_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Correlation of two ``(N, ...)`` series, each column about its own mean (over the N frames)."""
+    return float(np.corrcoef((a - a.mean(0)).ravel(), (b - b.mean(0)).ravel())[0, 1])

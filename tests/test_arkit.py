@@ -6,17 +6,22 @@ from __future__ import annotations
 import hashlib
 import io
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import torch
 import pytest
-from helpers import assert_refused, cli
+from helpers import assert_refused, centred_correlation, cli
 
 from avatarmav.core.arkit import INDEX, ArkitError, ArkitTake, read_csv, write_csv
-from avatarmav.core.blendshapes import LANDMARKER_MODEL, fill_missing
+from avatarmav.capture.preprocess import CropBox
+from avatarmav.core.blendshapes import LANDMARKER_MODEL, BlendshapeScorer, face_square, fill_missing
 from avatarmav.core.geometry import head_angles, head_rotations
 from avatarmav.core.pinned import MissingFilesError, PinnedFiles, install_from
+from avatarmav.core.video import read_frames
 from avatarmav.use.semantic import Calibration, ScoreMap, retarget
+
+VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"
 
 
 def random_take(frames: int = 40, fps: float | None = 25.0, seed: int = 0) -> ArkitTake:
@@ -102,6 +107,30 @@ def test_frames_without_a_face_take_the_nearest_scores():
     filled, missing = fill_missing([None, a, None, None, None, b, None])
     assert missing == 5
     np.testing.assert_array_equal(filled[:, 0], np.float32([0.1, 0.1, 0.1, 0.1, 0.7, 0.7, 0.7]))
+
+
+def test_the_face_square_is_centred_on_the_landmarks():
+    landmarks = np.array([[10.0, 20.0, 5.0], [30.0, 60.0, -5.0], [20.0, 40.0, 0.0]])
+    x0, y0, side = face_square(landmarks)
+    assert side > 40 and (x0 + side / 2, y0 + side / 2) == (20.0, 40.0)
+
+
+@pytest.mark.skipif(not VIDEOS.is_dir(), reason="../shared/data/videos not present")
+@pytest.mark.skipif(LANDMARKER_MODEL.installed() is None, reason="needs the model (avatarmav get-models)")
+def test_a_frames_scores_barely_depend_on_its_framing_or_on_the_frames_before():
+    """mt_wojtek's talking frames scored forwards and backwards, and in another framing (a tenth smaller,
+    shifted): the 52 scores follow each other at 0.99 and 0.998 (image mode, one look where the face detector
+    says, framed so: 0.93; one look per frame 40 ms apart, backwards: 0.77)."""
+    frames = [rgb for _, rgb in read_frames(VIDEOS / "mt_wojtek.mp4", 0, 60, 2, None)]
+    box, other = CropBox(40.0, 40.0, 450.0), CropBox(70.0, 30.0, 405.0)
+    with BlendshapeScorer() as scorer:
+        forward = np.stack([scorer(box.crop(rgb, 512)) for rgb in frames])
+    with BlendshapeScorer() as scorer:
+        backward = np.stack([scorer(box.crop(rgb, 512)) for rgb in frames[::-1]])[::-1]
+    with BlendshapeScorer() as scorer:
+        framed = np.stack([scorer(other.crop(rgb, 512)) for rgb in frames])
+    assert np.ptp(forward, axis=0).max() > 0.2  # he talks: the scores move
+    assert centred_correlation(forward, backward) >= 0.98 and centred_correlation(forward, framed) >= 0.98
 
 
 # ---------------------------------------------------------------------------------------------- the model file

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from helpers import centred_correlation
 from webpage import MEAN_POSE, SIZE, export_random_field, page_image, python_image
 
 from avatarmav.app.browser import chromium, page_report
@@ -146,15 +147,15 @@ def test_the_page_fetches_its_live_input_only_beside_itself(sequence, tmp_path):
 
 # ------------------------------------------------------------------------------ the webcam, from a shared clip
 FRAMES = 40  # of each clip: a few seconds
-# The fake camera shows each frame for HOLD_S seconds: the page (software WebGL, wasm) drives about one frame a
-# second here, so it sees every frame in turn, as a machine that keeps up with its webcam does (the face mesh
-# tracks from the previous frame: skipping frames makes its landmarks noisier; held 2 s, the page skipped a
-# frame in three and followed at 0.92-0.94, held 3 s at 0.92-0.95).
-HOLD_S = 3
-# The page drives the webcam for a warm-up and then one whole loop of the clip, whatever its frame rate (a fixed
-# count of frames covered 18-30 of the clip's frames, as the page ran faster or slower).
-WARMUP_S = 40  # until the running neutral has seen most of the clip
-LIVE_S = WARMUP_S + FRAMES * HOLD_S
+# The fake camera shows each frame for HOLD_S seconds: the page (software WebGL, wasm) takes about 1.4 s a step
+# here, so it sees most frames; each still it scores is matched to the frame it shows.
+HOLD_S = 2
+LOOP_S = FRAMES * HOLD_S
+# The page calibrates the driver by the frames it has seen (LiveScores): after one loop of the clip by all of it, as
+# render --drive does by the whole video. It is measured on the second loop (on the first, having seen a third of
+# the clip, it read 0.86-0.90 where it reads 0.97 after).
+WARMUP_S = LOOP_S
+LIVE_S = WARMUP_S + LOOP_S
 
 
 def prepared(tmp_path_factory, name: str) -> Path:
@@ -200,31 +201,37 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
 
     folder = export_random_field(tmp_path / "web", "sum", avatar.expressions[:20], expression_dim=avatar.expression_dim,
                                  target=target, score_map=score_map, calibration=calibration)
-    report, paths = page_report(folder, f"width={SIZE}&live={LIVE_S}&stills=3", camera=camera, timeout=600,
+    report, paths = page_report(folder, f"width={SIZE}&live={LIVE_S}&stills=2", camera=camera, timeout=600,
                                 assets=webcam_files())
     assert not report["errors"], report["errors"]
     assert all(r.startswith("http://127.0.0.1:") for r in report["resources"])
 
     # The page's ARKit blendshapes (tasks-vision, the same model file) against Python's (core/blendshapes.py), on
-    # the stills the page scored (every 3rd step sends its own). On those very pixels: the same numbers.
+    # the faces' squares the page scored (every 2nd step sends its own), read in the same order: the same numbers
     page = [f for f in report["live"] if f["time"] >= WARMUP_S]
-    stills = [(k, np.array(f["scores"]), still_rgb(f["still"])) for k, f in enumerate(page)
+    stills = [(k, np.array(f["scores"]), still_rgb(f["still"]), still_rgb(f["square"])) for k, f in enumerate(page)
               if "still" in f and f["scores"]]
     assert len(stills) >= 20
-    frames_shown = camera_rgb(camera)[::HOLD_S]  # the clip's frames as the fake camera shows them (BT.709)
+    got = np.stack([s for _, s, _, _ in stills])
     with BlendshapeScorer() as scorer:
-        assert max(float(np.abs(s - scorer(rgb)).max()) for _, s, rgb in stills) < 2e-3
-        camera_scores = [scorer(rgb) for rgb in frames_shown]
-    # Against the clip's frame each still shows (the nearest in pixels): what the camera's path to RGB changes
-    shown = [int(np.argmin([np.abs(rgb.astype(np.int16) - f).mean() for f in frames_shown])) for _, _, rgb in stills]
-    got = np.stack([s for _, s, _ in stills])
-    expected = np.stack([camera_scores[k] for k in shown])
-    score_correlation = float(np.corrcoef((got - got.mean(0)).ravel(), (expected - expected.mean(0)).ravel())[0, 1])
-    print(f"ARKit scores through the camera: correlation {score_correlation:.4f} over {len(stills)} stills of "
-          f"{len(set(shown))} frames, mean difference {np.abs(got - expected).mean():.4f}")
-    # 0.989 to 0.992 measured (the issue's target: 0.99); the camera's conversion of the clip to RGB differs
-    # from PyAV's by about one level per pixel, what is left of the difference
-    assert score_correlation >= 0.985
+        again = np.stack([scorer(square) for _, _, _, square in stills])
+    print(f"ARKit scores of the page's squares, page against Python: correlation "
+          f"{centred_correlation(got, again):.4f}, largest difference {np.abs(got - again).max():.4f}")
+    # 0.995-0.998 measured (largest difference 0.02-0.04): Python saw every other square the page saw, and each
+    # look starts where the last found the face
+    assert centred_correlation(got, again) >= 0.99 and np.abs(got - again).max() < 0.1
+
+    # Against the driver's dataset (what preprocessing read from the clip), for the frame each still shows (the
+    # clip's frame nearest in pixels, as the fake camera shows it: BT.709): through the camera, the page's face mesh
+    # and its square of the face, the same scores as through the video's decoder and preprocessing's
+    frames_shown = camera_rgb(camera)[::HOLD_S]
+    shown = [int(np.argmin([np.abs(rgb.astype(np.int16) - f).mean() for f in frames_shown]))
+             for _, _, rgb, _ in stills]
+    score_correlation = centred_correlation(got, driver_scores[shown])
+    print(f"ARKit scores through the camera against the dataset's: correlation {score_correlation:.4f} over "
+          f"{len(stills)} stills of {len(set(shown))} frames, "
+          f"mean difference {np.abs(got - driver_scores[shown]).mean():.4f}")
+    assert score_correlation >= 0.99  # 0.993-0.996 measured (the issue's target: 0.99)
 
     # The page's expression: LiveScores (use/semantic.py) of its own scores, step by step since the start
     exported = load_export(folder)
@@ -234,15 +241,13 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
 
     # ... against render --drive's for the frame each still shows, through what the coefficients do: the
     # avatar's face-model landmarks they move (a coefficient weighs as much as the motion it makes)
-    got_theta, expected_theta = np.array([page[k]["theta"] for k, _, _ in stills]), reference[shown]
+    got_theta, expected_theta = np.array([page[k]["theta"] for k, _, _, _ in stills]), reference[shown]
     got_motion, expected_motion = (target.model.shape(t.astype(np.float64)) for t in (got_theta, expected_theta))
-    correlation = np.corrcoef((got_motion - got_motion.mean(0)).ravel(),
-                              (expected_motion - expected_motion.mean(0)).ravel())[0, 1]
+    correlation = centred_correlation(got_motion, expected_motion)
     signals = [np.corrcoef(a, b)[0, 1] for a, b in zip(expression_signals(got_motion).T,
                                                       expression_signals(expected_motion).T)]
     print(f"webcam against render --drive: motion correlation {correlation:.3f}, eyes, mouth, gaze "
           f"{np.round(signals, 3)}, {len(page)} steps in {page[-1]['time'] - page[0]['time']:.0f} s")
-    # 0.70 measured (eyes 0.38 and 0.84, mouth 0.84); the issue's target is 0.95. The page scores the camera's
-    # whole frames, preprocessing the head crop (docs/arkit.md: with whole frames in the dataset this read 0.89,
-    # but a wide shot has no face the model finds), and the page calibrates by the frames it has seen so far
-    assert correlation >= 0.6
+    # 0.975 measured (eyes 0.96 and 0.98, mouth 0.99; the issue's target: 0.95). What is left: the page's scores
+    # of a frame are the dataset's at 0.996, and the avatar's map amplifies the difference
+    assert correlation >= 0.93

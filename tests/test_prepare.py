@@ -14,7 +14,7 @@ import torch
 from avatarmav.avatar.model import ModelConfig
 from avatarmav.avatar.runconfig import PRESETS, RunConfig
 from avatarmav.avatar.train import Trainer
-from avatarmav.capture.prepare import PrepareConfig, _check_fit, prepare_dataset
+from avatarmav.capture.prepare import PrepareConfig, _check_fit, prepare_dataset, score_square
 from avatarmav.capture.preprocess import CropBox, PreprocessConfig
 from avatarmav.capture.tracking import (
     FaceModel,
@@ -89,12 +89,14 @@ def test_every_frame_gets_its_arkit_blendshapes(wojtek):
     assert np.ptp(jaw) > 0.05 and np.ptp(blink) > 0.05  # he talks and his lids move
     assert np.all(take.scores[:, INDEX["tongueOut"]] == 0)  # the model does not score it
     np.testing.assert_allclose(head_rotations(take.head), ds.rotations.numpy(), atol=1e-4)
-    # the scores are those of the video's frames in the head crop, unmatted, each on its own
+    # the scores are those of the video's frames in the square around their landmarks, unmatted, in order
     source = ds.extra["source"]
     kept, crop = source["frames"], CropBox(**source["crop"])
     frames = dict(read_frames(VIDEOS / "mt_wojtek.mp4", 0, max(kept) + 1, 1, None))
+    landmarks = np.load(out / "landmarks.npz")["detected"]
     with BlendshapeScorer() as scorer:
-        again = np.stack([scorer(crop.crop(frames[i], ds.resolution)) for i in kept])
+        again = np.stack([scorer(score_square(frames[i], crop.to_source(points[:, :2], ds.resolution)))
+                          for i, points in zip(kept, landmarks)])
     np.testing.assert_allclose(again, take.scores, atol=1e-5)
 
 

@@ -26,7 +26,8 @@ from pydantic import Field
 from tqdm import tqdm
 
 from ..core.arkit import INDEX, NAMES, ArkitTake, write_csv
-from ..core.blendshapes import LANDMARKER_MODEL, MODEL_FILE, BlendshapeScorer, fill_missing
+from ..core.blendshapes import (FACE_SQUARE_SIZE, LANDMARKER_MODEL, MODEL_FILE, BlendshapeScorer, face_square,
+                                fill_missing)
 from ..core.dataset import (
     ARKIT_FILE,
     CONTACT_SHEET_FILE,
@@ -45,7 +46,8 @@ from ..core.geometry import head_angles, project
 from ..core.resources import require_memory, require_space
 from ..core.validation import Fraction, config
 from ..core.video import VideoInfo, probe_video, read_frames, write_video
-from .preprocess import FrameProcessor, PreprocessConfig, draw_overlay, find_head_crop, require_enough_frames
+from .preprocess import (CropBox, FrameProcessor, PreprocessConfig, draw_overlay, find_head_crop,
+                         require_enough_frames)
 from .tracking import TrackingConfig, head_box, track
 
 # Upper bounds per frame and pixel of the crop. In memory: the RGBA frame kept until tracking is done, the
@@ -135,7 +137,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             kept_index.append(index)
             images.append(result.rgba)
             landmarks.append(result.landmarks)
-            scores.append(scorer(result.crop))  # the head crop, unmatted (docs/arkit.md)
+            scores.append(scorer(score_square(rgb, crop.to_source(result.landmarks[:, :2], image_cfg.size))))
     frames_in = len(kept_index) + len(dropped)
     require_enough_frames(len(kept_index), frames_in, image_cfg, source=str(video))
 
@@ -221,6 +223,12 @@ def _overlay(dataset: TrackedDataset, i: int, detected: np.ndarray, projected: n
 
 
 MAIN_SCORES = ("eyeBlinkLeft", "eyeBlinkRight", "jawOpen", "mouthSmileLeft", "mouthSmileRight")
+
+
+def score_square(rgb: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` uint8 video frame and its ``(478, 2)`` landmarks in its pixels -> the square of the face the
+    blendshapes are read from (core/blendshapes.py), unmatted."""
+    return CropBox(*face_square(landmarks)).crop(rgb, FACE_SQUARE_SIZE)
 
 
 def main_scores(take: ArkitTake) -> dict:

@@ -280,12 +280,10 @@ def require_enough_frames(num_usable: int, num_frames: int, cfg: PreprocessConfi
 class FrameResult:
     """One processed crop: ``rgba`` ``(size, size, 4)`` uint8 (RGB composited over white, alpha 255 on the
     head) and ``landmarks`` ``(478, 3)`` float32 in crop pixels (``x`` right, ``y`` down, mediapipe's ``z``
-    scaled like ``x``: negative is closer to the camera), and the ``(size, size, 3)`` uint8 ``crop`` they were
-    made of, before the matte."""
+    scaled like ``x``: negative is closer to the camera)."""
 
     rgba: np.ndarray
     landmarks: np.ndarray
-    crop: np.ndarray
 
 
 class FrameProcessor:
@@ -351,7 +349,7 @@ def process_frame(rgb_crop: np.ndarray, landmarker, segmenter, cfg: PreprocessCo
     alpha = keep_head(refine_matte(mask, rgb_crop, cfg) * neck_cut(landmarks, size, cfg), landmarks, cfg)
     if coverage is not None:
         alpha *= coverage
-    return FrameResult(composite_over_white(rgb_crop, alpha), landmarks, rgb_crop)
+    return FrameResult(composite_over_white(rgb_crop, alpha), landmarks)
 
 
 def refine_matte(mask: np.ndarray, rgb: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:

@@ -28,6 +28,7 @@ from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.runfolder import load_run_config
 from ..capture.tracking import STABLE_LANDMARKS, FaceModel
 from ..core.arkit import NAMES as ARKIT_NAMES
+from ..core.blendshapes import FACE_SQUARE, FACE_SQUARE_SIZE, LOOK_MS, LOOKS
 from ..core.dataset import BOX_LIMIT, CAMERA_LIMIT, EXPRESSION_LIMIT, MAX_SIDE, POSE_LIMIT
 from ..core.errors import AvatarMavError, OutputError
 from ..core.facemesh import EYE_CORNERS, INNER_LIP_PAIRS, IRIS_CENTRES, LID_PAIRS, MOUTH_CORNERS, N_LANDMARKS
@@ -188,6 +189,11 @@ class ArkitInfo:
     spread_percentiles: Annotated[list[Annotated[float, Field(ge=0, le=100)]], Field(min_length=2, max_length=2)]
     min_spread: Annotated[float, Field(gt=0, le=1)]
     live_window: Annotated[int, Field(ge=1, le=100_000)]
+    # how the page reads a camera frame's scores as preprocessing does (core/blendshapes.py)
+    looks: Annotated[int, Field(ge=1, le=10)] = LOOKS
+    look_ms: Annotated[int, Field(ge=1, le=60_000)] = LOOK_MS
+    face_square: Annotated[float, Field(ge=1, le=10)] = FACE_SQUARE
+    face_square_size: Annotated[int, Field(ge=16, le=MAX_SIDE)] = FACE_SQUARE_SIZE
 
     def __post_init__(self) -> None:
         if len(set(self.sliders)) != len(self.sliders):
