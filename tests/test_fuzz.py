@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import random
 import shutil
+import socket
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -336,8 +337,24 @@ def random_request(rng: random.Random, port: int) -> tuple[bytes, bool, str]:
     return raw, allowed, clean
 
 
+def exchange(connection, raw: bytes) -> bytes:
+    """Send ``raw`` on a socket and read the answer to its end. A server that refuses a request may answer and
+    close before it has read all of it: the socket may then be gone for the rest of the request, or reset."""
+    chunks = []
+    with connection:
+        try:
+            connection.sendall(raw)
+            connection.shutdown(socket.SHUT_WR)
+        except OSError:
+            pass
+        try:
+            chunks.extend(iter(lambda: connection.recv(65536), b""))
+        except ConnectionResetError:
+            pass
+    return b"".join(chunks)
+
+
 def test_random_requests_get_a_file_only_when_they_are_the_servers_own(capfd):
-    import socket
     import threading
     import time
 
@@ -350,10 +367,7 @@ def test_random_requests_get_a_file_only_when_they_are_the_servers_own(capfd):
     try:
         for case in range(REQUESTS):
             raw, allowed, path = random_request(rng, server.server_port)
-            with socket.create_connection(("127.0.0.1", server.server_port), timeout=10) as connection:
-                connection.sendall(raw)
-                connection.shutdown(socket.SHUT_WR)
-                answer = b"".join(iter(lambda: connection.recv(65536), b""))
+            answer = exchange(socket.create_connection(("127.0.0.1", server.server_port), timeout=10), raw)
             status = answer.split(b" ", 2)[1] if answer.startswith(b"HTTP/") else b""
             if status == b"200":
                 assert allowed, (case, raw[:300])
