@@ -32,6 +32,7 @@ from avatarmav.use.reenact import (
     DriveConfig,
     OrbitConfig,
     ViewConfig,
+    arkit_sequence,
     driven_poses,
     driving_sequence,
     mean_pose,
@@ -410,6 +411,7 @@ def test_another_synthetic_face_drives_the_avatar_through_arkit(trained, tmp_pat
         assert cmd_render(parse(run, "--drive", driver, "--write-arkit", tmp_path / "driver.csv")) == 0  # no video
         assert not (tmp_path / "x.mp4").exists() and len(read_csv(tmp_path / "driver.csv")) == driver_data.num_frames
         by_csv = render_arkit(run, tmp_path / "driver.csv", tmp_path / "csv.mp4", ArkitDriveConfig(**CPU))
+        by_csv_theta = arkit_sequence(avatar, read_csv(tmp_path / "driver.csv")).expressions.numpy()
     finally:
         (dataset / ARKIT_FILE).unlink()
     assert report["expressions"] == "arkit" and by_csv["expressions"] == "arkit"
@@ -418,6 +420,8 @@ def test_another_synthetic_face_drives_the_avatar_through_arkit(trained, tmp_pat
     own_std = avatar_data.expressions.numpy()[avatar_data.train_indices].std(0)
     assert np.all(theta[:, 1:].std(0) < 0.25 * own_std[1:])  # and nothing else moves much
     assert by_csv["frames"] == report["frames"] == driver_data.num_frames
+    # the CSV written from the driver's video drives the avatar's expression as the video does (6 decimals)
+    np.testing.assert_allclose(by_csv_theta, theta, atol=1e-4)
 
 
 def test_driving_by_arkit_needs_the_avatars_own_scores(trained, tmp_path):
