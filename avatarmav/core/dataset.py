@@ -449,12 +449,17 @@ def load_arkit(path: Path, dataset: TrackedDataset | None = None) -> ArkitTake |
 
 
 def require_arkit(path: Path, dataset: TrackedDataset | None = None) -> ArkitTake:
-    """:func:`load_arkit`, or a :class:`DatasetError` saying how to get the take when the dataset has none."""
+    """:func:`load_arkit`, or :func:`missing_arkit` when the dataset has none."""
     take = load_arkit(path, dataset)
     if take is None:
-        raise DatasetError(f"{Path(path) / ARKIT_FILE} is missing (the dataset has no {ARKIT_FILE} of its ARKit "
-                           "blendshapes, which datasets made before 2026-12-22 lack): preprocess its video again")
+        raise missing_arkit(path)
     return take
+
+
+def missing_arkit(path: Path) -> DatasetError:
+    """The error for a dataset in ``path`` without its ARKit take, saying how to get it."""
+    return DatasetError(f"{Path(path) / ARKIT_FILE} is missing (the dataset has no {ARKIT_FILE} of its ARKit "
+                        "blendshapes, which datasets made before 2026-12-22 lack): preprocess its video again")
 
 
 # Margins of the focus boxes around the eyes' lids and irises (of the eye's width) and around the lips (of the

@@ -42,7 +42,8 @@ from ..avatar.runconfig import RunConfig
 from ..avatar.runfolder import load_run
 from ..capture.tracking import FaceModel, expression_signals
 from ..core.arkit import ArkitTake, read_csv, write_csv
-from ..core.dataset import FACE_MODEL_FILE, TrackedDataset, load_arkit, load_dataset, require_arkit
+from ..core.dataset import (FACE_MODEL_FILE, TrackedDataset, load_arkit, load_dataset, missing_arkit,
+                            require_arkit)
 from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
 from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix, head_rotations
@@ -427,7 +428,8 @@ class Avatar:
     def drive_by_scores(self, scores: np.ndarray) -> torch.Tensor:
         """``(N, E)`` expressions for another person's ``(N, 52)`` ARKit scores, calibrated by their own (the
         take's) and this avatar's (module :mod:`~avatarmav.use.semantic`)."""
-        require_arkit(self.dataset_dir, self.dataset)  # the avatar's own: a missing one says how to get it
+        if self.score_map is None:
+            raise missing_arkit(self.dataset_dir)
         mine = retarget(scores, Calibration.of(scores), self.calibration)
         return torch.from_numpy(self.score_map(mine)).float()
 
