@@ -14,7 +14,7 @@ from scipy.ndimage import gaussian_filter
 
 from avatarmav.app.cli import main
 from avatarmav.avatar.model import ModelConfig
-from avatarmav.avatar.render import render_image
+from avatarmav.avatar.render import render_image, to_uint8
 from avatarmav.avatar.runconfig import RunConfig, TrainConfig
 from avatarmav.avatar.runfolder import load_avatar
 from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
@@ -22,7 +22,7 @@ from avatarmav.avatar.train import Trainer
 from avatarmav.core.dataset import load_dataset
 from avatarmav.core.errors import AvatarMavError, RunError
 from avatarmav.core.metrics import lpips_metric, lpips_unavailable, mse, psnr, ssim
-from avatarmav.use.evaluate import EvalConfig, evaluate_run
+from avatarmav.use.evaluate import EvalConfig, detail_boxes, evaluate_run, hair_box, write_side_by_side
 from avatarmav.use.reenact import Avatar
 
 TINY_TRAIN = TrainConfig(
@@ -31,7 +31,7 @@ TINY_TRAIN = TrainConfig(
 )
 SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset",
                 "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
-                "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed"}
+                "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed", "side_by_side"}
 CPU = {"device": "cpu"}
 
 
@@ -173,6 +173,66 @@ def test_rendering_a_runs_own_eval_split_matches_what_eval_scores(run, dataset, 
     row = next(r for r in read_rows(run) if int(r["frame"]) == frame)
     assert psnr(mse(render, target)) == pytest.approx(float(row["psnr"]), abs=1e-4)
     assert ssim(render, target) == pytest.approx(float(row["ssim"]), abs=1e-6)
+
+
+def test_the_side_by_side_shows_the_median_frame_at_full_size(run, dataset, evaluated):
+    rows = read_rows(run)
+    median = sorted(rows, key=lambda r: float(r["psnr"]))[1]  # of 3
+    side = evaluated["side_by_side"]
+    assert side["frame"] == int(median["frame"]) and side["psnr"] == pytest.approx(float(median["psnr"]))
+    data = load_dataset(dataset, progress=False)
+    avatar = load_avatar(run, torch.device("cpu"))
+    render = render_image(avatar.field, data.intrinsics, data.pose(side["frame"]), data.expressions[side["frame"]],
+                          avatar.config.train.samples_per_ray, grid=avatar.grid)["rgb"]
+    image = np.array(Image.open(run / "eval" / "side_by_side.png"))
+    truth = data.images[side["frame"]].numpy()
+    assert side["resolution"] == 24 and image.shape[1] == 48
+    assert np.array_equal(image[:24, :24], truth[..., :3])
+    assert np.abs(image[:24, 24:].astype(int) - to_uint8(render).astype(int)).max() <= 1
+    boxes = detail_boxes(truth[..., 3] / 255.0, data.focus_boxes[side["frame"]].numpy())
+    assert list(side["zoom"]) == list(boxes) == ["eyes", "mouth", "hair"]
+    heights = [(v1 - v0) * side["zoom"][name] for name, (u0, v0, u1, v1) in boxes.items()]
+    assert image.shape[0] == 24 + sum(2 + h for h in heights)
+
+
+def head_matte(size: int = 64) -> np.ndarray:
+    """A disc of radius 12 centred at (u, v) = (40, 24) on shoulders: rows 44 and below, all columns."""
+    v, u = np.mgrid[:size, :size]
+    return (((u - 40) ** 2 + (v - 24) ** 2 <= 144) | (v >= 44)).astype(float)
+
+
+def test_the_hair_crop_is_the_crown_and_its_outline():
+    # the matte is 64 px wide (the shoulders): the crop is 32 x 16 px around the crown's middle (u = 40), from
+    # 0.05 x 64 = 3.2 px above its top (v = 12), rounded outwards
+    assert hair_box(head_matte()) == (24, 8, 56, 25)
+    assert hair_box(np.zeros((16, 16))) is None
+
+
+def test_detail_boxes_join_the_eyes_and_clip_to_the_frame():
+    focus = np.array([[10, 20, 20, 26], [30, 19, 41, 25], [18, 40, 36, 60]], np.float32)
+    boxes = detail_boxes(head_matte(), focus)
+    assert boxes["eyes"] == (10, 19, 41, 26) and boxes["mouth"] == (18, 40, 36, 60)
+    assert list(detail_boxes(head_matte(), None)) == ["hair"]
+    off_frame = np.array([[60, 0, 90, 5], [70, 0, 99, 5], [-20, -9, 1, 0]], np.float32)
+    assert list(detail_boxes(np.zeros((64, 64)), off_frame)) == ["eyes"]  # (60, 0, 64, 5); the mouth is 1 px
+
+
+def test_write_side_by_side_magnifies_crops_pixel_for_pixel(tmp_path):
+    gen = np.random.default_rng(0)
+    target, render = (gen.integers(0, 256, (40, 60, 3), dtype=np.uint8) for _ in range(2))
+    boxes = {"eyes": (5, 6, 25, 11), "hair": (0, 0, 8, 4)}
+    zooms = write_side_by_side(tmp_path / "s.png", target, render, boxes)
+    assert zooms == {"eyes": 3, "hair": 4}  # 60 // 20; 60 // 8 = 7, at most 4
+    image = np.array(Image.open(tmp_path / "s.png"))
+    assert image.shape == (40 + 2 + 15 + 2 + 16, 120, 3)
+    assert np.array_equal(image[:40], np.concatenate([target, render], 1))
+    assert (image[40:42] == 128).all()
+    eyes = image[42:57]
+    assert np.array_equal(eyes[:, 0:60], target[6:11, 5:25].repeat(3, 0).repeat(3, 1))
+    assert np.array_equal(eyes[:, 60:120], render[6:11, 5:25].repeat(3, 0).repeat(3, 1))
+    hair = image[59:]
+    assert np.array_equal(hair[:, 14:46], target[0:4, 0:8].repeat(4, 0).repeat(4, 1))  # in the middle of its half
+    assert (hair[:, :14] == 255).all() and (hair[:, 46:60] == 255).all()
 
 
 def test_eval_at_another_resolution_and_sample_count(run, evaluated, tmp_path):

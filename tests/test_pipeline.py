@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import html
+import io
 import json
 import re
 import shutil
@@ -44,9 +47,11 @@ def demo(tmp_path_factory) -> dict:
     state_after_first = json.loads((out / STATE_FILE).read_text())
     second = main(["demo", str(out), *TINY])
     state_after_second = json.loads((out / STATE_FILE).read_text())
-    third = main(["demo", str(out), *TINY])  # everything finished: all stages skipped
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        third = main(["demo", str(out), *TINY])  # everything finished: all stages skipped
     return {"out": out, "codes": (first, second, third), "first": state_after_first,
-            "second": state_after_second, "third": json.loads((out / STATE_FILE).read_text())}
+            "second": state_after_second, "third": json.loads((out / STATE_FILE).read_text()),
+            "printed": printed.getvalue()}
 
 
 def report_data(path: Path) -> dict:
@@ -75,12 +80,23 @@ def test_the_demo_writes_every_file(demo):
     for name in ("dataset.json", "report.json", "contact_sheet.png", "overlay.mp4", "face_model.npz"):
         assert (out / "data" / name).is_file()
     run = out / "run"
-    for name in ("checkpoint.pt", "config.json", "eval/summary.json", "eval/frames.csv", "eval/comparison.png"):
+    for name in ("checkpoint.pt", "config.json", "eval/summary.json", "eval/frames.csv", "eval/comparison.png",
+                 "eval/side_by_side.png"):
         assert (run / name).is_file()
     frames = {name: probe_video(run / "renders" / name).frame_count for name in ("self.mp4", "orbit.mp4",
                                                                                  "driven.mp4")}
     assert frames == {"self.mp4": 4, "orbit.mp4": 4, "driven.mp4": 20}
     assert (out / "report.html").is_file()
+
+
+def test_the_last_lines_say_what_the_clip_shows_too_little_of(demo):
+    advice = json.loads((demo["out"] / "data" / "report.json").read_text())["coverage"]["advice"]
+    assert "1.7 s to learn from" in advice[0]  # 2 s, less the held-out 15 %
+    lines = demo["printed"].strip().splitlines()
+    assert lines[-len(advice) - 1].startswith("PSNR ") and lines[-len(advice):] == [f"note: {a}" for a in advice]
+    page = (demo["out"] / "report.html").read_text()
+    assert page.index("What the clip shows too little of") < page.index("<h2>")
+    assert all(html.escape(line) in page for line in advice)
 
 
 def test_the_demo_clip_has_a_face_in_every_frame(demo):
@@ -110,7 +126,10 @@ def test_the_report_shows_the_real_numbers(demo):
 def test_the_report_embeds_its_images_and_videos(demo):
     page = (demo["out"] / "report.html").read_text()
     assert page.count('src="data:video/mp4;base64,') == 4  # overlay, self, orbit, driven
-    assert page.count('src="data:image/png;base64,') == 2  # contact sheet, comparison grid
+    assert page.count('src="data:image/png;base64,') == 3  # contact sheet, side by side, comparison grid
+    side = json.loads((demo["out"] / "run" / "eval" / "summary.json").read_text())["side_by_side"]
+    assert (f"Held-out frame {side['frame']} (the median PSNR, {side['psnr']:.2f} dB)" in page
+            and '<div class="full"><img alt="side by side"' in page)
     assert page.count('src="data:image/jpeg;base64,') == 12  # input and matted stills
     assert "<svg" in page  # the training curve
     arkit = page.index("What the face does: ARKit blendshapes")  # and the dataset's blendshapes over time

@@ -14,6 +14,7 @@ import torch
 from avatarmav.avatar.model import ModelConfig
 from avatarmav.avatar.runconfig import PRESETS, RunConfig
 from avatarmav.avatar.train import Trainer
+from avatarmav.capture.coverage import clip_coverage
 from avatarmav.capture.prepare import PrepareConfig, _check_fit, prepare_dataset, score_square
 from avatarmav.capture.preprocess import CropBox, PreprocessConfig
 from avatarmav.capture.tracking import (
@@ -76,6 +77,20 @@ def test_wojtek_gives_a_valid_dataset_and_report(wojtek):
     assert torch.allclose(std[:6], torch.ones(6), atol=0.02)
     assert (std[6:12] < 1.0).all() and (std[6:12].diff() <= 1e-3).all()
     assert len(ds.focus_boxes) == 80 and ds.focus_boxes.shape[1:] == (3, 4)
+
+
+@needs_videos
+def test_the_report_says_what_the_clip_shows(wojtek):
+    out, report = wojtek
+    ds = load_dataset(out, progress=False)
+    learnt = len(ds.train_indices)
+    landmarks = np.load(out / "landmarks.npz")["detected"][:learnt]
+    shown = json.loads((out / "report.json").read_text())["coverage"]
+    again = clip_coverage(landmarks, ds.rotations[:learnt].numpy(), ds.fps)  # the poses as stored: float32
+    assert shown == report["coverage"]
+    assert "to learn from" in shown["advice"][0]  # 80 frames: 2.7 s
+    assert shown["seconds"] == pytest.approx(learnt / 25.0) and shown["mouth_open_p95"] > 0.1  # he talks
+    assert shown.pop("advice") == again.pop("advice") and shown == pytest.approx(again, abs=0.11)
 
 
 @needs_videos

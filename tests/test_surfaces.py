@@ -177,7 +177,8 @@ def test_a_shared_run_folder_cannot_make_the_report_read_other_files(tiny_run, t
     secret = tmp_path / "shadow"
     secret.write_text("root:$6$secret-hash")
     leaked = base64.b64encode(secret.read_bytes()).decode()
-    for link in (run / "renders" / "x.mp4", run / "eval" / "comparison.png", run / "renders" / "index.json"):
+    for link in (run / "renders" / "x.mp4", run / "eval" / "comparison.png", run / "eval" / "side_by_side.png",
+                 run / "renders" / "index.json"):
         link.parent.mkdir(exist_ok=True)
         link.symlink_to(secret)
         assert_refused(cli(capsys, "report", run), f"{link} is a symbolic link")

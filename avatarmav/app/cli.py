@@ -112,7 +112,14 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
     )
     if report["dropped"]:
         print(f"dropped {len(report['dropped'])} frame(s) without a usable face: see {args.out}/report.json")
+    _advise(report["coverage"]["advice"])
     return 0
+
+
+def _advise(advice: list[str]) -> None:
+    """What the clip shows too little of (capture/coverage.py), one line each, after a command's result."""
+    for line in advice:
+        print(f"note: {line}")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -153,7 +160,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE
+    from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SIDE_BY_SIDE_FILE, SUMMARY_FILE
     from ..use.evaluate import evaluate_run
     from ..use.fidelity import summary_line
 
@@ -162,7 +169,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(
         f"PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}, MSE {s['mse']:.5f}, LPIPS {lpips_text} on {s['frames']} "
         f"held-out frames at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
-        f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE})"
+        f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE}, {SIDE_BY_SIDE_FILE})"
     )
     if "eye_corr" in s:
         print(summary_line(s))
@@ -262,9 +269,11 @@ def cmd_get_models(args: argparse.Namespace) -> int:
 
 def _finished(out: Path, summary: dict, started: float) -> int:
     from ..avatar.runfolder import REPORT_FILE
+    from .pipeline import clip_advice
 
     print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames. "
           f"Open {out / REPORT_FILE} ({time.perf_counter() - started:.0f} s in this call)")
+    _advise(clip_advice(out))
     return 0
 
 
@@ -387,7 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("eval", cmd_eval, "score a trained run on its dataset's held-out frames (PSNR, SSIM, MSE, LPIPS)",
                 "Render every held-out frame of RUN's dataset and write RUN/eval/: frames.csv, summary.json and "
-                "comparison.png (ground truth | render | error map). LPIPS is reported only when its network "
+                "comparison.png (ground truth | render | error map), side_by_side.png (the median frame at full "
+                "size, with the eyes, mouth and hair magnified). LPIPS is reported only when its network "
                 "weights are already on the machine (nothing is downloaded). See docs/evaluation.md.", EVAL)
     p.add_argument("run", metavar="RUN", help="trained run folder (its config.json names the dataset)")
 

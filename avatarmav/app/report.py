@@ -33,6 +33,7 @@ from ..avatar.runfolder import (
     RENDER_INDEX,
     RENDERS_DIR,
     REPORT_FILE,
+    SIDE_BY_SIDE_FILE,
     SUMMARY_FILE,
     load_run_config,
     read_metrics,
@@ -62,7 +63,7 @@ body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; 
 h1 { margin-bottom: 0.2em; } h2 { margin-top: 1.8em; border-bottom: 1px solid #ddd; }
 table { border-collapse: collapse; margin: 0.5em 0; } td, th { padding: 0.25em 0.8em; border-bottom: 1px solid #eee; }
 th { text-align: left; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
-img, video { max-width: 100%; } .strip img { height: 160px; margin: 2px; }
+img, video { max-width: 100%; } .full { overflow-x: auto; } .full img { max-width: none; } .strip img { height: 160px; margin: 2px; }
 figure { display: inline-block; margin: 0.5em 1em 0.5em 0; vertical-align: top; }
 figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { color: #555; }
 """
@@ -74,6 +75,14 @@ figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { 
 # What the report reads of the stages' files (more fields may be there). A file that does not fit is shown
 # as damaged, in place of its section.
 READS = ConfigDict({**STRICT, "extra": "ignore"})
+
+
+@with_config(READS)
+class SideBySide(TypedDict):
+    frame: int
+    psnr: float
+    resolution: int
+    zoom: dict[str, int]
 
 
 @with_config(READS)
@@ -96,6 +105,7 @@ class EvalSummary(TypedDict):
     landmark_error_pct: NotRequired[float | None]
     face_missed: NotRequired[int]
     fidelity_frames: NotRequired[int]
+    side_by_side: NotRequired[SideBySide]  # what eval/side_by_side.png shows (evaluations since 2026-12-22)
 
 
 @with_config(READS)
@@ -105,11 +115,23 @@ class Reprojection(TypedDict):
 
 
 @with_config(READS)
+class Coverage(TypedDict):
+    seconds: float
+    closed_frames: int
+    blinks: int
+    mouth_open_p95: float
+    yaw_range_deg: float
+    pitch_range_deg: float
+    advice: list[str]
+
+
+@with_config(READS)
 class PreprocessReport(TypedDict):
     frames_in: int
     frames_kept: int
     reprojection_px: Reprojection
     seconds: dict[str, float]
+    coverage: NotRequired[Coverage]  # what the training frames show (capture/coverage.py; since 2026-12-22)
 
 
 @with_config(READS)
@@ -251,6 +273,7 @@ def gather(run_dir: Path) -> dict:
         "eval": read_part(eval_dir / SUMMARY_FILE, EvalSummary, problems),
         "eval_frames": _frame_columns(eval_dir / FRAMES_FILE, problems),
         "comparison": _embedded(eval_dir / COMPARISON_FILE, problems),
+        "side_by_side": _embedded(eval_dir / SIDE_BY_SIDE_FILE, problems),
         "preprocess": data_dir and read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
         "contact_sheet": _embedded(dataset_file(CONTACT_SHEET_FILE), problems),
         "overlay": _embedded(dataset_file(OVERLAY_FILE), problems),
@@ -389,6 +412,13 @@ def _preprocess_section(data: dict) -> str:
         rows = [("frames kept / read", f"{pre['frames_kept']} / {pre['frames_in']}"),
                 ("reprojection error, median", f"{pre['reprojection_px']['median']:.2f} px"),
                 ("reprojection error, 95th percentile", f"{pre['reprojection_px']['p95']:.2f} px")]
+        if "coverage" in pre:
+            shown = pre["coverage"]
+            rows += [("frames learnt from", f"{shown['seconds']:.1f} s"),
+                     ("blinks in them", f"{shown['blinks']} ({shown['closed_frames']} closed-eye frames)"),
+                     ("mouth opening, 95th percentile", f"{shown['mouth_open_p95']:.2f} of its width"),
+                     ("head turn (yaw / pitch, 5th-95th percentile)",
+                      f"{shown['yaw_range_deg']:.0f} / {shown['pitch_range_deg']:.0f} degrees")]
         rows += [(f"seconds: {k}", f"{v:.1f}") for k, v in pre["seconds"].items()]
         parts.append(_table(rows))
     else:
@@ -424,7 +454,18 @@ def _eval_section(data: dict) -> str:
     if data["comparison"]:
         grid = ("<p>Held-out frames: ground truth | render | error map</p>"
                 + _file_img(data["comparison"], "comparison grid"))
-    return _table(rows) + _fidelity_part(summary, data["eval_frames"]) + grid
+    return _table(rows) + _fidelity_part(summary, data["eval_frames"]) + _side_by_side_part(data) + grid
+
+
+def _side_by_side_part(data: dict) -> str:
+    side = data["eval"].get("side_by_side")
+    if not (side and data["side_by_side"]):
+        return ""
+    crops = ", ".join(f"{html.escape(name)} {zoom}x" for name, zoom in side["zoom"].items())
+    caption = (f"Held-out frame {side['frame']} (the median PSNR, {side['psnr']:.2f} dB), ground truth | render at "
+               f"the dataset's full size ({side['resolution']} px), pixel for pixel; below, the same parts of both, "
+               f"magnified: {crops}")
+    return f'<p>{caption}</p><div class="full">{_file_img(data["side_by_side"], "side by side")}</div>'
 
 
 def _fidelity_part(summary: dict, columns: dict) -> str:
@@ -508,6 +549,10 @@ def render_html(data: dict) -> str:
     ]
     body = "".join(f"<h2>{title}</h2>{content}" for title, content in sections)
     problems = "".join(MISSING.format(html.escape(p)) for p in data["problems"])
+    advice = (data["preprocess"] or {}).get("coverage", {}).get("advice", [])
+    if advice:
+        problems += ("<p>What the clip shows too little of:</p><ul>"
+                     + "".join(f'<li class="missing">{html.escape(line)}</li>' for line in advice) + "</ul>")
     return (
         f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>avatarmav report</title>'
         f"<style>{STYLE}</style></head><body><h1>avatarmav report</h1>"

@@ -39,6 +39,7 @@ from ..core.dataset import (
     PREPROCESS_REPORT_FILE,
     TrackedDataset,
     focus_boxes,
+    num_eval_frames,
 )
 from ..core.errors import PreprocessError
 from ..core.fileio import atomic_folder, check_output_folder, file_sha256, write_json
@@ -46,6 +47,7 @@ from ..core.geometry import head_angles, project
 from ..core.resources import require_memory, require_space
 from ..core.validation import Fraction, config
 from ..core.video import VideoInfo, probe_video, read_frames, write_video
+from .coverage import clip_coverage
 from .preprocess import (CropBox, FrameProcessor, PreprocessConfig, draw_overlay, find_head_crop,
                          require_enough_frames)
 from .tracking import TrackingConfig, head_box, track
@@ -165,6 +167,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
     arkit, arkit_missing = fill_missing(scores)
     take = ArkitTake(arkit, np.ones(len(NAMES), bool), head_angles(tracked.rotations), fps)
     errors = tracked.reprojection_px
+    learnt = slice(0, len(images) - num_eval_frames(cfg.eval_fraction, len(images)))  # the training frames
     report = {
         "video": asdict(info),
         "frames_in": frames_in,
@@ -173,6 +176,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         "arkit_missing": arkit_missing,
         "reprojection_px": {"median": float(np.median(errors)), "p95": float(np.percentile(errors, 95)),
                             "per_frame": [round(float(e), 3) for e in errors]},
+        "coverage": clip_coverage(np.stack(landmarks)[learnt], tracked.rotations[learnt], fps),
         "camera": {"fov_degrees": cfg.tracking.fov_degrees, **asdict(tracked.intrinsics)},
         "crop": crop.as_dict(),
         "bbox_min": bbox_min.tolist(),

@@ -73,6 +73,14 @@ def eye_openness(landmarks: np.ndarray, eye: int | None = None) -> np.ndarray:
     return _distance(landmarks, *zip(*LID_PAIRS[eye])).mean(-1) / eye_width(landmarks, eye)
 
 
+CLOSED_SHARE = 0.5  # an eye is closed below this share of its median openness over a clip
+
+
+def closed_threshold(openness: np.ndarray) -> float:
+    """The eye openness below which an eye counts as closed, of a clip's ``(N,)`` openness."""
+    return CLOSED_SHARE * float(np.median(openness))
+
+
 def mouth_openness(landmarks: np.ndarray) -> np.ndarray:
     """``(..., 478, 2+)`` landmarks -> ``(...)`` inner-lip gap (three gaps averaged) over mouth width."""
     gap = _distance(landmarks, *zip(*INNER_LIP_PAIRS)).mean(-1)

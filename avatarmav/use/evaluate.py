@@ -6,6 +6,8 @@ landmarks). Results go to ``RUN/eval/``:
     summary.json     their means and sequence measures, LPIPS (or why it is unavailable), resolution, render time,
                      checkpoint step
     comparison.png   ground truth | render | error map of a few held-out frames
+    side_by_side.png the held-out frame of median PSNR at the dataset's full size, ground truth | render, and
+                     below them the eyes, the mouth and the top of the hair of both, magnified pixel for pixel
 """
 
 from __future__ import annotations
@@ -23,7 +25,15 @@ from tqdm import tqdm
 
 from ..avatar.render import CHUNK, render_image, require_render_memory, to_uint8
 from ..avatar.runconfig import RunConfig
-from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SUMMARY_FILE, load_run
+from ..avatar.runfolder import (
+    COMPARISON_FILE,
+    EVAL_DIR,
+    FRAMES_FILE,
+    SIDE_BY_SIDE_FILE,
+    SUMMARY_FILE,
+    TrainedAvatar,
+    load_run,
+)
 from ..core.dataset import TrackedDataset
 from ..core.errors import AvatarMavError, RunError
 from ..core.fileio import atomic_path, require_writable, write_json
@@ -34,6 +44,11 @@ from .fidelity import FIELDS as FIDELITY_FIELDS
 from .fidelity import fidelity_meter, summarise
 
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
+MAX_ZOOM = 4  # the side-by-side's crops are magnified to the image's width, at most this many times
+# The side-by-side's hair crop, as shares of the head's width: the crown's width and height, and how far above
+# the matte's top it starts (so that the outline against the background is in it).
+HAIR_WIDTH, HAIR_HEIGHT, HAIR_ABOVE = 0.5, 0.25, 0.05
+SEPARATOR = 128  # grey of the lines between the side-by-side's rows (the images are over white)
 
 
 @config
@@ -84,6 +99,60 @@ def write_comparison(path: Path, pairs: list[tuple[torch.Tensor, torch.Tensor]])
         Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, format="PNG")
 
 
+def hair_box(alpha: np.ndarray) -> tuple[int, int, int, int] | None:
+    """The top of the head in a ``(H, W)`` matte in [0, 1]: a box ``u0, v0, u1, v1`` (pixels) around the crown's
+    outline and the hair within it; None for an empty matte."""
+    rows, cols = np.nonzero(alpha > 0.5)
+    if not len(rows):
+        return None
+    top, head = rows.min(), cols.max() - cols.min() + 1
+    centre = cols[rows < top + HAIR_HEIGHT * head].mean()  # the crown's middle, not the shoulders'
+    u0, v0 = centre - HAIR_WIDTH * head / 2, top - HAIR_ABOVE * head
+    return _pixel_box((u0, v0, u0 + HAIR_WIDTH * head, v0 + HAIR_HEIGHT * head), alpha.shape)
+
+
+def _pixel_box(box, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+    """A float box ``u0, v0, u1, v1`` rounded outwards and clipped to an image of ``shape`` ``(H, W, ...)``; None
+    when less than 2 px remain on a side."""
+    u0, v0 = max(int(np.floor(box[0])), 0), max(int(np.floor(box[1])), 0)
+    u1, v1 = min(int(np.ceil(box[2])), shape[1]), min(int(np.ceil(box[3])), shape[0])
+    return (u0, v0, u1, v1) if u1 - u0 >= 2 and v1 - v0 >= 2 else None
+
+
+def detail_boxes(alpha: np.ndarray, focus: np.ndarray | None) -> dict[str, tuple[int, int, int, int]]:
+    """The side-by-side's crops of one frame: ``eyes`` (both eyes' focus boxes, glasses' rims with them), ``mouth``
+    and ``hair`` (:func:`hair_box`), as pixel boxes ``u0, v0, u1, v1``. ``alpha``: ``(H, W)`` matte in [0, 1];
+    ``focus``: ``(3, 4)`` the frame's :attr:`TrackedDataset.focus_boxes` (right eye, left eye, mouth) or None. A
+    part the frame lacks is left out."""
+    boxes = {}
+    if focus is not None:
+        eyes = (focus[:2, 0].min(), focus[:2, 1].min(), focus[:2, 2].max(), focus[:2, 3].max())
+        boxes.update(eyes=_pixel_box(eyes, alpha.shape), mouth=_pixel_box(focus[2], alpha.shape))
+    boxes["hair"] = hair_box(alpha)
+    return {name: box for name, box in boxes.items() if box is not None}
+
+
+def write_side_by_side(path: Path, target: np.ndarray, render: np.ndarray,
+                       boxes: dict[str, tuple[int, int, int, int]]) -> dict[str, int]:
+    """``(H, W, 3)`` uint8 ground truth | render at full size, then one row per box: both crops magnified
+    (nearest pixel, so that a pixel stays a pixel) to at most the image's width, rows apart by grey lines.
+    Returns each crop's magnification."""
+    height, width = target.shape[:2]
+    line = np.full((2, 2 * width, 3), SEPARATOR, np.uint8)
+    rows, zooms = [np.concatenate([target, render], axis=1)], {}
+    for name, (u0, v0, u1, v1) in boxes.items():
+        zooms[name] = zoom = int(np.clip(width // (u1 - u0), 1, MAX_ZOOM))
+        crops = [image[v0:v1, u0:u1].repeat(zoom, axis=0).repeat(zoom, axis=1) for image in (target, render)]
+        row = np.full((crops[0].shape[0], 2 * width, 3), 255, np.uint8)
+        left = (width - crops[0].shape[1]) // 2  # each crop in the middle of its image's half
+        row[:, left:left + crops[0].shape[1]] = crops[0]
+        row[:, width + left:width + left + crops[1].shape[1]] = crops[1]
+        rows += [line, row]
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, format="PNG")
+    return zooms
+
+
 FRAME_FIELDS = ("frame", "mse", "psnr", "ssim", *FIDELITY_FIELDS)
 
 
@@ -94,6 +163,21 @@ def write_frames_csv(path: Path, rows: list[dict]) -> None:
             writer = csv.DictWriter(f, fieldnames=FRAME_FIELDS, restval="")
             writer.writeheader()
             writer.writerows(rows)
+
+
+def _side_by_side(avatar: TrainedAvatar, dataset: TrackedDataset, rows: list[dict], samples: int, chunk: int,
+                  path: Path) -> dict:
+    """Write :func:`write_side_by_side` of the held-out frame of median PSNR, rendered at the dataset's native
+    size; returns what the report says of it: ``frame``, its ``psnr`` (at the eval's width), ``resolution``,
+    ``zoom`` per crop."""
+    typical = sorted(rows, key=lambda row: row["psnr"])[len(rows) // 2]
+    frame, device = typical["frame"], avatar.field.bbox_min.device
+    render = render_image(avatar.field, dataset.intrinsics, dataset.pose(frame, device),
+                          dataset.expressions[frame].to(device), samples, chunk, grid=avatar.grid)["rgb"].cpu()
+    truth = dataset.images[frame].numpy()
+    focus = None if dataset.focus_boxes is None else dataset.focus_boxes[frame].numpy()
+    zooms = write_side_by_side(path, truth[..., :3], to_uint8(render), detail_boxes(truth[..., 3] / 255.0, focus))
+    return {"frame": frame, "psnr": typical["psnr"], "resolution": dataset.resolution, "zoom": zooms}
 
 
 def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = True) -> dict:
@@ -109,7 +193,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         raise RunError(f"the dataset has no held-out frames (its eval_fraction is {dataset.eval_fraction})")
     samples = cfg.samples or config.train.samples_per_ray
     intr = dataset.intrinsics_at(width)
-    require_render_memory(model, intr, samples, cfg.chunk)
+    require_render_memory(model, dataset.intrinsics, samples, cfg.chunk)  # the side-by-side's full size
     require_writable(run_dir / EVAL_DIR)
     targets = dataset.images_at(width)
     lpips_fn = lpips_metric(device)
@@ -137,6 +221,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
             if frame in shown:
                 pairs.append((target, render))
 
+    side_by_side = _side_by_side(avatar, dataset, rows, samples, cfg.chunk, run_dir / EVAL_DIR / SIDE_BY_SIDE_FILE)
     timed = render_ms[1:] if len(render_ms) > 1 else render_ms  # the first render warms up caches and kernels
     summary = {
         "psnr": float(np.mean([r["psnr"] for r in rows])),
@@ -148,6 +233,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         "render_ms_per_frame": float(np.mean(timed)),
         "step": avatar.step,
         "dataset": config.dataset,
+        "side_by_side": side_by_side,
     }
     if lpips_fn is None:
         summary["lpips_unavailable"] = lpips_unavailable()

@@ -12,8 +12,8 @@ frame and on its reference (the ground truth, or the driving frame), both at the
 
 Over a sequence (:func:`summarise`): the correlation of the render's openness with the reference's, its
 amplitude (the render's range over the reference's) and, for the eyes, the blink recall: the share of the
-reference's closed-eye frames (openness under :data:`CLOSED_SHARE` of its median) that are closed in the render
-by the same threshold. A render where no face is found is a miss: it counts as not closed, and its openness
+reference's closed-eye frames (openness under facemesh's :func:`closed_threshold`, half its median) that are
+closed in the render by the same threshold. A render where no face is found is a miss: it counts as not closed, and its openness
 as the render's least faithful value (see :func:`summarise`); a reference without a face is left out.
 """
 
@@ -25,9 +25,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..core.facemesh import LEFT_SIDE, RIGHT_SIDE, Landmarker, eye_openness, mouth_openness
-
-CLOSED_SHARE = 0.5  # an eye is closed below this share of the reference's median openness
+from ..core.facemesh import LEFT_SIDE, RIGHT_SIDE, Landmarker, closed_threshold, eye_openness, mouth_openness
 
 FIELDS = ("eye_gt", "eye_render", "mouth_gt", "mouth_render", "landmark_error_pct")
 
@@ -121,7 +119,7 @@ def summarise(frames: Iterable[FrameFidelity]) -> dict:
     eye = _with_misses([f.eye_render for f in frames], eye_gt)
     mouth = _with_misses([f.mouth_render for f in frames], mouth_gt)
     found = [f.eye_render is not None for f in frames]
-    threshold = CLOSED_SHARE * float(np.median(eye_gt))
+    threshold = closed_threshold(eye_gt)
     closed = eye_gt < threshold
     recalled = closed & (eye < threshold) & np.array(found, dtype=bool)
     errors = [f.landmark_error_pct for f in frames if f.landmark_error_pct is not None]
