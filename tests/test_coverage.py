@@ -38,10 +38,10 @@ def turning(frames: int, degrees: float) -> np.ndarray:
 
 
 def test_a_clip_that_shows_enough_gets_no_advice():
-    frames = int(12 * FPS)
+    frames = int(16 * FPS)
     mouth = {i: 0.3 for i in range(0, frames, 5)}  # open in a fifth of the frames
     shown = clip_coverage(faces(frames, closed=[10, 11, 12, 100, 101], open_mouth=mouth), turning(frames, 40), FPS)
-    assert shown["seconds"] == 12.0 and shown["blinks"] == 2 and shown["closed_frames"] == 5
+    assert shown["seconds"] == 16.0 and shown["blinks"] == 2 and shown["closed_frames"] == 5
     assert shown["mouth_open_p95"] == pytest.approx(0.3, abs=1e-3)  # the lips part in y; the gap is in x and y
     assert shown["yaw_range_deg"] == pytest.approx(36.0, abs=0.2)  # 5th to 95th percentile of 40 degrees
     assert shown["pitch_range_deg"] == pytest.approx(0.0, abs=1e-6)
@@ -53,7 +53,7 @@ def test_a_short_still_clip_is_told_what_it_lacks():
     shown = clip_coverage(faces(frames, open_mouth={3: 0.4}), turning(frames, 4), FPS)  # one frame: not 5 %
     assert shown["blinks"] == 0 and shown["mouth_open_p95"] < MIN_MOUTH_OPEN
     short, blinks, mouth, turn = shown["advice"]
-    assert "6.0 s to learn from" in short and "under 10 s" in short
+    assert "6.0 s to learn from" in short and "under 15 s" in short
     assert "will not blink" in blinks
     assert "hardly opens" in mouth and "will not open it wider" in mouth
     assert "turns by 4 degrees" in turn  # 3.6, rounded

@@ -14,7 +14,7 @@ import numpy as np
 from ..core.facemesh import closed_threshold, eye_openness, mouth_openness
 from ..core.geometry import head_angles
 
-MIN_SECONDS = 10.0  # of training frames; below, the eyes and the mouth follow less
+MIN_SECONDS = 15.0  # of training frames; below, the avatar is softer and its mouth follows less
 MIN_MOUTH_OPEN = 0.1  # the mouth's openness (inner-lip gap over width) that 5 % of the frames should exceed
 MIN_TURN_DEGREES = 10.0  # the head's yaw between its 5th and 95th percentile
 TURN_PERCENTILES = (5, 95)
@@ -37,7 +37,7 @@ def clip_coverage(landmarks: np.ndarray, rotations: np.ndarray, fps: float) -> d
     advice = []
     if seconds < MIN_SECONDS:
         advice.append(f"the clip gives {seconds:.1f} s to learn from (the last part is held out to score it): "
-                      f"under {MIN_SECONDS:.0f} s the avatar's eyes and mouth follow less; 20-60 s work best")
+                      f"under {MIN_SECONDS:.0f} s the avatar is softer and its mouth follows less; 20-60 s work best")
     if not blinks:
         advice.append("the eyes never close in the frames learnt from: the avatar will not blink; blink a few times")
     if mouth < MIN_MOUTH_OPEN:
