@@ -20,6 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.fileio import write_json  # noqa: E402
 from avatarmav.core.resources import keep_freed_memory  # noqa: E402
 from avatarmav.use.reenact import DriveConfig, render_driven  # noqa: E402
@@ -49,7 +50,11 @@ def main() -> int:
             with tempfile.TemporaryDirectory() as tmp:
                 cfg = DriveConfig(through=through, head_motion=False, max_frames=args.frames, fidelity=True,
                                   progress=False)
-                fidelity = render_driven(run, dataset, Path(tmp) / "cross.mp4", cfg)["fidelity"]
+                try:
+                    fidelity = render_driven(run, dataset, Path(tmp) / "cross.mp4", cfg)["fidelity"]
+                except AvatarMavError as exc:  # a refused folder or setting: said in one line, the other pairs run
+                    print(f"{run} driven by {dataset}: {exc}", file=sys.stderr)
+                    continue
             row = {"avatar": str(run), "driver": str(dataset), "through": through,
                    **{c: fidelity.get(c) for c in COLUMNS}}
             rows.append(row)
