@@ -159,14 +159,7 @@ def _preprocess(video: Path, out: Path, size: int, max_frames: int | None,
     cfg = PrepareConfig(image=PreprocessConfig(size=size, max_frames=max_frames), eval_fraction=eval_fraction)
     report = prepare_dataset(video, out, cfg, overwrite=True)  # a folder left without its record is redone
     return {"frames_in": report["frames_in"], "frames_kept": report["frames_kept"],
-            "reprojection_px_median": report["reprojection_px"]["median"], "advice": report["coverage"]["advice"]}
-
-
-def clip_advice(out: Path) -> list[str]:
-    """What the clip of the pipeline in ``out`` shows too little of (capture/coverage.py, recorded by its preprocess
-    stage); nothing for a folder whose clip was preprocessed before the advice existed."""
-    advice = read_state(out / STATE_FILE)["stages"].get("preprocess", {}).get("result", {}).get("advice", [])
-    return [line for line in advice if isinstance(line, str)] if isinstance(advice, list) else []
+            "reprojection_px_median": report["reprojection_px"]["median"]}
 
 
 def _train(pipe: Pipeline, cfg: PipelineConfig) -> dict:

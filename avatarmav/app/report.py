@@ -154,6 +154,17 @@ class RenderEntry(TypedDict):
 MAX_EMBEDDED_BYTES = 1 << 28  # an image or a video the page embeds; beyond, it is listed as too large
 
 
+def clip_advice(data_dir: Path) -> list[str]:
+    """What the clip of the dataset in ``data_dir`` shows too little of: its ``report.json``'s coverage advice
+    (capture/coverage.py); nothing when it has no such report, one from before the advice, or a damaged one (the
+    report page names that)."""
+    return _advice(read_part(Path(data_dir) / PREPROCESS_REPORT_FILE, PreprocessReport, []))
+
+
+def _advice(preprocess: dict | None) -> list[str]:
+    return (preprocess or {}).get("coverage", {}).get("advice", [])
+
+
 def read_part(path: Path, kind, problems: list[str]):
     """The JSON in ``path`` once checked as ``kind``; None when it is absent, or damaged (then named in
     ``problems``)."""
@@ -549,7 +560,7 @@ def render_html(data: dict) -> str:
     ]
     body = "".join(f"<h2>{title}</h2>{content}" for title, content in sections)
     problems = "".join(MISSING.format(html.escape(p)) for p in data["problems"])
-    advice = (data["preprocess"] or {}).get("coverage", {}).get("advice", [])
+    advice = _advice(data["preprocess"])
     if advice:
         problems += ("<p>What the clip shows too little of:</p><ul>"
                      + "".join(f'<li class="missing">{html.escape(line)}</li>' for line in advice) + "</ul>")

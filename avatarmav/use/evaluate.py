@@ -34,7 +34,7 @@ from ..avatar.runfolder import (
     TrainedAvatar,
     load_run,
 )
-from ..core.dataset import TrackedDataset
+from ..core.dataset import TrackedDataset, clip_boxes
 from ..core.errors import AvatarMavError, RunError
 from ..core.fileio import atomic_path, require_writable, write_json
 from ..core.metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
@@ -112,10 +112,10 @@ def hair_box(alpha: np.ndarray) -> tuple[int, int, int, int] | None:
 
 
 def _pixel_box(box, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
-    """A float box ``u0, v0, u1, v1`` rounded outwards and clipped to an image of ``shape`` ``(H, W, ...)``; None
+    """A float box ``u0, v0, u1, v1`` clipped to an image of ``shape`` ``(H, W, ...)`` and rounded outwards; None
     when less than 2 px remain on a side."""
-    u0, v0 = max(int(np.floor(box[0])), 0), max(int(np.floor(box[1])), 0)
-    u1, v1 = min(int(np.ceil(box[2])), shape[1]), min(int(np.ceil(box[3])), shape[0])
+    clipped = clip_boxes(np.floor(box[:2]).tolist() + np.ceil(box[2:]).tolist(), shape[1], shape[0])
+    u0, v0, u1, v1 = (int(x) for x in clipped)
     return (u0, v0, u1, v1) if u1 - u0 >= 2 and v1 - v0 >= 2 else None
 
 
@@ -144,9 +144,9 @@ def write_side_by_side(path: Path, target: np.ndarray, render: np.ndarray,
         zooms[name] = zoom = int(np.clip(width // (u1 - u0), 1, MAX_ZOOM))
         crops = [image[v0:v1, u0:u1].repeat(zoom, axis=0).repeat(zoom, axis=1) for image in (target, render)]
         row = np.full((crops[0].shape[0], 2 * width, 3), 255, np.uint8)
-        left = (width - crops[0].shape[1]) // 2  # each crop in the middle of its image's half
-        row[:, left:left + crops[0].shape[1]] = crops[0]
-        row[:, width + left:width + left + crops[1].shape[1]] = crops[1]
+        for half, crop in enumerate(crops):  # each crop in the middle of its image's half
+            start = half * width + (width - crop.shape[1]) // 2
+            row[:, start:start + crop.shape[1]] = crop
         rows += [line, row]
     with atomic_path(path) as tmp:
         Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, format="PNG")
@@ -166,12 +166,12 @@ def write_frames_csv(path: Path, rows: list[dict]) -> None:
 
 
 def _side_by_side(avatar: TrainedAvatar, dataset: TrackedDataset, rows: list[dict], samples: int, chunk: int,
-                  path: Path) -> dict:
+                  device: torch.device, path: Path) -> dict:
     """Write :func:`write_side_by_side` of the held-out frame of median PSNR, rendered at the dataset's native
     size; returns what the report says of it: ``frame``, its ``psnr`` (at the eval's width), ``resolution``,
     ``zoom`` per crop."""
     typical = sorted(rows, key=lambda row: row["psnr"])[len(rows) // 2]
-    frame, device = typical["frame"], avatar.field.bbox_min.device
+    frame = typical["frame"]
     render = render_image(avatar.field, dataset.intrinsics, dataset.pose(frame, device),
                           dataset.expressions[frame].to(device), samples, chunk, grid=avatar.grid)["rgb"].cpu()
     truth = dataset.images[frame].numpy()
@@ -221,7 +221,8 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
             if frame in shown:
                 pairs.append((target, render))
 
-    side_by_side = _side_by_side(avatar, dataset, rows, samples, cfg.chunk, run_dir / EVAL_DIR / SIDE_BY_SIDE_FILE)
+    side_by_side = _side_by_side(avatar, dataset, rows, samples, cfg.chunk, device,
+                                 run_dir / EVAL_DIR / SIDE_BY_SIDE_FILE)
     timed = render_ms[1:] if len(render_ms) > 1 else render_ms  # the first render warms up caches and kernels
     summary = {
         "psnr": float(np.mean([r["psnr"] for r in rows])),
