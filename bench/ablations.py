@@ -19,9 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarmav.avatar.model import MOTION_KINDS, ModelConfig
-from avatarmav.avatar.runconfig import PRESETS, RunConfig
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.config import MOTION_KINDS, PRESETS, ModelConfig, RunConfig, SynthConfig
+from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.metrics import mse, psnr, ssim
 from avatarmav.core.resources import keep_freed_memory, resolve_device

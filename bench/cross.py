@@ -23,7 +23,8 @@ sys.path.insert(0, str(ROOT))
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.fileio import write_json  # noqa: E402
 from avatarmav.core.resources import keep_freed_memory  # noqa: E402
-from avatarmav.use.reenact import DriveConfig, render_driven  # noqa: E402
+from avatarmav.use.config import DriveConfig
+from avatarmav.use.reenact import render_driven
 
 COLUMNS = ("eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude")
 

@@ -21,7 +21,8 @@ from avatarmav.avatar.render import render_image
 from avatarmav.avatar.runfolder import load_run
 from avatarmav.core.fileio import write_json
 from avatarmav.core.metrics import mse, psnr, spread
-from avatarmav.use.export import ExportConfig, export_avatar, load_export
+from avatarmav.use.config import ExportConfig
+from avatarmav.use.export import export_avatar, load_export
 
 
 def main() -> None:

@@ -24,7 +24,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from avatarmav.app.pipeline import PipelineConfig, run_pipeline  # noqa: E402
+from avatarmav.app.config import PipelineConfig
+from avatarmav.app.pipeline import run_pipeline
 from avatarmav.app.pipelinefolder import STATE_FILE  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.fileio import write_json  # noqa: E402

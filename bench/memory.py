@@ -38,10 +38,9 @@ def measure(mode: str, motion: str, precision: str, rays: int, samples: int, dat
     ``train``) or a full-frame render (``render``)."""
     import torch
 
-    from avatarmav.avatar.model import ModelConfig
     from avatarmav.avatar.model.field import sample_bytes
     from avatarmav.avatar.render import render_image, render_memory
-    from avatarmav.avatar.runconfig import RunConfig, TrainConfig
+    from avatarmav.avatar.config import ModelConfig, RunConfig, TrainConfig
     from avatarmav.avatar.train import Trainer
 
     torch.set_num_threads(2)
@@ -79,8 +78,9 @@ def main() -> None:
         print(json.dumps(measure(mode, motion, precision, args.rays, args.samples, Path(dataset))))
         return
 
+    from avatarmav.avatar.config import SynthConfig
     from avatarmav.avatar.model.field import _native_cpu_bfloat16
-    from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+    from avatarmav.avatar.synth import write_synthetic_dataset
 
     precisions = ("float32", "bfloat16") if _native_cpu_bfloat16() else ("float32",)
     rows = []

@@ -16,8 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from avatarmav.capture.prepare import PrepareConfig, prepare_dataset
-from avatarmav.capture.preprocess import PreprocessConfig
+from avatarmav.capture.config import PrepareConfig, PreprocessConfig
+from avatarmav.capture.prepare import prepare_dataset
 
 DEFAULT_VIDEO = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos" / "mt_wojtek.mp4"
 

@@ -47,9 +47,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from avatarmav.avatar.model import FAST, REFERENCE, ModelConfig, OccupancyConfig
+from avatarmav.avatar.config import PRESETS, ModelConfig, OccupancyConfig, RunConfig, TrainConfig
+from avatarmav.avatar.model import FAST, REFERENCE
 from avatarmav.avatar.render import render_image, sample_along_rays
-from avatarmav.avatar.runconfig import PRESETS, RunConfig, TrainConfig
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.fileio import write_json
 from avatarmav.core.metrics import mse, psnr
@@ -60,7 +60,7 @@ VIDEOS = ROOT.parent / "shared" / "data" / "videos"
 NEVER = 10**8  # steps: more than any budget reaches (the most TrainConfig takes)
 # The plain reference: the reference kernels, in blocks per CPU thread as the core issue's version had them.
 PLAIN = replace(REFERENCE, layout="auto")
-# each preset's motion variant (avatarmav.avatar.runconfig.PRESET_MODELS), with 16^3 motion grids in both versions
+# each preset's motion variant (avatarmav.avatar.config.PRESET_MODELS), with 16^3 motion grids in both versions
 MOTION = {"cpu": "sum", "paper": "concat"}
 
 

@@ -18,9 +18,8 @@ from pathlib import Path
 
 import torch
 
-from avatarmav.avatar.model import ModelConfig
-from avatarmav.avatar.runconfig import PRESETS, RunConfig
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.config import PRESETS, ModelConfig, RunConfig, SynthConfig
+from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.resources import keep_freed_memory
 

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from avatarmav.app.browser import chromium, page_report
 from avatarmav.core.fileio import write_json
-from avatarmav.use.export import ExportConfig, export_avatar
+from avatarmav.use.config import ExportConfig
+from avatarmav.use.export import export_avatar
 
 
 def main() -> None:

@@ -12,9 +12,8 @@ import numpy as np
 import torch
 
 from avatarmav.app.cli import main
-from avatarmav.avatar.model import ModelConfig
-from avatarmav.avatar.runconfig import RunConfig, TrainConfig
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.config import ModelConfig, RunConfig, SynthConfig, TrainConfig
+from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 
 SYNTH = SynthConfig(frames=12, size=16, samples=16, expression_dim=4)

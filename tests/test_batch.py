@@ -19,7 +19,6 @@ import torch
 
 from avatarmav.app.batch import (
     COLUMNS,
-    BatchConfig,
     LogLines,
     Scheduler,
     check_reachable,
@@ -31,7 +30,7 @@ from avatarmav.app.batch import (
     subject_names,
     training_slots,
 )
-from avatarmav.app.pipeline import PipelineConfig
+from avatarmav.app.config import BatchConfig, PipelineConfig
 from avatarmav.app.report import render_batch_html
 from avatarmav.avatar.runfolder import read_metrics
 from avatarmav.core.errors import AvatarMavError

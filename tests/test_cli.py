@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.config import SynthConfig
+from avatarmav.avatar.synth import write_synthetic_dataset
 
 AVATARMAV = [sys.executable, "-m", "avatarmav"]
 TINY = ["--preset", "cpu", "--rays", "64", "--samples", "16", "--device", "cpu"]

@@ -13,16 +13,16 @@ from PIL import Image
 from scipy.ndimage import gaussian_filter
 
 from avatarmav.app.cli import main
-from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.config import ModelConfig, RunConfig, SynthConfig, TrainConfig
 from avatarmav.avatar.render import render_image, to_uint8
-from avatarmav.avatar.runconfig import RunConfig, TrainConfig
 from avatarmav.avatar.runfolder import load_avatar
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.dataset import load_dataset
 from avatarmav.core.errors import AvatarMavError, RunError
 from avatarmav.core.metrics import lpips_metric, lpips_unavailable, mse, psnr, ssim
-from avatarmav.use.evaluate import EvalConfig, detail_boxes, evaluate_run, hair_box, write_side_by_side
+from avatarmav.use.config import EvalConfig
+from avatarmav.use.evaluate import detail_boxes, evaluate_run, hair_box, write_side_by_side
 from avatarmav.use.reenact import Avatar
 
 TINY_TRAIN = TrainConfig(
@@ -246,7 +246,7 @@ def test_eval_at_another_resolution_and_sample_count(run, evaluated, tmp_path):
 @pytest.mark.parametrize("change_at, final", [(2, 24), (3, 16)])
 def test_eval_and_render_default_to_the_width_of_the_last_step(dataset, tmp_path, change_at, final):
     # 3 steps (0, 1, 2): a schedule that changes at step 2 trains its last step at 24 px; one that changes at
-    # step 3 never reaches it. eval scores and render draws at that one width (runconfig.TrainConfig.final_width).
+    # step 3 never reaches it. eval scores and render draws at that one width (avatar/config.py's TrainConfig.final_width).
     train = replace(TINY_TRAIN, iterations=3, resolution_schedule=((0, 16), (change_at, 24)))
     assert train.final_width(24) == final
     train_run(dataset, tmp_path / "run", train)

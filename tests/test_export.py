@@ -18,15 +18,16 @@ import torch
 from helpers import assert_refused, cli
 
 from avatarmav.app.cli import main
-from avatarmav.avatar.model import AvatarField, ModelConfig
+from avatarmav.avatar.config import ModelConfig
+from avatarmav.avatar.model import AvatarField
 from avatarmav.avatar.model.occupancy import OccupancyGrid
 from avatarmav.avatar.render import render_image
 from avatarmav.avatar.runfolder import load_run
 from avatarmav.core.metrics import mse, psnr
+from avatarmav.use.config import ExportConfig
 from avatarmav.use.export import (
     MANIFEST_FILE,
     TENSORS_FILE,
-    ExportConfig,
     ExportError,
     _exported_tensors,
     _pack,

@@ -6,10 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.config import ModelConfig, RunConfig, SynthConfig, TrainConfig
 from avatarmav.avatar.render import render_image
-from avatarmav.avatar.runconfig import RunConfig, TrainConfig
-from avatarmav.avatar.synth import SynthConfig, render_scene, write_synthetic_dataset
+from avatarmav.avatar.synth import render_scene, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 
 SIZE = 48

@@ -8,7 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from avatarmav.capture.talking import TalkingConfig, talking_frames, talking_motion
+from avatarmav.capture.config import TalkingConfig
+from avatarmav.capture.talking import talking_frames, talking_motion
 from avatarmav.core.facemesh import (
     EYE_CORNERS,
     INNER_LIP_PAIRS,

@@ -173,7 +173,8 @@ def test_random_corruptions_are_refused_and_change_nothing(tiny_run, tmp_path, c
 
 
 def exported(tiny_run, tmp_path) -> Path:
-    from avatarmav.use.export import ExportConfig, export_avatar
+    from avatarmav.use.export import export_avatar
+    from avatarmav.use.config import ExportConfig
 
     export_avatar(tiny_run[1], tmp_path / "web", ExportConfig(device="cpu"), progress=False)
     return tmp_path / "web"
@@ -237,7 +238,8 @@ def test_random_corruptions_of_an_export_tensor_file_are_refused(tiny_run, tmp_p
 
 
 def test_random_corruptions_of_a_batch_json_are_refused_and_write_nothing(tmp_path, capsys):
-    from avatarmav.app.batch import BatchConfig, open_batch
+    from avatarmav.app.batch import open_batch
+    from avatarmav.app.config import BatchConfig
 
     video = tmp_path / "clip.mp4"
     video.write_bytes(b"x")

@@ -20,10 +20,10 @@ from webpage import MEAN_POSE, SIZE, export_random_field, page_image, python_ima
 
 from avatarmav.app.browser import chromium, page_report
 from avatarmav.app.webcam import FACE_MESH, TASKS_VISION, webcam_files
-from avatarmav.core.blendshapes import LANDMARKER_MODEL, BlendshapeScorer
-from avatarmav.capture.prepare import PrepareConfig, prepare_dataset
-from avatarmav.capture.preprocess import PreprocessConfig
+from avatarmav.capture.config import PrepareConfig, PreprocessConfig
+from avatarmav.capture.prepare import prepare_dataset
 from avatarmav.capture.tracking import STABLE_LANDMARKS, FaceModel, expression_signals
+from avatarmav.core.blendshapes import LANDMARKER_MODEL, BlendshapeScorer
 from avatarmav.core.dataset import FACE_MODEL_FILE, load_arkit, load_dataset
 from avatarmav.core.facemesh import N_LANDMARKS
 from avatarmav.core.geometry import FRONTAL_ROTATION, axis_angle_to_matrix

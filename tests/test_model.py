@@ -6,10 +6,11 @@ import pytest
 import torch
 
 import avatarmav.avatar.model.field as field_module
-from avatarmav.avatar.model import FAST, MOTION_KINDS, REFERENCE, AvatarField, Kernels, ModelConfig
+from avatarmav.avatar.config import MOTION_KINDS, ModelConfig, grid_vertices
+from avatarmav.avatar.model import FAST, REFERENCE, AvatarField, Kernels
 from avatarmav.avatar.model.encoding import encoded_dim, positional_encoding, reference_encoding
 from avatarmav.avatar.model.field import MLP, ConcatMotion, matmul_dtype
-from avatarmav.avatar.model.grids import grid_vertices, multi_distance_sample, sample_grid
+from avatarmav.avatar.model.grids import multi_distance_sample, sample_grid
 
 SMALL = dict(appearance_resolution=8, motion_resolution=4, expression_dim=5)
 

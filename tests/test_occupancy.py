@@ -8,12 +8,12 @@ from dataclasses import replace
 import pytest
 import torch
 
-from avatarmav.avatar.model import AvatarField, ModelConfig
+from avatarmav.avatar.config import ModelConfig, OccupancyConfig, RunConfig, SynthConfig, TrainConfig
+from avatarmav.avatar.model import AvatarField
 from avatarmav.avatar.model.baking import vertex_points
-from avatarmav.avatar.model.occupancy import OccupancyConfig, OccupancyGrid, _grow, cell_points
+from avatarmav.avatar.model.occupancy import OccupancyGrid, _grow, cell_points
 from avatarmav.avatar.render import _query_samples, frame_rays, render_image, render_rays, render_rays_early_stop
-from avatarmav.avatar.runconfig import RunConfig, TrainConfig
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, pixel_grid
 from avatarmav.core.metrics import mse, psnr

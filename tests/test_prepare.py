@@ -11,20 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-from avatarmav.avatar.model import ModelConfig
-from avatarmav.avatar.runconfig import PRESETS, RunConfig
+from avatarmav.avatar.config import PRESETS, ModelConfig, RunConfig
 from avatarmav.avatar.train import Trainer
+from avatarmav.capture.config import PrepareConfig, PreprocessConfig, TrackingConfig
 from avatarmav.capture.coverage import clip_coverage
-from avatarmav.capture.prepare import PrepareConfig, _check_fit, prepare_dataset, score_square
-from avatarmav.capture.preprocess import CropBox, PreprocessConfig
-from avatarmav.capture.tracking import (
-    FaceModel,
-    TrackingConfig,
-    align_rigidly,
-    canonical_frame,
-    crop_intrinsics,
-    expression_signals,
-)
+from avatarmav.capture.prepare import _check_fit, prepare_dataset, score_square
+from avatarmav.capture.preprocess import CropBox
+from avatarmav.capture.tracking import FaceModel, align_rigidly, canonical_frame, crop_intrinsics, expression_signals
 from avatarmav.core.arkit import INDEX
 from avatarmav.core.blendshapes import BlendshapeScorer
 from avatarmav.core.dataset import FACE_MODEL_FILE, load_arkit, load_dataset

@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
+from avatarmav.capture.config import PreprocessConfig
 from avatarmav.capture.preprocess import (
     CropBox,
     FrameProcessor,
     FrameResult,
-    PreprocessConfig,
     detect_face,
     draw_overlay,
     find_head_crop,

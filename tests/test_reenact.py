@@ -13,10 +13,9 @@ import torch
 from PIL import Image
 
 from avatarmav.app.cli import build_parser, cmd_render
-from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.config import ModelConfig, RunConfig, SynthConfig, TrainConfig
 from avatarmav.avatar.render import render_image
-from avatarmav.avatar.runconfig import RunConfig, TrainConfig
-from avatarmav.avatar.synth import BBOX_MAX, BBOX_MIN, SynthConfig, render_scene, synth_motion, write_synthetic_dataset
+from avatarmav.avatar.synth import BBOX_MAX, BBOX_MIN, render_scene, synth_motion, write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.capture.tracking import FaceModel, expression_signals
 from avatarmav.core.arkit import INDEX, ArkitTake, read_csv, write_csv
@@ -25,13 +24,10 @@ from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
 from avatarmav.core.video import probe_video
 from avatarmav.use import reenact
+from avatarmav.use.config import ArkitDriveConfig, DriveConfig, OrbitConfig, ViewConfig
 from avatarmav.use.reenact import (
     FACE_MODEL_FILE,
-    ArkitDriveConfig,
     Avatar,
-    DriveConfig,
-    OrbitConfig,
-    ViewConfig,
     arkit_sequence,
     driven_poses,
     driving_sequence,

@@ -5,7 +5,8 @@ import math
 import pytest
 import torch
 
-from avatarmav.avatar.model import AvatarField, ModelConfig
+from avatarmav.avatar.config import ModelConfig
+from avatarmav.avatar.model import AvatarField
 from avatarmav.avatar.render import composite, distortion, frame_rays, render_image, render_rays, sample_along_rays
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
 

@@ -19,9 +19,9 @@ from helpers import MODEL, SYNTH, TRAIN, assert_refused, cli, make_run, snapshot
 from avatarmav.app.cli import main
 from avatarmav.app.pipeline import Pipeline
 from avatarmav.app.report import write_report
-from avatarmav.avatar.runconfig import RunConfig
+from avatarmav.avatar.config import RunConfig, SynthConfig
 from avatarmav.avatar.runfolder import read_metrics
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core import resources
 from avatarmav.core.errors import OutputError, RunError

@@ -24,10 +24,11 @@ import torch
 from helpers import MODEL, SYNTH, TRAIN, assert_refused, cli
 
 from avatarmav.app import webcam
-from avatarmav.app.batch import BATCH_FILE, BatchConfig, open_batch
+from avatarmav.app.batch import BATCH_FILE, open_batch
+from avatarmav.app.config import BatchConfig
 from avatarmav.app.report import write_report
 from avatarmav.app.serve import PageServer
-from avatarmav.avatar.runconfig import RunConfig
+from avatarmav.avatar.config import RunConfig
 from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.fileio import file_sha256

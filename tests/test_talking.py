@@ -7,9 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from avatarmav.capture.config import TalkingConfig
 from avatarmav.capture.talking import (
     FaceFrame,
-    TalkingConfig,
     TalkingMotion,
     animate_landmarks,
     astronaut,
@@ -169,7 +169,8 @@ def test_write_talking_video_refuses_an_empty_clip(tmp_path):
 
 def test_a_face_is_detected_in_every_frame_of_the_default_clip(tmp_path):
     """The demo's clip as written (mp4, 8 s): mediapipe's face detector and FaceMesh find the face in each frame."""
-    from avatarmav.capture.preprocess import FrameProcessor, PreprocessConfig, detect_face, make_face_detector
+    from avatarmav.capture.preprocess import FrameProcessor, detect_face, make_face_detector
+    from avatarmav.capture.config import PreprocessConfig
 
     path = tmp_path / "clip.mp4"
     frames = write_talking_video(path, TalkingConfig(), progress=False)

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from avatarmav.capture.config import TrackingConfig
 from avatarmav.capture.tracking import (
     STABLE_LANDMARKS,
     FaceModel,
-    TrackingConfig,
     crop_intrinsics,
     expression_signals,
     pca_basis,
@@ -196,7 +196,8 @@ def test_pca_basis_rebuilds_the_deformations_and_pads_missing_components_with_ze
 
 
 def test_head_box_holds_the_matted_head():
-    from avatarmav.avatar.synth import SynthConfig, make_synthetic_dataset
+    from avatarmav.avatar.synth import make_synthetic_dataset
+    from avatarmav.avatar.config import SynthConfig
     from avatarmav.capture.tracking import head_box
 
     ds = make_synthetic_dataset(SynthConfig(frames=6, size=48, samples=48), progress=False)

@@ -7,11 +7,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from avatarmav.avatar.model import ModelConfig
+from avatarmav.avatar.config import ModelConfig, RunConfig, SynthConfig, TrainConfig
 from avatarmav.avatar.render import render_rays
-from avatarmav.avatar.runconfig import RunConfig, TrainConfig
 from avatarmav.avatar.runfolder import CHECKPOINT_FILE, METRICS_FILE, load_avatar
-from avatarmav.avatar.synth import SynthConfig, write_synthetic_dataset
+from avatarmav.avatar.synth import write_synthetic_dataset
 from avatarmav.avatar.train import CLEAN_MOMENTS_EVERY, Trainer, zero_vanishing_moments
 
 # Stated threshold: 150 iterations of 256 rays on a 32 px synthetic head reach at least 20 dB held-out PSNR
@@ -42,7 +41,7 @@ def test_presets_give_their_models_and_keep_them_under_the_overrides(tmp_path):
     assert cpu.train.rays_per_batch == 1024 and cpu.train.rare_frames == 1.0 and cpu.model.mlp_precision == "auto"
     assert cpu.train.matte_weight == 0.5 and TrainConfig().matte_weight == 0.0  # the paper's eq. 8 has none
     assert cpu.train.distortion_weight == 0.0 == TrainConfig().distortion_weight  # a cost in fidelity
-    concat = RunConfig.from_preset(tmp_path, "cpu", motion="concat", mlp_precision="float32")
+    concat = RunConfig.from_preset(tmp_path, "cpu", {"motion": "concat", "mlp_precision": "float32"})
     assert (concat.model.motion, concat.model.motion_resolution, concat.model.mlp_precision) == ("concat", 32,
                                                                                               "float32")
     paper = RunConfig.from_preset(tmp_path, "paper")

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from avatarmav.avatar.model import AvatarField, ModelConfig, OccupancyConfig, OccupancyGrid
+from avatarmav.avatar.config import ModelConfig, OccupancyConfig
+from avatarmav.avatar.model import AvatarField, OccupancyGrid
 from avatarmav.avatar.model.field import MLP
 from avatarmav.avatar.render import render_image
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics

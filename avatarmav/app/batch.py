@@ -30,7 +30,7 @@ import re
 import socket
 import traceback
 from collections import deque
-from dataclasses import asdict, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -56,9 +56,10 @@ from ..core.fileio import (
     write_json,
 )
 from ..core.resources import OUT_OF_MEMORY, keep_freed_memory, usable_cores
-from ..core.validation import STRICT, NonNegativeFloat, NonNegativeInt, PositiveFloat, config, differences, parse_json
+from ..core.validation import STRICT, differences, parse_json
 from ..core.video import VIDEO_SUFFIXES, check_video_file
-from .pipeline import PipelineConfig, finished, run_pipeline
+from .config import BatchConfig, PipelineConfig
+from .pipeline import finished, run_pipeline
 from .pipelinefolder import MAX_STATE_BYTES, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state
 from .report import EvalSummary, read_part, render_batch_html
 
@@ -75,22 +76,6 @@ STAGE_COLUMNS = {"preprocess": ("preprocess", "preprocess driver"), "train": ("t
                  "render": ("render self", "render orbit", "render driven")}  # seconds columns: their stages
 COLUMNS = ("subject", "video", "status", "error", "frames", "steps", *METRICS,
            *(f"seconds_{name}" for name in STAGE_COLUMNS), "seconds_total")
-
-
-@config
-class BatchConfig:
-    """Settings of ``avatarmav batch``: the pipeline of ``avatarmav run`` for every video, and where it runs."""
-
-    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
-    address: str | None = None  # Ray cluster to join (HOST:PORT, or auto); None: a local Ray on this machine
-    prepare_cpus: PositiveFloat = 1.0  # CPUs a video's preprocessing reserves
-    # CPUs a training (then its eval and renders) reserves; its torch threads follow the cores left free; None: a
-    # node's CPUs less one preprocessing, or 2 beside a GPU
-    train_cpus: PositiveFloat | None = None
-    # GPUs a training reserves (0.25 packs four on a GPU); None: 1 where the cluster has GPUs, else 0
-    train_gpus: Annotated[NonNegativeFloat, Field(le=64)] | None = None
-    retries: Annotated[NonNegativeInt, Field(le=20)] = 2  # retries of a task whose worker died
-    dashboard: bool = True  # start Ray's dashboard with a local Ray (its address is printed)
 
 
 # ---------------------------------------------------------------------------------------------- inputs

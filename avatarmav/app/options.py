@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Annotated, Any, Iterable, Literal, Union, get_args, get_origin, get_type_hints
 
 from ..core.errors import ConfigError
+from ..core.validation import Flag, NoFlag
 
 
 def finite_float(text: str) -> float:
@@ -101,74 +102,180 @@ def _kind(hint: Any) -> tuple[Any, tuple | None]:
             return hint, None
 
 
+def _config_type(hint: Any) -> type | None:
+    """The config dataclass a field holds (``Cfg`` or ``Cfg | None``), or None for any other type."""
+    kind, choices = _kind(hint)
+    return kind if choices is None and dataclasses.is_dataclass(kind) else None
+
+
+def _marks(hint: Any) -> tuple:
+    """A field's ``Annotated`` metadata, outermost first (``Annotated[int, Field(...)] | None`` included)."""
+    marks = []
+    while True:
+        origin = get_origin(hint)
+        if origin is Annotated:
+            marks.extend(hint.__metadata__)
+            hint = get_args(hint)[0]
+        elif origin in (Union, types.UnionType):
+            hint = next(arg for arg in get_args(hint) if arg is not type(None))
+        else:
+            return tuple(marks)
+
+
+@dataclasses.dataclass(frozen=True)
+class Leaf:
+    """One flag: the field at ``path`` (names from the outer config in) of config ``owner``."""
+
+    path: tuple[str, ...]
+    owner: type
+    hint: Any
+    default: Any
+    flag: str
+
+    @property
+    def dest(self) -> str:
+        return ".".join(self.path)
+
+
 @dataclasses.dataclass(frozen=True)
 class ConfigOptions:
-    """The flags of config ``cls``'s fields ``fields`` (all but nested configs when None) on a parser.
+    """The flags of config ``cls``: one per field of a scalar type (a number, text, path, switch or choice), the
+    fields of nested configs included (flat: ``--fov``, not ``--tracking.fov``), all but those whose type says
+    ``NO_FLAG``; a field's ``Flag("--name")`` names its flag.
 
-    ``flags``: a field's flag where it is not ``--field-name``; ``defaults``: how the help words a default
-    another stage fills in (the field's own default otherwise); ``base``: an instance whose values are the
-    defaults instead of the class's; ``dest_prefix`` keeps two configs' fields apart on one parser."""
+    ``fields``: only these of the outer config's fields; ``exclude``: fields left out (dotted paths);
+    ``beyond``: only the fields ``cls`` declares beyond this base class's; ``base``: an instance whose values are
+    the defaults instead of the class's; ``alternatives``: named instances whose values the help shows as the
+    defaults where they differ (a preset's, a mode's); ``defaults``: a field's default as words, where another
+    stage fills it in; ``title``: the help's heading for these flags; ``shared``: a flag the parser has already
+    (another config's field of the same name and meaning) is not added again."""
 
     cls: type
     fields: tuple[str, ...] | None = None
-    flags: dict[str, str] = dataclasses.field(default_factory=dict)
-    defaults: dict[str, str] = dataclasses.field(default_factory=dict)
+    exclude: tuple[str, ...] = ()
+    beyond: type | None = None
     base: Any = None
-    dest_prefix: str = ""
+    alternatives: tuple[tuple[str, Any], ...] = ()
+    defaults: dict[str, str] = dataclasses.field(default_factory=dict)
+    title: str | None = None
+    shared: bool = False
+
+    def leaves(self) -> list[Leaf]:
+        known = {f.name for f in dataclasses.fields(self.cls)}
+        unknown = set(self.fields or ()) - known
+        if unknown:
+            raise TypeError(f"{self.cls.__name__} has no field {sorted(unknown)}")
+        skipped = {f.name for f in dataclasses.fields(self.beyond)} if self.beyond else set()
+        return [leaf for leaf in _walk(self.cls, self.base, ())
+                if (self.fields is None or leaf.path[0] in self.fields) and leaf.path[0] not in skipped
+                and not any(leaf.dest == e or leaf.dest.startswith(e + ".") for e in self.exclude)]
 
     def names(self) -> list[str]:
-        known = {f.name: f for f in dataclasses.fields(self.cls)}
-        if self.fields is not None:
-            unknown = set(self.fields) - set(known)
-            if unknown:
-                raise TypeError(f"{self.cls.__name__} has no field {sorted(unknown)}")
-            return list(self.fields)
-        hints = get_type_hints(self.cls, include_extras=True)
-        return [name for name in known if _kind(hints[name])[0] in (*PARSERS, bool)]
+        """The dotted paths of the fields that have flags."""
+        return [leaf.dest for leaf in self.leaves()]
 
     def flag(self, name: str) -> str:
-        return self.flags.get(name, "--" + name.replace("_", "-"))
+        return next(leaf.flag for leaf in self.leaves() if leaf.dest == name)
 
     def add_to(self, parser: argparse.ArgumentParser) -> None:
-        hints, docs = get_type_hints(self.cls, include_extras=True), field_docs(self.cls)
-        fields = {f.name: f for f in dataclasses.fields(self.cls)}
-        for name in self.names():
-            kind, choices = _kind(hints[name])
-            own = _default(fields[name]) if self.base is None else getattr(self.base, name)
-            common = {"dest": self.dest_prefix + name, "default": argparse.SUPPRESS,
-                      "help": _help(docs.get(name, ""), self.defaults.get(name, own))}
+        """Add the flags to ``parser`` (under ``title``)."""
+        group = parser.add_argument_group(self.title) if self.title else parser
+        for leaf in self.leaves():
+            if self.shared and leaf.flag in parser._option_string_actions:
+                continue
+            kind, choices = _kind(leaf.hint)
+            words = self.defaults.get(leaf.dest, self._default_words(leaf))
+            common = {"dest": leaf.dest, "default": argparse.SUPPRESS,
+                      "help": _help(field_docs(leaf.owner).get(leaf.path[-1], ""), words)}
             if kind is bool:
-                parser.add_argument(self.flag(name), action=argparse.BooleanOptionalAction, **common)
+                group.add_argument(leaf.flag, action=argparse.BooleanOptionalAction, **common)
             elif choices is not None:
-                parser.add_argument(self.flag(name), choices=choices, type=kind, **common)
-            elif kind in PARSERS:
-                parser.add_argument(self.flag(name), type=PARSERS[kind], metavar=_metavar(kind), **common)
+                group.add_argument(leaf.flag, choices=choices, type=kind, **common)
             else:
-                raise TypeError(f"no flag for {self.cls.__name__}.{name} of type {kind}")
+                group.add_argument(leaf.flag, type=PARSERS[kind], metavar=_metavar(kind), **common)
+
+    def _default_words(self, leaf: Leaf) -> Any:
+        """The default, or each alternative's where they differ (``paper: 10000, cpu: 1500``)."""
+        values = [(name, _at(instance, leaf.path)) for name, instance in self.alternatives]
+        values = [(name, value) for name, value in values if value is not _MISSING]
+        if len({repr(value) for _, value in values}) > 1:
+            return ", ".join(f"{name}: {_words(value)}" for name, value in values)
+        return leaf.default
 
     def given(self, args: argparse.Namespace) -> dict[str, Any]:
-        """The fields given on the command line."""
+        """The fields given on the command line, by dotted path."""
         values = vars(args)
-        return {name: values[self.dest_prefix + name] for name in self.names() if self.dest_prefix + name in values}
+        return {leaf.dest: values[leaf.dest] for leaf in self.leaves() if leaf.dest in values}
+
+    def nested(self, args: argparse.Namespace) -> dict[str, Any]:
+        """The fields given on the command line, as nested dicts (a nested config's fields under its name)."""
+        tree: dict[str, Any] = {}
+        for dest, value in self.given(args).items():
+            *outer, name = dest.split(".")
+            node = tree
+            for part in outer:
+                node = node.setdefault(part, {})
+            node[name] = value
+        return tree
 
     def build(self, args: argparse.Namespace, **fixed: Any) -> Any:
-        """The config from the flags given (the others keep the config's defaults) and ``fixed`` values; a
-        value the config refuses is a ConfigError naming its flag."""
-        given = self.given(args)
+        """The config from the flags given (the others keep the defaults) and ``fixed`` values; a value the
+        config refuses is a ConfigError naming its flag."""
         try:
-            if self.base is not None:
-                return dataclasses.replace(self.base, **given, **fixed)
-            return self.cls(**{**given, **fixed})
+            return _replaced(self.cls, self.base, {**self.nested(args), **fixed})
         except ConfigError as exc:
-            raise ConfigError(self.rename(str(exc), given)) from None
+            raise ConfigError(self.rename(str(exc), self.given(args))) from None
 
     def rename(self, message: str, given: Iterable[str]) -> str:
         """A config's refusal (``invalid Cls: field = value: rule``) with the flag in place of the field."""
-        for name in given:
-            prefix = f"invalid {self.cls.__name__}: {name} = "
-            if message.startswith(prefix):
-                return f"{self.flag(name)} {message.removeprefix(prefix)}"
+        for leaf in self.leaves():
+            prefix = f"invalid {leaf.owner.__name__}: {leaf.path[-1]} = "
+            if leaf.dest in given and message.startswith(prefix):
+                return f"{leaf.flag} {message.removeprefix(prefix)}"
         return message
+
+
+_MISSING = object()
+
+
+def _at(instance: Any, path: tuple[str, ...]) -> Any:
+    for name in path:
+        instance = getattr(instance, name, _MISSING)
+        if instance is _MISSING or instance is None:
+            return _MISSING
+    return instance
+
+
+def _walk(cls: type, base: Any, path: tuple[str, ...]) -> Iterable[Leaf]:
+    """The flag leaves of config ``cls`` (defaults from ``base`` where given), nested configs walked into."""
+    hints = get_type_hints(cls, include_extras=True)
+    for f in dataclasses.fields(cls):
+        hint, marks = hints[f.name], _marks(hints[f.name])
+        if any(isinstance(mark, NoFlag) for mark in marks):
+            continue
+        default = _default(f) if base is None else getattr(base, f.name)
+        nested = _config_type(hint)
+        if nested is not None:
+            yield from _walk(nested, default if default is not None else nested(), (*path, f.name))
+        elif _kind(hint)[0] in (*PARSERS, bool) or _kind(hint)[1] is not None:
+            flag = next((mark.name for mark in marks if isinstance(mark, Flag)), "--" + f.name.replace("_", "-"))
+            yield Leaf((*path, f.name), cls, hint, default, flag)
+
+
+def _replaced(cls: type, base: Any, values: dict[str, Any]) -> Any:
+    """``cls`` (or ``base`` with replacements) with ``values``, a nested config's dict applied to its own
+    default (or ``base``'s)."""
+    current = base if base is not None else None
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = get_type_hints(cls, include_extras=True)
+    built = {}
+    for name, value in values.items():
+        nested = _config_type(hints[name]) if name in hints else None
+        if nested is not None and isinstance(value, dict):
+            inner = getattr(current, name) if current is not None else _default(fields[name])
+            value = _replaced(nested, inner if inner is not None else nested(), value)
+        built[name] = value
+    return dataclasses.replace(current, **built) if current is not None else cls(**built)
 
 
 def _default(field: dataclasses.Field) -> Any:

@@ -12,20 +12,17 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated
 
-from pydantic import Field
 
-from ..avatar.model.field import MotionKind
-from ..avatar.runconfig import Preset, RunConfig
+from ..avatar.config import RunConfig
 from ..avatar.runfolder import CONFIG_FILE, RENDER_INDEX, RENDERS_DIR, REPORT_FILE
 from ..avatar.train import Trainer
-from ..capture.prepare import PrepareConfig, prepare_dataset
-from ..capture.preprocess import PreprocessConfig
-from ..capture.talking import TalkingConfig, write_talking_video
-from ..core.dataset import DEFAULT_EVAL_FRACTION
+from ..capture.config import PrepareConfig, PreprocessConfig, TalkingConfig
+from ..capture.prepare import prepare_dataset
+from ..capture.talking import write_talking_video
+from ..core.datasetformat import DEFAULT_EVAL_FRACTION
 from ..core.errors import AvatarMavError, OutputError
 from ..core.fileio import (
     check_output_folder,
@@ -36,9 +33,10 @@ from ..core.fileio import (
     remove_owned_folder,
     write_json,
 )
-from ..core.resources import AUTO_DEVICE, resolve_device
-from ..core.validation import ImageSide, PositiveFloat, PositiveInt, Seed, config, differences
+from ..core.resources import resolve_device
+from ..core.validation import differences
 from ..core.video import check_video_file
+from .config import CPU_RENDER_WIDTH, DemoConfig, PipelineConfig
 from .pipelinefolder import (
     DATA_DIR,
     DRIVER_DIR,
@@ -50,7 +48,6 @@ from .pipelinefolder import (
     read_state,
 )
 
-CPU_RENDER_WIDTH = 128  # default width of the rendered videos on a CPU: a frame costs seconds there
 SHARED_VIDEOS = Path("shared") / "data" / "videos"
 PREFERRED_DRIVER = "styletalk_Obama_clip1.mp4"  # a talking head, when the shared videos are there
 
@@ -59,37 +56,6 @@ class PipelineInterrupted(AvatarMavError):
     """Ctrl-C during training: the checkpoint is saved and the same command continues."""
 
     exit_code = 130  # what a shell reports for Ctrl-C
-
-
-@config
-class PipelineConfig:
-    """Settings of ``avatarmav run``; None means the stage's own default."""
-
-    size: ImageSide = PreprocessConfig.size  # side of the head crop, px (preprocess --size)
-    max_frames: PositiveInt | None = None  # use at most this many frames of the video
-    preset: Preset | None = None  # training recipe; None: cpu on a CPU, paper on a GPU
-    motion: MotionKind | None = None  # motion model; None: the preset's
-    iterations: PositiveInt | None = None  # training iterations; None: the preset's
-    rays: PositiveInt | None = None  # rays per training iteration; None: the preset's
-    max_minutes: PositiveFloat | None = None  # training budget, minutes
-    # width of the rendered videos, px; None: CPU_RENDER_WIDTH on a CPU, the training width on a GPU
-    render_resolution: PositiveInt | None = None
-    samples: PositiveInt | None = None  # samples per ray when rendering; None: the run's
-    self_frames: PositiveInt | None = None  # re-render at most this many held-out frames; None: all
-    orbit_views: PositiveInt = 48  # frames of the yaw sweep
-    orbit_yaw: Annotated[float, Field(ge=0, le=180)] = 20.0  # the clips turn less than 10 degrees: farther views blur
-    drive_video: str | None = None  # also render the avatar driven by this video's expressions
-    drive_frames: PositiveInt = 75  # frames of the driving video used
-    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
-
-
-@config
-class DemoConfig:
-    """Settings of ``avatarmav demo``: the built-in clip and the pipeline run on it."""
-
-    seed: Seed = TalkingConfig.seed  # motion seed of the clip
-    seconds: Annotated[float, Field(gt=0, le=600)] = TalkingConfig.seconds  # length of the clip, seconds
-    pipeline: PipelineConfig = field(default_factory=lambda: PipelineConfig(size=256, max_minutes=8.0))
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -170,7 +136,7 @@ def _train(pipe: Pipeline, cfg: PipelineConfig) -> dict:
         print(f"continuing the training at step {trainer.step}")
     else:
         preset = cfg.preset or ("cpu" if device.type == "cpu" else "paper")
-        config = RunConfig.from_preset(data_dir, preset, cfg.motion, iterations=cfg.iterations,
+        config = RunConfig.from_preset(data_dir, preset, {"motion": cfg.motion}, iterations=cfg.iterations,
                                        rays_per_batch=cfg.rays)
         trainer = Trainer.create(data_dir, run_dir, config, device)
     budget = None if cfg.max_minutes is None else max(0.0, cfg.max_minutes - trainer.train_seconds / 60)
@@ -207,8 +173,9 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
     ``driver_name`` names the driving video in the report (default: its file name). ``prepare_only``: stop after
     the preprocessing (avatarmav batch runs it as a task of its own), returning None.
     """
-    from ..use.evaluate import EvalConfig, evaluate_run
-    from ..use.reenact import DriveConfig, OrbitConfig, render_driven, render_orbit
+    from ..use.evaluate import evaluate_run
+    from ..use.config import DriveConfig, EvalConfig, OrbitConfig
+    from ..use.reenact import render_driven, render_orbit
     from .report import write_report
 
     run_dir, renders = pipe.run_dir, pipe.run_dir / RENDERS_DIR

@@ -50,6 +50,7 @@ from ..core.dataset import (
 )
 from ..core.errors import AvatarMavError, DatasetError, RunError
 from ..core.fileio import atomic_path, check_output_file, file_sha256, open_regular, read_file
+from ..core.metrics import spread
 from ..core.resources import format_bytes
 from ..core.validation import STRICT, parse_json
 from ..use.fidelity import FIELDS as FIDELITY_FIELDS
@@ -403,7 +404,7 @@ def _stills_section(data: dict) -> str:
         dataset = load_dataset(Path(data["dataset"]), progress=False)
     except DatasetError as exc:
         return MISSING.format(html.escape(f"the dataset cannot be read: {exc}"))
-    picks = np.linspace(0, dataset.num_frames - 1, min(STILLS, dataset.num_frames)).round().astype(int).tolist()
+    picks = spread(dataset.num_frames, STILLS)
     parts = []
     originals = _source_stills(dataset, picks)
     if originals:

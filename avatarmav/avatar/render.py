@@ -26,13 +26,13 @@ import torch
 
 from ..core.geometry import HeadPose, Intrinsics, camera_rays, pixel_grid, ray_box_intersect
 from ..core.resources import require_memory
+from .config import RENDER_CHUNK
 from .model import AvatarField
 from .model.baking import BakedMotion, bake_factor
 from .model.field import sample_bytes
 from .model.occupancy import OccupancyGrid
 
 SEGMENT = 16  # samples per ray evaluated together by the early-stopping renderer
-CHUNK = 8192  # rays per pass of a full-image render
 # Per pixel of a full-image render: its ray (origin view, direction, near, far, hit), colour, alpha, depth
 PIXEL_BYTES = 64
 # Per sample of a chunk's rays: its distance and interval, their copies in occupied-first order and in a
@@ -295,7 +295,7 @@ def render_pixels(
     expression: torch.Tensor,
     pixels_uv: torch.Tensor,
     n_samples: int = 64,
-    chunk: int = CHUNK,
+    chunk: int = RENDER_CHUNK,
     fast: bool = True,
     grid: OccupancyGrid | None = None,
     motion: MotionPath = "auto",
@@ -348,7 +348,7 @@ def render_image(
     pose: HeadPose,
     expression: torch.Tensor,
     n_samples: int = 64,
-    chunk: int = CHUNK,
+    chunk: int = RENDER_CHUNK,
     fast: bool = True,
     grid: OccupancyGrid | None = None,
     motion: MotionPath = "auto",
@@ -366,7 +366,7 @@ def to_uint8(image: torch.Tensor) -> np.ndarray:
     return (image.detach().clamp(0, 1) * 255).round().byte().cpu().numpy()
 
 
-def render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = CHUNK) -> int:
+def render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = RENDER_CHUNK) -> int:
     """Bytes :func:`render_image` needs for one image: its pixels' rays and results, and a chunk's sample
     distances with a segment of samples through the field (:func:`~avatarmav.avatar.model.field.sample_bytes`)."""
     pixels = intr.width * intr.height
@@ -375,7 +375,7 @@ def render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: i
     return pixels * PIXEL_BYTES + rays * per_ray
 
 
-def require_render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = CHUNK) -> None:
+def require_render_memory(field: AvatarField, intr: Intrinsics, n_samples: int, chunk: int = RENDER_CHUNK) -> None:
     """Refuse a render whose :func:`render_memory` does not fit the field's device."""
     require_memory(render_memory(field, intr, n_samples, chunk),
                    f"rendering {intr.width}x{intr.height} px with {n_samples} samples per ray",

@@ -1,7 +1,7 @@
 """The run folder: every name in it, and reading and writing what it holds (docs/training.md, "The run folder").
 
     .avatarmav          marker: avatarmav made this run folder (fileio.py, ownership)
-    config.json         RunConfig (runconfig.py), written when training starts (train.py)
+    config.json         RunConfig (config.py), written when training starts (train.py)
     checkpoint.pt       the last saved training state (train.py)
     metrics.jsonl       one JSON line per logged step (train.py)
     previews/           step_NNNNNN.png, ground truth | render (train.py)
@@ -9,7 +9,7 @@
     renders/            *.mp4 and index.json, videos a pipeline rendered (pipeline.py, read by report.py)
     report.html         the report (report.py)
 
-Here, once: the config (runconfig.py) written and read back, the checkpoint saved and read back, the metrics
+Here, once: the config (config.py) written and read back, the checkpoint saved and read back, the metrics
 appended and read back, and the loading of a trained avatar with its dataset. Everything read back is checked
 first (docs/safety.md): the config's types and ranges, the checkpoint tensors-only and bound to the config (the
 same settings, run id and dataset fingerprint), every metrics line, and the dataset against the fingerprint
@@ -42,9 +42,9 @@ from ..core.fileio import (
     write_json,
 )
 from ..core.validation import STRICT, NonNegativeFloat, PositiveInt, differences, parse_json
+from .config import RunConfig
 from .model import AvatarField
 from .model.occupancy import OccupancyGrid
-from .runconfig import RunConfig
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"

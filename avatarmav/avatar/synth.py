@@ -16,43 +16,21 @@ from __future__ import annotations
 import math
 from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated
 
 import torch
-from pydantic import Field
 from tqdm import tqdm
 
-from ..core.dataset import DATASET_FOLDER, DEFAULT_EVAL_FRACTION, TrackedDataset, clip_boxes
+from ..core.dataset import DATASET_FOLDER, TrackedDataset, clip_boxes
 from ..core.fileio import check_output_folder
 from ..core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, pixel_grid, project
 from ..core.resources import require_memory, require_space
-from ..core.validation import FieldOfView, Fraction, ImageSide, Seed, config
+from .config import ACTIVE_COEFFICIENTS, SynthConfig
 from .render import render_pixels
 
 BBOX_MIN = (-1.2, -1.3, -1.2)
 BBOX_MAX = (1.2, 1.3, 1.2)
-ACTIVE_COEFFICIENTS = 4  # theta_0..theta_3 act on the scene, the rest do not
 
 
-Degrees = Annotated[float, Field(ge=0, le=60)]
-
-
-@config
-class SynthConfig:
-    """Settings of ``avatarmav synth``."""
-
-    frames: Annotated[int, Field(ge=1, le=100_000)] = 100  # number of frames
-    size: ImageSide = 128  # square image side, pixels
-    expression_dim: Annotated[int, Field(ge=ACTIVE_COEFFICIENTS, le=1024)] = 32
-    fov_degrees: FieldOfView = 30.0
-    # outside the box (its corners are 2.2 units from the origin), close enough to fill the frame
-    camera_distance: Annotated[float, Field(ge=2.5, le=100)] = 4.5
-    max_yaw_degrees: Degrees = 20.0
-    max_pitch_degrees: Degrees = 10.0
-    samples: Annotated[int, Field(ge=1, le=4096)] = 128  # ray-marching samples per ray for the ground truth
-    fps: Annotated[float, Field(gt=0, le=1000)] = 25.0
-    seed: Seed = 0  # motion seed
-    eval_fraction: Fraction = DEFAULT_EVAL_FRACTION
 
 
 def _ellipsoid_sdf(p: torch.Tensor, centre, radii) -> torch.Tensor:

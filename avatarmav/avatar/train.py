@@ -1,6 +1,6 @@
 """Training an avatar on a tracked dataset (paper section 3.2 and 4.1), resumable and crash-safe.
 
-What it trains from is a :class:`~avatarmav.avatar.runconfig.RunConfig`; what it writes (config, checkpoints, metrics,
+What it trains from is a :class:`~avatarmav.avatar.config.RunConfig`; what it writes (config, checkpoints, metrics,
 previews) goes into a run folder through runfolder.py, which also reads it back, checked, for a resume.
 """
 
@@ -23,12 +23,12 @@ from ..core.fileio import atomic_path, check_output_folder, one_line
 from ..core.geometry import pixel_grid
 from ..core.metrics import mse, psnr, spread
 from ..core.resources import CpuShare, require_memory, require_space
+from .config import RunConfig, TrainConfig
 from .model import AvatarField
 from .model.field import sample_bytes, state_bytes
 from .model.occupancy import CHUNK as REFRESH_CHUNK
 from .model.occupancy import OccupancyGrid, grid_bytes
 from .render import Rays, frame_rays, render_pixels, render_rays, to_uint8
-from .runconfig import RunConfig, TrainConfig
 from .runfolder import (
     CHECKPOINT_FILE,
     CONFIG_FILE,

@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated
 
 import cv2
 import numpy as np
 import torch
-from pydantic import Field
 from tqdm import tqdm
 
 from ..core.arkit import INDEX, NAMES, ArkitTake, write_csv
@@ -32,7 +30,6 @@ from ..core.dataset import (
     ARKIT_FILE,
     CONTACT_SHEET_FILE,
     DATASET_FOLDER,
-    DEFAULT_EVAL_FRACTION,
     FACE_MODEL_FILE,
     LANDMARKS_FILE,
     OVERLAY_FILE,
@@ -44,13 +41,13 @@ from ..core.dataset import (
 from ..core.errors import PreprocessError
 from ..core.fileio import atomic_folder, check_output_folder, file_sha256, write_json
 from ..core.geometry import head_angles, project
+from ..core.metrics import spread
 from ..core.resources import require_memory, require_space
-from ..core.validation import Fraction, config
 from ..core.video import VideoInfo, probe_video, read_frames, write_video
+from .config import PrepareConfig, PreprocessConfig
 from .coverage import clip_coverage
-from .preprocess import (CropBox, FrameProcessor, PreprocessConfig, draw_overlay, find_head_crop,
-                         require_enough_frames)
-from .tracking import TrackingConfig, head_box, track
+from .preprocess import CropBox, FrameProcessor, draw_overlay, find_head_crop, require_enough_frames
+from .tracking import head_box, track
 
 # Upper bounds per frame and pixel of the crop. In memory: the RGBA frame kept until tracking is done, the
 # dataset's copy of it, its alpha and the overlay being drawn (mt_wojtek, 400 frames at 512 px: 1.49 GB peak,
@@ -61,17 +58,6 @@ FRAME_DISK_BYTES = 3
 # another face, cuts in the video, or a field of view far from the camera's. A good fit is 0.1 % and 0.2 % (0.5
 # and 0.8 px at 512 px on mt_wojtek).
 MAX_REPROJECTION = (0.02, 0.10)
-
-
-@config
-class PrepareConfig:
-    """All settings of ``avatarmav preprocess``; saved in ``report.json``."""
-
-    image: PreprocessConfig = field(default_factory=PreprocessConfig)
-    tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    eval_fraction: Fraction = DEFAULT_EVAL_FRACTION  # share of frames at the end held out for evaluation
-    overlay_video: bool = True  # write overlay.mp4 (landmarks and model fit on every frame)
-    contact_sheet_frames: Annotated[int, Field(ge=1, le=64)] = 12
 
 
 class StageTimer:
@@ -192,8 +178,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
                      frames=np.asarray(kept_index))
         with timer.stage("checks"):
             overlay = lambda i: _overlay(dataset, i, landmarks[i], tracked.projected[i])  # noqa: E731
-            picks = np.linspace(0, len(images) - 1, cfg.contact_sheet_frames).round().astype(int)
-            sheet = _contact_sheet([overlay(i) for i in sorted(set(picks.tolist()))])
+            sheet = _contact_sheet([overlay(i) for i in spread(len(images), cfg.contact_sheet_frames)])
             sheet = np.concatenate([sheet, _figure_rgb(arkit_figure(main_scores(take)), sheet.shape[1])], axis=0)
             cv2.imwrite(str(tmp / CONTACT_SHEET_FILE), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
             if cfg.overlay_video:

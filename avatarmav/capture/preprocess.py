@@ -19,73 +19,15 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Annotated
 
 import cv2
 import numpy as np
-from pydantic import Field
 
 from ..core.errors import PreprocessError
 from ..core.facemesh import CHIN, FOREHEAD, JAW_ANGLES, quiet_native_logs
-from ..core.validation import ImageSide, NonNegativeInt, PositiveInt, Probability, config
+from .config import PreprocessConfig
 
-Growth = Annotated[float, Field(ge=0, le=10)]  # of a face's height or width
-Share = Annotated[float, Field(ge=0, le=1)]  # of the crop side, or of the matte's range
 OPAQUE = 0.99  # alpha from which a pixel is the head's inside (refine_matte makes the inside exactly 1)
-
-
-@config
-class PreprocessConfig:
-    """Settings of the image part of preprocessing.
-
-    Frame selection (applied by the caller's frame reader): ``start``, ``stop`` (exclusive), ``stride``,
-    ``max_frames``.
-
-    Crop (pass 1). The head box of a frame is the face detector's box grown by ``head_top`` face heights
-    upwards (hair), ``head_bottom`` downwards (chin, neck cut and its ramp, mouth opening) and ``head_side``
-    face widths to each side (ears, hair). The crop is the square around the robust union of the head boxes
-    (per side, the ``outlier_percentile``-th most extreme value, which ignores a few wrong detections).
-
-    Matte (pass 2). The segmentation mask is smoothed edge-aware (guided filter on the grey image, radius
-    ``matte_radius`` times ``size``) and ramped linearly from ``matte_low`` (-> alpha 0) to ``matte_high``
-    (-> alpha 1), so the background is exactly 0, the interior exactly 1 and only the edges stay soft.
-
-    Matte parts not joined to the face are dropped: alpha is kept within ``keep_radius`` times ``size`` of the
-    head's opaque part and faded out to twice that (see :func:`keep_head`).
-
-    Neck cut. Alpha is zeroed below the jaw line shifted down by ``neck_margin`` face heights (forehead to
-    chin), which continues to the image sides at the height of the jaw angles (see :func:`neck_cut`), with
-    a linear ramp ``cut_ramp`` times ``size`` tall.
-
-    ``min_face_frames``: fewer frames with a face than this is an error.
-    """
-
-    size: ImageSide = 512  # side of the square head crop, px
-    start: NonNegativeInt = 0  # first frame to use
-    stop: PositiveInt | None = None  # frame to stop before; None: the end
-    stride: PositiveInt = 1  # use every N-th frame
-    max_frames: PositiveInt | None = None  # use at most this many frames
-    detect_width: Annotated[int, Field(ge=64, le=4096)] = 640
-    min_detection_confidence: Probability = 0.5
-    head_top: Growth = 0.6
-    head_bottom: Growth = 0.4
-    head_side: Growth = 0.35
-    outlier_percentile: Annotated[float, Field(ge=0, lt=50)] = 2.0
-    min_tracking_confidence: Probability = 0.5
-    matte_radius: Share = 1 / 128
-    matte_eps: Annotated[float, Field(gt=0, le=1)] = 1e-3
-    matte_low: Share = 0.2
-    matte_high: Share = 0.8
-    keep_radius: Share = 1 / 64
-    neck_margin: Growth = 0.1
-    cut_ramp: Share = 1 / 128
-    min_face_frames: PositiveInt = 10
-
-    def __post_init__(self) -> None:
-        if self.stop is not None and self.stop <= self.start:
-            raise ValueError(f"the stop frame ({self.stop}) must come after the start frame ({self.start})")
-        if self.matte_low >= self.matte_high:
-            raise ValueError(f"matte_low ({self.matte_low}) must be below matte_high ({self.matte_high})")
 
 
 # ---------------------------------------------------------------------------------------------- the crop

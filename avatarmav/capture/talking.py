@@ -21,11 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Annotated
 
 import cv2
 import numpy as np
-from pydantic import Field
 from scipy.interpolate import RBFInterpolator
 from tqdm import tqdm
 
@@ -43,29 +41,9 @@ from ..core.facemesh import (
     UPPER_OUTER_LIP,
     Landmarker,
 )
-from ..core.validation import PositiveInt, Seed, config
 from ..core.video import write_video
+from .config import TalkingConfig
 
-FaceShare = Annotated[float, Field(ge=0, le=0.5)]  # of the face's height
-Turn = Annotated[float, Field(ge=0, le=30)]  # degrees: farther, the warp of a photograph tears
-
-
-@config
-class TalkingConfig:
-    """Settings of the built-in clip. Amplitudes are in face heights (forehead to chin) or degrees."""
-
-    seed: Seed = 0  # motion seed: the same seed gives the same clip
-    seconds: Annotated[float, Field(gt=0, le=600)] = 8.0  # length, seconds (at most 10 minutes: a portrait clip)
-    fps: Annotated[float, Field(gt=0, le=120)] = 25.0
-    jaw_drop: FaceShare = 0.12  # at a fully open mouth
-    brow_lift: FaceShare = 0.06
-    smile_width: FaceShare = 0.05
-    # share of the lid gap closed at the bottom of a blink (1 would fold the warp)
-    blink_closure: Annotated[float, Field(ge=0, lt=1)] = 0.85
-    yaw_degrees: Turn = 8.0
-    pitch_degrees: Turn = 5.0
-    roll_degrees: Turn = 3.0
-    grid_step: PositiveInt = 4  # the warp is evaluated every grid_step pixels and interpolated between
 
 
 @dataclass

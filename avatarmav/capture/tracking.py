@@ -28,17 +28,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
 
 from ..core.errors import DatasetError
 from ..core.facemesh import CHIN, FOREHEAD, LEFT_SIDE, N_LANDMARKS, RIGHT_SIDE, eye_openness, gaze, mouth_openness
 from ..core.fileio import load_arrays
 from ..core.geometry import Intrinsics, axis_angle_to_matrix
-from ..core.validation import FieldOfView, NonNegativeFloat, NonNegativeInt, PositiveFloat, config
+from .config import TrackingConfig
 
 # Landmarks of mediapipe's face mesh that hardly move with expression: forehead, nose bridge and tip, temples,
 # outer face sides, outer eye corners.
@@ -47,25 +45,6 @@ STABLE_LANDMARKS = (
     109, 338, 33, 263, 133, 362, 98, 327, 93, 323,
 )
 FACE_HALF_WIDTH = 0.75  # head units from the face centre to a face side: the head then spans about [-1, 1]
-
-
-@config
-class TrackingConfig:
-    """Settings of the tracker; ``fov_degrees`` is the horizontal field of view of the square crop."""
-
-    expression_dim: Annotated[int, Field(ge=1, le=256)] = 32
-    fov_degrees: FieldOfView = 20.0  # horizontal field of view of the head crop, degrees, 1 to 90 (20: a portrait lens)
-    iterations: NonNegativeInt = 300
-    learning_rate: Annotated[float, Field(gt=0, le=1)] = 0.01
-    smoothness: NonNegativeFloat = 1.0  # scales the temporal second-difference penalties below
-    basis_regulariser: NonNegativeFloat = 10.0  # keeps the refined basis and neutral close to their PCA start
-    huber_px: PositiveFloat = 2.0  # robust loss: errors beyond this many pixels count linearly
-    # weight of mediapipe's own 3D mesh (rigidly aligned) as a target of the model's shapes, per pixel of error
-    # relative to the 2D reprojection's: it fixes what 2D landmarks leave free (depth; head pitch against the
-    # mouth's and the eyes' opening)
-    mesh_weight: NonNegativeFloat = 0.05
-    # the final decomposition: eyes, mouth and gaze first (targeted_basis), or one PCA of the face (pca_basis)
-    basis: Literal["targeted", "pca"] = "targeted"
 
 
 @dataclass

@@ -24,31 +24,32 @@ from PIL import Image
 from tqdm import tqdm
 
 from .arkit import ArkitError, ArkitTake, read_csv
+from .datasetformat import (
+    ARKIT_FILE,
+    CONTACT_SHEET_FILE,
+    DATASET_FILE,
+    DEFAULT_EVAL_FRACTION,
+    FACE_MODEL_FILE,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    FRAMES_DIR,
+    LANDMARKS_FILE,
+    OVERLAY_FILE,
+    PREPROCESS_REPORT_FILE,
+)
 from .errors import DatasetError
-from .facemesh import EYES, LOWER_OUTER_LIP, UPPER_OUTER_LIP
+from .facemesh import EYES, IRIS_CENTRES, LOWER_OUTER_LIP, UPPER_OUTER_LIP
 from .fileio import FolderKind, atomic_folder, check_tree, read_file, write_json
 from .geometry import HeadPose, Intrinsics, is_rotation
 from .resources import require_memory
 
-FORMAT_NAME = "avatarmav-tracked-dataset"
-FORMAT_VERSION = 1
-DATASET_FILE = "dataset.json"
-FRAMES_DIR = "frames"
-DEFAULT_EVAL_FRACTION = 0.15
-# Files `avatarmav preprocess` adds to a dataset (docs/preprocessing.md).
-FACE_MODEL_FILE = "face_model.npz"
-ARKIT_FILE = "arkit.csv"  # each frame's ARKit blendshapes and head angles (core/arkit.py's Live Link Face layout)
-LANDMARKS_FILE = "landmarks.npz"
-PREPROCESS_REPORT_FILE = "report.json"
-CONTACT_SHEET_FILE = "contact_sheet.png"
-OVERLAY_FILE = "overlay.mp4"
 DATASET_FOLDER = FolderKind("dataset", (
     DATASET_FILE, f"{FRAMES_DIR}/*.png", ARKIT_FILE, FACE_MODEL_FILE, LANDMARKS_FILE, PREPROCESS_REPORT_FILE,
     CONTACT_SHEET_FILE, OVERLAY_FILE,
 ))
 
 
-EYE_POINTS = tuple(upper + lower + (468 + 5 * eye,) for eye, (upper, lower) in enumerate(EYES))  # lids, iris
+EYE_POINTS = tuple(upper + lower + (IRIS_CENTRES[eye],) for eye, (upper, lower) in enumerate(EYES))  # lids, iris
 LIP_POINTS = UPPER_OUTER_LIP + LOWER_OUTER_LIP
 
 

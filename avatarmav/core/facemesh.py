@@ -52,7 +52,7 @@ def quiet_native_logs():
 # Lid pairs (upper, lower) at a quarter, half and three quarters of each eye's width, and the eye's corners.
 LID_PAIRS = tuple(tuple(zip(upper[3:6], lower[3:6])) for upper, lower in EYES)
 EYE_CORNERS = tuple((upper[0], upper[-1]) for upper, _ in EYES)
-IRIS_CENTRES = (468, 473)  # of the right and the left eye
+IRIS_CENTRES = (IRIS_START, IRIS_START + 5)  # of the right and the left eye
 INNER_LIP_PAIRS = tuple(zip(UPPER_INNER_LIP[4:7], LOWER_INNER_LIP[4:7]))
 
 

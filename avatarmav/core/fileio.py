@@ -35,13 +35,15 @@ import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, TextIO
+from typing import TYPE_CHECKING, Iterable, Iterator, TextIO
 
 import numpy as np
-import torch
 
 from .errors import AvatarMavError, OutputError
 from .resources import format_bytes, nearest_existing, require_memory
+
+if TYPE_CHECKING:
+    import torch
 
 # ---------------------------------------------------------------------------------------------- writing
 
@@ -217,6 +219,8 @@ def read_file(path: Path, error: type[AvatarMavError] = AvatarMavError, what: st
             if size > max_bytes:
                 raise error(f"{what} is larger than {format_bytes(max_bytes)}: not a file avatarmav wrote")
             if size > LARGE_READ_BYTES:
+                import torch
+
                 require_memory(size, f"reading {what}", torch.device("cpu"))
             data = file.read(max_bytes + 1)
     except OSError as exc:
@@ -275,6 +279,8 @@ def load_tensors(path: Path, device: torch.device, error: type[AvatarMavError] =
     A file that would build any other Python object when unpickled (the way a crafted file runs code) is
     refused before that object exists; so is a damaged file, a link, a pipe, or one larger than the free memory.
     """
+    import torch  # here: the command line reads this module before it knows whether its command needs torch
+
     path = Path(path)
     try:
         with open_regular(path, error) as file:

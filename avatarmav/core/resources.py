@@ -8,17 +8,20 @@ figures, before anything big is allocated or written (docs/safety.md).
 
 from __future__ import annotations
 
+# torch is imported by the functions that use it: the command line reads this module before it knows whether its
+# command needs torch (app/cli.py).
 import ctypes
 import os
 import shutil
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import TypeVar
-
-import torch
+from typing import TYPE_CHECKING, TypeVar
 
 from .errors import ConfigError, ResourceError, RunError
+
+if TYPE_CHECKING:
+    import torch
 
 DEVICES = "cpu, cuda, cuda:N or auto"
 AUTO_DEVICE = "auto"  # every stage's default: a GPU when present
@@ -28,6 +31,7 @@ OUT_OF_MEMORY = "out of memory: lower --samples, --rays or --resolution, or use 
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` (a GPU when present), ``cpu``, ``cuda`` or ``cuda:N``; ConfigError for anything else."""
+    import torch
     if name == AUTO_DEVICE:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     kind, _, index = name.partition(":")
@@ -89,6 +93,8 @@ def available_ram() -> int:
 def available_memory(device: torch.device) -> int:
     """Free bytes on ``device``: the GPU's free memory for CUDA, :func:`available_ram` otherwise."""
     if device.type == "cuda":
+        import torch
+
         return torch.cuda.mem_get_info(device)[0]
     return available_ram()
 
@@ -180,6 +186,8 @@ class CpuShare:
 
     def __init__(self, max_threads: int | None = None, interval_s: float = SHARE_INTERVAL_S,
                  busy_seconds=machine_busy_seconds):
+        import torch
+
         self.initial = torch.get_num_threads()
         self.max_threads = max(1, max_threads or self.initial)
         self.cores = usable_cores()
@@ -199,6 +207,8 @@ class CpuShare:
 
     def poll(self) -> int:
         """At a decision (every ``interval_s``), set torch's thread count. Returns the thread count in use."""
+        import torch
+
         if time.monotonic() - self.mark[0] >= self.interval_s:
             others = self.others()
             if others is not None:
@@ -210,6 +220,8 @@ class CpuShare:
 
     def restore(self) -> None:
         """Set torch's thread count back to what it was when this share was made."""
+        import torch
+
         torch.set_num_threads(self.initial)
 
 

@@ -10,6 +10,7 @@ value and the rule. What the tracked dataset holds is checked by its loader (dat
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Annotated, TypeVar
 
@@ -37,6 +38,22 @@ FieldOfView = Annotated[float, Field(ge=1, le=90)]
 ImageSide = Annotated[int, Field(ge=8, le=4096)]
 
 T = TypeVar("T")
+
+
+@dataclasses.dataclass(frozen=True)
+class Flag:
+    """A config field's command-line flag where it is not ``--field-name`` (``Annotated`` metadata, read by
+    app/options.py): ``rays_per_batch: Annotated[PositiveInt, Flag("--rays")]``."""
+
+    name: str
+
+
+@dataclasses.dataclass(frozen=True)
+class NoFlag:
+    """A config field the command line does not set (``Annotated`` metadata): set by code, or read from a file."""
+
+
+NO_FLAG = NoFlag()
 
 
 def describe(exc: ValidationError) -> str:

@@ -23,8 +23,8 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from ..avatar.render import CHUNK, render_image, require_render_memory, to_uint8
-from ..avatar.runconfig import RunConfig
+from ..avatar.config import RunConfig
+from ..avatar.render import render_image, require_render_memory, to_uint8
 from ..avatar.runfolder import (
     COMPARISON_FILE,
     EVAL_DIR,
@@ -38,8 +38,8 @@ from ..core.dataset import TrackedDataset, clip_boxes
 from ..core.errors import AvatarMavError, RunError
 from ..core.fileio import atomic_path, require_writable, write_json
 from ..core.metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
-from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
-from ..core.validation import PositiveInt, config
+from ..core.resources import resolve_device, sharing_cpu
+from .config import EvalConfig
 from .fidelity import FIELDS as FIDELITY_FIELDS
 from .fidelity import fidelity_meter, summarise
 
@@ -49,20 +49,6 @@ MAX_ZOOM = 4  # the side-by-side's crops are magnified to the image's width, at 
 # the matte's top it starts (so that the outline against the background is in it).
 HAIR_WIDTH, HAIR_HEIGHT, HAIR_ABOVE = 0.5, 0.25, 0.05
 SEPARATOR = 128  # grey of the lines between the side-by-side's rows (the images are over white)
-
-
-@config
-class EvalConfig:
-    """Settings of ``avatarmav eval``; ``None`` means "as the run was trained"."""
-
-    resolution: PositiveInt | None = None  # image width in pixels; None: the run's final training width
-    samples: PositiveInt | None = None  # samples per ray; None: the run's
-    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
-    grid_frames: PositiveInt = 4  # rows of comparison.png
-    chunk: PositiveInt = CHUNK  # rays per rendering pass
-    # the expression fidelity measures: eyes, mouth and landmarks by mediapipe's face mesh on each render and
-    # its ground truth (fidelity.py)
-    fidelity: bool = True
 
 
 # ---------------------------------------------------------------------------------------------- loading

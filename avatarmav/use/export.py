@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from pydantic import Field
 
-from ..avatar.model import AvatarField, ModelConfig
+from ..avatar.config import ModelConfig
+from ..avatar.model import AvatarField
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.runfolder import load_run_config
 from ..capture.tracking import STABLE_LANDMARKS, FaceModel
@@ -42,8 +43,9 @@ from ..core.fileio import (
     read_file,
 )
 from ..core.geometry import HeadPose, Intrinsics, is_rotation
-from ..core.resources import AUTO_DEVICE, require_memory
+from ..core.resources import require_memory
 from ..core.validation import PositiveInt, config, parse_json
+from .config import ExportConfig
 from .reenact import SIGNAL_STEP, TRANSFER_STEPS, Avatar, DrivingSequence, TransferTarget, driving_sequence
 from .semantic import LIVE_WINDOW, MIN_SPREAD, SPREAD_PERCENTILES, Calibration, ScoreMap
 
@@ -65,23 +67,6 @@ MAX_MANIFEST_BYTES = 1 << 22
 
 class ExportError(AvatarMavError):
     """An avatar cannot be exported, or an export cannot be read."""
-
-
-@config
-class ExportConfig:
-    """Settings of ``avatarmav export``."""
-
-    # bits per voxel grid value: 8 (a quarter of float32) or 16 (half, for a check of what 8 bits cost)
-    grid_bits: Literal[8, 16] = 8
-    single_file: bool = False  # one self-contained HTML file that works opened from disk, instead of a folder
-    # a tracked dataset the page plays: the run's own (its held-out frames with their poses and expressions) or
-    # another person's (its motion transferred as render --drive does)
-    drive: Path | None = None
-    # the driver's held-out frames or all of them; None: eval for the run's own dataset, all for another
-    drive_frames: Literal["eval", "all"] | None = None
-    # play the driver's head motion; None: yes for the run's own dataset, no (the mean pose) for another
-    drive_head_motion: bool | None = None
-    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
 
 
 Floats3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -204,8 +189,8 @@ class ArkitInfo:
 class Manifest:
     """``avatar.json``."""
 
-    format: Literal["avatarmav-export"]
-    version: Literal[2]
+    format: Literal[FORMAT]
+    version: Literal[VERSION]
     model: ModelConfig
     bbox_min: Floats3
     bbox_max: Floats3

@@ -26,19 +26,18 @@ import time
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Iterable, Iterator, Literal
+from typing import Iterable, Iterator
 
 import cv2
 import numpy as np
 import torch
 from PIL import Image
-from pydantic import Field
 from tqdm import tqdm
 
+from ..avatar.config import RunConfig
 from ..avatar.model import AvatarField
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.render import render_image, require_render_memory, to_uint8
-from ..avatar.runconfig import RunConfig
 from ..avatar.runfolder import load_run
 from ..capture.tracking import FaceModel, expression_signals
 from ..core.arkit import ArkitTake, read_csv, write_csv
@@ -48,8 +47,8 @@ from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
 from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix, head_rotations
 from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
-from ..core.validation import PositiveInt, config
 from ..core.video import write_video
+from .config import ArkitDriveConfig, DriveConfig, OrbitConfig, RenderConfig, ViewConfig
 from .fidelity import fidelity_meter, summarise
 from .semantic import Calibration, ScoreMap, retarget
 
@@ -63,69 +62,6 @@ SIGNAL_WEIGHT = 10.0
 SIGNAL_STEP = 1e-3  # coefficient step of the openness's finite differences
 TRANSFER_STEPS = 3  # Gauss-Newton steps from the avatar's mean expression
 TRANSFER_CHUNK = 128  # driver frames fitted together: each holds E_a stepped shapes (5 MB at 32 coefficients)
-
-
-@config
-class RenderConfig:
-    """Settings shared by every render: output size, quality, device, extra PNGs."""
-
-    resolution: PositiveInt | None = None  # image width in pixels; None: the run's final training width
-    samples: PositiveInt | None = None  # samples per ray; None: the run's
-    device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
-    png_dir: Path | None = None  # also write every frame as a PNG into this folder
-    progress: bool = True
-
-
-@config
-class DriveConfig(RenderConfig):
-    """Settings of :func:`render_driven`."""
-
-    # the driver's held-out frames or all of them; None: eval for self reenactment, all for another driver
-    frames: Literal["eval", "all"] | None = None
-    # how another person's expressions become the avatar's: their ARKit blendshapes (docs/arkit.md), the two
-    # face models (docs/rendering.md), or auto: the blendshapes where both datasets have them (they follow the
-    # eyes and the mouth more closely, docs/arkit.md "Measured"), else the face models
-    through: Literal["auto", "arkit", "face-models"] = "auto"
-    # apply the driver's head motion; None: yes for self reenactment, no (the avatar's mean pose) for another
-    head_motion: bool | None = None
-    side_by_side: bool = False  # the driver's frame on the left, resized to the render's size
-    max_frames: PositiveInt | None = None  # render only the first this many of the selected frames
-    # measure how the render's eyes and mouth follow the driver's (docs/evaluation.md, "Expression fidelity")
-    fidelity: bool = False
-
-
-@config
-class ArkitDriveConfig(RenderConfig):
-    """Settings of :func:`render_arkit`."""
-
-    head_motion: bool = True  # turn the head as the take's head angles do (relative to their mean), when it has them
-    max_frames: PositiveInt | None = None  # render only the first this many of the take's frames
-    fps: Annotated[float, Field(gt=0, le=1000)] | None = None  # the take's frame rate; None: the file's own clock
-
-
-Angle = Annotated[float, Field(ge=-180, le=180)]  # degrees: beyond a half turn the views repeat
-# an expression: 'neutral' (all coefficients zero) or a frame index of the avatar's dataset
-ExpressionName = Annotated[str, Field(pattern=r"^(neutral|[0-9]+)$")]
-
-
-@config
-class ViewConfig(RenderConfig):
-    """Settings of :func:`render_view`: one image from a free camera about the canonical origin, relative to
-    the avatar's mean pose (:func:`view_pose`)."""
-
-    yaw_degrees: Angle = 0.0  # yaw, degrees; positive shows the head's left side
-    pitch_degrees: Annotated[float, Field(ge=-90, le=90)] = 0.0  # pitch, degrees; positive looks from above
-    expression: ExpressionName = "neutral"  # 'neutral' or a frame index of the avatar's dataset
-
-
-@config
-class OrbitConfig(ViewConfig):
-    """Settings of :func:`render_orbit`: a loop of views sweeping around the head at one expression
-    (:func:`orbit_angles`)."""
-
-    yaw_degrees: Angle = 30.0  # yaw amplitude of the sweep, degrees
-    pitch_degrees: Annotated[float, Field(ge=-90, le=90)] = 10.0  # pitch amplitude of the nod, degrees
-    views: PositiveInt = 60  # frames of the loop
 
 
 # ---------------------------------------------------------------------------------------------- poses

@@ -1,7 +1,7 @@
-"""The avatar model: voxel grids, encodings, the motion-aware field and its occupancy grid (a sibling)."""
+"""The avatar model: voxel grids, encodings, the motion-aware field and its occupancy grid (a sibling). Their
+settings (ModelConfig, OccupancyConfig) are avatar/config.py's."""
 
-from .field import FAST, MOTION_KINDS, PRECISIONS, REFERENCE, AvatarField, FieldOutput, Kernels, ModelConfig
-from .occupancy import OccupancyConfig, OccupancyGrid
+from .field import FAST, REFERENCE, AvatarField, FieldOutput, Kernels
+from .occupancy import OccupancyGrid
 
-__all__ = ["FAST", "MOTION_KINDS", "PRECISIONS", "REFERENCE", "AvatarField", "FieldOutput", "Kernels", "ModelConfig",
-           "OccupancyConfig", "OccupancyGrid"]
+__all__ = ["FAST", "REFERENCE", "AvatarField", "FieldOutput", "Kernels", "OccupancyGrid"]

@@ -20,21 +20,19 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Literal, get_args
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from pydantic import Field
 
-from ...core.validation import config
+from ..config import ModelConfig, Precision, grid_vertices
 from .encoding import encoded_dim, positional_encoding, reference_encoding
 from .grids import (
     INTERPOLATIONS,
     LAYOUTS,
     Interpolation,
     Layout,
-    grid_vertices,
     in_blocks,
     inside_box,
     multi_distance_sample,
@@ -43,10 +41,6 @@ from .grids import (
     sample_grid,
 )
 
-MotionKind = Literal["concat", "sum", "mlp", "direct", "none"]
-MOTION_KINDS: tuple[str, ...] = ("concat", "sum", "mlp", "direct", "none")
-Precision = Literal["auto", "float32", "bfloat16"]
-PRECISIONS: tuple[str, ...] = ("auto", "float32", "bfloat16")
 
 
 MlpKernel = Literal["fast", "reference"]
@@ -72,7 +66,7 @@ class Kernels:
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("layout", self.layout, LAYOUTS), ("interpolation", self.interpolation,
-                                     INTERPOLATIONS), ("mlp", self.mlp, ("fast", "reference"))):
+                                     INTERPOLATIONS), ("mlp", self.mlp, get_args(MlpKernel))):
             if value not in allowed:
                 raise ValueError(f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
 
@@ -81,38 +75,6 @@ FAST = Kernels()
 REFERENCE = Kernels(layout="flat", interpolation="reference", mlp="reference")
 
 
-Width = Annotated[int, Field(ge=1, le=4096)]  # channels or MLP units
-Depth = Annotated[int, Field(ge=0, le=16)]  # hidden layers
-GridCells = Annotated[int, Field(ge=1, le=512)]  # cells per axis of a voxel grid
-
-
-@config
-class ModelConfig:
-    """Model hyper-parameters; defaults are the paper's (section 4.1). Resolutions count cells per axis."""
-
-    # concat (the paper), sum (the authors' code), or an ablation: mlp, direct, none (no decoupling)
-    motion: MotionKind = "concat"
-    expression_dim: Annotated[int, Field(ge=1, le=1024)] = 32
-    appearance_channels: Width = 4
-    appearance_resolution: GridCells = 64
-    motion_channels: Width = 2
-    motion_resolution: GridCells = 16
-    interp_levels: Annotated[int, Field(ge=1, le=8)] = 3  # K of K-distance interpolation
-    n_freqs: Annotated[int, Field(ge=0, le=16)] = 4  # positional encoding frequencies (features, view directions)
-    mlp_width: Width = 64
-    mlp_depth: Depth = 1  # hidden layers: the paper's "2-layer" MLPs are two linear layers (as the authors' code)
-    deform_mlp_width: Width = 128  # the "mlp" ablation's deformation network: "4-layer", 128 units
-    deform_mlp_depth: Depth = 3
-    sum_offset_scale: Annotated[float, Field(gt=0, le=100)] = 0.1  # "sum" scales f_d's output (the authors' code)
-    density_shift: Annotated[float, Field(ge=-100, le=100)] = -1.0  # sigma = softplus(raw + shift): thin fog at start
-    occupancy_resolution: GridCells = 64  # cells per axis of the empty-space-skipping grid (occupancy.py)
-    # the MLPs' matrix products: auto (bfloat16 on a CPU with bfloat16 instructions, AVX512-BF16 or AMX, float32
-    # elsewhere), float32 or bfloat16 (docs/model.md, "Performance notes")
-    mlp_precision: Precision = "auto"
-
-    def __post_init__(self) -> None:
-        for cells in (self.appearance_resolution, self.motion_resolution):
-            grid_vertices(cells, self.interp_levels)  # a ValueError when the levels do not divide the grid
 
 
 # Values per sample besides the features and activations: points, offsets, warped points, colour, density,

@@ -17,7 +17,7 @@ matrices; points that need no gradient). ``auto`` picks the fastest for the devi
 from __future__ import annotations
 
 import warnings
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -34,9 +34,9 @@ def inside_box(points_norm: torch.Tensor) -> torch.Tensor:
 
 
 Interpolation = Literal["auto", "reference", "slab", "sparse"]
-INTERPOLATIONS: tuple[str, ...] = ("auto", "reference", "slab", "sparse")
+INTERPOLATIONS: tuple[str, ...] = get_args(Interpolation)
 Layout = Literal["auto", "flat"]
-LAYOUTS: tuple[str, ...] = ("auto", "flat")
+LAYOUTS: tuple[str, ...] = get_args(Layout)
 
 
 def sample_grid(grid: torch.Tensor, points_norm: torch.Tensor, method: Interpolation = "auto") -> torch.Tensor:
@@ -274,14 +274,6 @@ def _level(grid: torch.Tensor, k: int) -> torch.Tensor:
     """Level ``k`` of a ``(C, Lz, Ly, Lx)`` grid: every ``2^k``-th vertex, a strided view."""
     step = 2**k
     return grid[:, ::step, ::step, ::step]
-
-
-def grid_vertices(cells: int, levels: int) -> int:
-    """Vertices per axis for a grid of ``cells`` cells that subsamples cleanly over ``levels`` levels."""
-    step = 2 ** (levels - 1)
-    if cells % step:
-        raise ValueError(f"a grid of {cells} cells cannot be subsampled {levels} times (needs a multiple of {step})")
-    return cells + 1
 
 
 def in_blocks(values: torch.Tensor, blocks: int) -> torch.Tensor:

@@ -35,43 +35,15 @@ it is given (the appearance density and the motion offsets), and it owns its upd
 
 from __future__ import annotations
 
-from typing import Annotated, Callable
+from typing import Callable
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from pydantic import Field
 
-from ...core.validation import NonNegativeInt, PositiveInt, Probability, config
+from ..config import OccupancyConfig
 
 CHUNK = 65536  # points per pass when the grid is refreshed
-
-
-@config
-class OccupancyConfig:
-    """When and how the grid is kept during training (its resolution is the model's).
-
-    ``min_opacity``: a cell whose density gives less opacity than this over one cell length is empty
-    (Instant-NGP's threshold; the thin fog left there no longer renders, and training proceeds without it).
-    """
-
-    min_opacity: Probability = 0.01
-    decay: Annotated[float, Field(gt=0, le=1)] = 0.95  # of the running maxima, per update
-    update_every: PositiveInt = 16  # training steps between updates
-    warmup: NonNegativeInt = 128  # steps before the first update (the field starts as fog; the head has formed by then)
-    expressions: PositiveInt = 4  # training expressions per update (for the offsets and the appearance MLP's input)
-    offset_resolution: Annotated[int, Field(ge=1, le=256)] = 32  # cells per axis where offsets are measured
-    # After `full_updates` updates each cell is measured in turn, every `explore_every`-th update, and at every
-    # update the `appearance` cells that could leave it before their turn: all but those inside the dense
-    # region (with every neighbour dense) far enough above the threshold to stay dense until their turn.
-    # Empty cells only need looking at now and then for density that appears there (found within
-    # `explore_every` updates).
-    full_updates: NonNegativeInt = 8
-    explore_every: PositiveInt = 4
-    # Training skips occupied cells where every training ray's transmittance was below `min_transmittance` (a
-    # decaying running maximum, `seen_decay` per update: a cell seen at transmittance 1 stays seen for 14 updates)
-    min_transmittance: Probability = 1e-4
-    seen_decay: Annotated[float, Field(ge=0, lt=1)] = 0.5
 
 
 def cell_points(resolution: int, bbox_min: torch.Tensor, bbox_max: torch.Tensor,

@@ -1,0 +1,16 @@
+"""The tracked dataset's on-disk format (docs/dataset-format.md): its name and version, its files and the split's
+default. Without torch, so that the configs which name them (capture/config.py, avatar/config.py) and the command
+line read it in an instant; the dataset itself is core/dataset.py."""
+
+FORMAT_NAME = "avatarmav-tracked-dataset"
+FORMAT_VERSION = 1
+DATASET_FILE = "dataset.json"
+FRAMES_DIR = "frames"
+DEFAULT_EVAL_FRACTION = 0.15  # share of the frames, at the end of the video, held out for evaluation
+# Files `avatarmav preprocess` adds to a dataset (docs/preprocessing.md).
+FACE_MODEL_FILE = "face_model.npz"
+ARKIT_FILE = "arkit.csv"  # each frame's ARKit blendshapes and head angles (core/arkit.py's Live Link Face layout)
+LANDMARKS_FILE = "landmarks.npz"
+PREPROCESS_REPORT_FILE = "report.json"
+CONTACT_SHEET_FILE = "contact_sheet.png"
+OVERLAY_FILE = "overlay.mp4"
