@@ -31,8 +31,8 @@ from avatarmav.core.metrics import mse, psnr
 from avatarmav.core.video import read_frames, write_y4m
 from avatarmav.use.export import load_export
 from avatarmav.use.live import LiveDriver, quaternion, rotation_of
-from avatarmav.use.reenact import TransferTarget, transfer_shapes
 from avatarmav.use.semantic import Calibration, LiveScores, ScoreMap, retarget
+from avatarmav.use.transfer import TransferTarget, transfer_shapes
 
 VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"
 needs_browser = pytest.mark.skipif(chromium() is None, reason="needs Debian's chromium (.ci/run installs it)")

@@ -23,23 +23,20 @@ from avatarmav.core.dataset import ARKIT_FILE, TrackedDataset, load_dataset
 from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, axis_angle_to_matrix, project
 from avatarmav.core.video import probe_video
-from avatarmav.use import reenact
+from avatarmav.use import transfer
 from avatarmav.use.config import ArkitDriveConfig, DriveConfig, OrbitConfig, ViewConfig
+from avatarmav.use.poses import driven_poses, mean_pose, orbit_angles, view_pose
 from avatarmav.use.reenact import (
     FACE_MODEL_FILE,
     Avatar,
     arkit_sequence,
-    driven_poses,
     driving_sequence,
-    mean_pose,
-    orbit_angles,
     render_arkit,
     render_driven,
     render_orbit,
     render_view,
-    transfer_expressions,
-    view_pose,
 )
+from avatarmav.use.transfer import transfer_expressions
 
 SIZE = 24
 EXPRESSION_DIM = 4  # only the four active coefficients of the scene (below)
@@ -249,7 +246,7 @@ def test_expression_transfer_carries_the_openness_over_where_the_bases_differ(mo
     with_signals = followed()
     # eyes and gaze (a random face's inner lips hardly move with its basis: its mouth is left out here)
     assert (with_signals[[0, 1, 3, 4]] > 0.9).all()
-    monkeypatch.setattr(reenact, "SIGNAL_WEIGHT", 0.0)  # the landmark projection alone
+    monkeypatch.setattr(transfer, "SIGNAL_WEIGHT", 0.0)  # the landmark projection alone
     assert with_signals.mean() > followed().mean() + 0.5
 
 
@@ -279,7 +276,7 @@ def test_expression_transfer_keeps_to_combinations_the_avatar_has_seen(monkeypat
         return float(np.abs(got[:, 0] - got[:, 1]).max())
 
     assert imbalance() < 0.2  # the pair moves as in the video, about (1, 1) for the driver's 2
-    monkeypatch.setattr(reenact, "TRANSFER_PRIOR", 1e-9)  # least squares alone: (2, 0), never seen together
+    monkeypatch.setattr(transfer, "TRANSFER_PRIOR", 1e-9)  # least squares alone: (2, 0), never seen together
     assert imbalance() > 1.0
 
 

@@ -16,7 +16,7 @@ from avatarmav.avatar.model.field import MLP
 from avatarmav.avatar.render import render_image
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
 from avatarmav.use.export import build_export, load_export, write_export
-from avatarmav.use.reenact import view_pose
+from avatarmav.use.poses import view_pose
 
 SIZE = 24
 MODEL = ModelConfig(motion="sum", expression_dim=4, appearance_resolution=8, motion_resolution=4,

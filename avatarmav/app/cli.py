@@ -36,8 +36,8 @@ SYNTH = ConfigOptions(SynthConfig)
 CLIP = ConfigOptions(TalkingConfig)
 PREPARE = ConfigOptions(PrepareConfig)
 # train: each field's default is its preset's (--preset), shown per preset where they differ
-TRAINING = ConfigOptions(RunConfig, alternatives=tuple((name, RunConfig.from_preset(Path("."), name)) for name in PRESETS),
-                         defaults={"preset": DEFAULT_PRESET})
+PRESET_RUNS = tuple((name, RunConfig.from_preset(Path("."), name)) for name in PRESETS)
+TRAINING = ConfigOptions(RunConfig, alternatives=PRESET_RUNS, defaults={"preset": DEFAULT_PRESET})
 DEVICE = ConfigOptions(RenderConfig, ("device",))
 EVAL = ConfigOptions(EvalConfig)
 RENDER = ConfigOptions(RenderConfig)
@@ -48,7 +48,8 @@ ORBIT = ConfigOptions(OrbitConfig, beyond=RenderConfig, title="with --orbit or -
 VIEW = ConfigOptions(ViewConfig, beyond=RenderConfig)
 RENDER_WIDTH = f"{CPU_RENDER_WIDTH} on a CPU, the training width on a GPU"
 RUN = ConfigOptions(PipelineConfig, defaults={"render_resolution": RENDER_WIDTH})
-DEMO = ConfigOptions(DemoConfig, exclude=("pipeline.drive_video",), defaults={"pipeline.render_resolution": RENDER_WIDTH})
+DEMO = ConfigOptions(DemoConfig, exclude=("pipeline.drive_video",),
+                     defaults={"pipeline.render_resolution": RENDER_WIDTH})
 BATCH = ConfigOptions(BatchConfig, defaults={"pipeline.render_resolution": RENDER_WIDTH})
 EXPORT = ConfigOptions(ExportConfig)
 VIEW_EXPORT = ConfigOptions(ExportConfig, exclude=("single_file",))
@@ -328,8 +329,8 @@ class Command:
 
 COMMANDS = (
     Command("demo", cmd_demo, "the whole tool on a built-in talking clip, no input needed (start here)",
-            "Make a talking clip of scikit-image's astronaut photograph, preprocess it, train an avatar (cpu preset: at "
-            "most 8 minutes of training on a CPU), evaluate it, render a self reenactment, a yaw sweep and the avatar "
+            "Make a talking clip of scikit-image's astronaut photograph, preprocess it, train an avatar (cpu preset: "
+            "at most 8 minutes of training on a CPU), evaluate it, render a self reenactment, a yaw sweep and the avatar "
             "driven by a second motion, and write OUT/report.html. About 5 minutes on 2 CPU cores. Run the same "
             "command again to continue after a stop (docs/pipeline.md).", (DEMO,),
             (OUT, arg("--drive", default="auto", metavar="VIDEO", help="video whose expressions drive the avatar: a "
@@ -356,7 +357,8 @@ COMMANDS = (
             "Render a small analytic head whose jaw, brows, eyes and cheeks move with the first four expression "
             "coefficients, from a fixed camera, into the tracked-dataset format (docs/dataset-format.md).", (SYNTH,),
             (arg("out", metavar="OUT", help="dataset folder to create"), DATASET_OVERWRITE)),
-    Command("preprocess", cmd_preprocess, "turn a portrait video into a tracked dataset (offline, no face-model licence)",
+    Command("preprocess", cmd_preprocess,
+            "turn a portrait video into a tracked dataset (offline, no face-model licence)",
             "Decode VIDEO, crop the head, matte it (background and body removed, white background), detect 478 face "
             "landmarks, build a person-specific face model and track head pose and 32 expression coefficients per "
             "frame. OUT gets the tracked dataset plus report.json, contact_sheet.png and overlay.mp4 for a check at a "

@@ -34,7 +34,8 @@ class PipelineConfig:
     self_frames: PositiveInt | None = None  # re-render at most this many held-out frames; None: all
     orbit_views: PositiveInt = 48  # frames of the yaw sweep
     orbit_yaw: Annotated[float, Field(ge=0, le=180)] = 20.0  # the clips turn less than 10 degrees: farther views blur
-    drive_video: Annotated[str | None, Flag("--drive")] = None  # also render the avatar driven by this video's expressions
+    # also render the avatar driven by this video's expressions
+    drive_video: Annotated[str | None, Flag("--drive")] = None
     drive_frames: PositiveInt = 75  # frames of the driving video used
     device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
 

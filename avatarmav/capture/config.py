@@ -99,7 +99,8 @@ class TrackingConfig:
     """Settings of the tracker; ``fov_degrees`` is the horizontal field of view of the square crop."""
 
     expression_dim: Annotated[int, Field(ge=1, le=256)] = 32  # expression coefficients per frame
-    fov_degrees: Annotated[FieldOfView, Flag("--fov")] = 20.0  # horizontal field of view of the head crop, degrees, 1 to 90 (20: a portrait lens)
+    # horizontal field of view of the head crop, degrees, 1 to 90 (20: a portrait lens)
+    fov_degrees: Annotated[FieldOfView, Flag("--fov")] = 20.0
     iterations: NonNegativeInt = 300  # steps of the joint refinement
     learning_rate: Annotated[float, Field(gt=0, le=1)] = 0.01  # its Adam learning rate
     smoothness: NonNegativeFloat = 1.0  # scales the temporal second-difference penalties below

@@ -58,7 +58,7 @@ class RenderConfig:
 
 @config
 class DriveConfig(RenderConfig):
-    """Settings of reenact.py's :func:`~avatarmav.use.reenact.render_driven`."""
+    """Settings of :func:`~avatarmav.use.reenact.render_driven`."""
 
     # the driver's held-out frames or all of them; None: eval for self reenactment, all for another driver
     frames: Literal["eval", "all"] | None = None
@@ -76,7 +76,7 @@ class DriveConfig(RenderConfig):
 
 @config
 class ArkitDriveConfig(RenderConfig):
-    """Settings of reenact.py's :func:`~avatarmav.use.reenact.render_arkit`."""
+    """Settings of :func:`~avatarmav.use.reenact.render_arkit`."""
 
     head_motion: bool = True  # turn the head as the take's head angles do (relative to their mean), when it has them
     max_frames: PositiveInt | None = None  # render only the first this many of the take's frames
@@ -91,8 +91,8 @@ ExpressionName = Annotated[str, Field(pattern=r"^(neutral|[0-9]+)$")]
 
 @config
 class ViewConfig(RenderConfig):
-    """Settings of reenact.py's :func:`~avatarmav.use.reenact.render_view`: one image from a free camera about the canonical origin, relative to
-    the avatar's mean pose (reenact.view_pose)."""
+    """Settings of :func:`~avatarmav.use.reenact.render_view`: one image from a free camera about the canonical
+    origin, relative to the avatar's mean pose (poses.view_pose)."""
 
     yaw_degrees: Annotated[Angle, Flag("--yaw")] = 0.0  # yaw, degrees; positive shows the head's left side
     pitch_degrees: Annotated[Pitch, Flag("--pitch")] = 0.0  # pitch, degrees; positive looks from above
@@ -101,8 +101,8 @@ class ViewConfig(RenderConfig):
 
 @config
 class OrbitConfig(ViewConfig):
-    """Settings of reenact.py's :func:`~avatarmav.use.reenact.render_orbit`: a loop of views sweeping around the head at one expression
-    (reenact.orbit_angles)."""
+    """Settings of :func:`~avatarmav.use.reenact.render_orbit`: a loop of views sweeping around the head at one
+    expression (poses.orbit_angles)."""
 
     yaw_degrees: Annotated[Angle, Flag("--yaw")] = 30.0  # yaw amplitude of the sweep, degrees
     pitch_degrees: Annotated[Pitch, Flag("--pitch")] = 10.0  # pitch amplitude of the nod, degrees

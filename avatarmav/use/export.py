@@ -46,8 +46,9 @@ from ..core.geometry import HeadPose, Intrinsics, is_rotation
 from ..core.resources import require_memory
 from ..core.validation import PositiveInt, config, parse_json
 from .config import ExportConfig
-from .reenact import SIGNAL_STEP, TRANSFER_STEPS, Avatar, DrivingSequence, TransferTarget, driving_sequence
+from .reenact import Avatar, DrivingSequence, driving_sequence
 from .semantic import LIVE_WINDOW, MIN_SPREAD, SPREAD_PERCENTILES, Calibration, ScoreMap
+from .transfer import SIGNAL_STEP, TRANSFER_STEPS, TransferTarget
 
 MANIFEST_FILE = "avatar.json"
 TENSORS_FILE = "avatar.bin"
@@ -150,7 +151,7 @@ Pairs = list[Annotated[list[Landmark], Field(min_length=2, max_length=2)]]
 class FaceInfo:
     """What live driving reads besides the tensors ``face.*`` and ``transfer.*`` (use/live.py): the face mesh's
     landmarks the alignment and the openness signals use (capture/tracking.py, core/facemesh.py) and the
-    transfer's settings (use/reenact.py)."""
+    transfer's settings (use/transfer.py)."""
 
     stable: Annotated[list[Landmark], Field(min_length=3)]
     lid_pairs: Annotated[list[Pairs], Field(min_length=2, max_length=2)]  # per eye, (upper, lower) lid points

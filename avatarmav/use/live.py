@@ -12,10 +12,10 @@ the camera image (core/facemesh.py's convention):
    face model's neutral, its mean pose) is here the running mean over the frames seen since the start or the
    last :meth:`LiveDriver.reset`: the shape's mean, the mean rotation (the quaternions' principal direction),
    the mean image position and size of the head.
-3. **Projection onto the avatar's face model and clipping**: :func:`~avatarmav.use.reenact.transfer_shapes`, the
-   function ``render --drive`` uses, with the :class:`~avatarmav.use.reenact.TransferTarget` the export carries.
+3. **Projection onto the avatar's face model and clipping**: :func:`~avatarmav.use.transfer.transfer_shapes`, the
+   function ``render --drive`` uses, with the :class:`~avatarmav.use.transfer.TransferTarget` the export carries.
 4. **Head motion**: the driver's rotation relative to its mean, applied in camera space on top of the avatar's
-   mean pose (as :func:`~avatarmav.use.reenact.driven_poses`); its image motion, in face units, moves the
+   mean pose (as :func:`~avatarmav.use.poses.driven_poses`); its image motion, in face units, moves the
    avatar by as many head units, and its apparent size changes the avatar's depth.
 """
 
@@ -28,7 +28,7 @@ import torch
 
 from ..capture.tracking import STABLE_LANDMARKS, umeyama
 from ..core.geometry import HeadPose
-from .reenact import TransferTarget, transfer_shapes
+from .transfer import TransferTarget, transfer_shapes
 
 
 @dataclass

@@ -5,15 +5,15 @@ Driving (``render_driven``):
 - **Self reenactment**: the driver is the run's own dataset. Its frames (by default the held-out ones) are
   rendered with their own poses and expressions, the frames an evaluation compares with the ground truth.
 - **Another sequence**: expressions are transferred through the two face models when both datasets have a
-  ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`transfer_shapes`, or through
+  ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`~avatarmav.use.transfer.transfer_shapes`, or through
   ARKit's blendshapes (``arkit.csv``, :mod:`~avatarmav.use.semantic`), as :class:`DriveConfig`'s ``through``
   says. When neither is there (synthetic datasets), the coefficients are passed through unchanged, which needs equal
   expression dims: every synthetic dataset shares the same expression semantics (theta_0 jaw, theta_1 brows,
   theta_2 blink, theta_3 cheeks). The head stays at the avatar's mean pose unless ``head_motion``, which
-  applies the driver's motion relative to its own mean pose (:func:`driven_poses`).
+  applies the driver's motion relative to its own mean pose (:func:`~avatarmav.use.poses.driven_poses`).
 
 Novel views (``render_view``, ``render_orbit``): the head turns about its canonical origin, starting from the
-avatar's mean pose; equivalently the camera orbits that origin (:func:`view_pose` for the sign convention).
+avatar's mean pose; equivalently the camera orbits that origin (:func:`~avatarmav.use.poses.view_pose` for the sign convention).
 
 Frames are rendered with the avatar dataset's camera scaled to the output resolution, at the run's final
 training resolution unless told otherwise (never above the dataset's own), with the run's samples per ray.
@@ -21,7 +21,6 @@ training resolution unless told otherwise (never above the dataset's own), with 
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -39,235 +38,19 @@ from ..avatar.model import AvatarField
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.render import render_image, require_render_memory, to_uint8
 from ..avatar.runfolder import load_run
-from ..capture.tracking import FaceModel, expression_signals
 from ..core.arkit import ArkitTake, read_csv, write_csv
 from ..core.dataset import (FACE_MODEL_FILE, TrackedDataset, load_arkit, load_dataset, missing_arkit,
                             require_arkit)
 from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
-from ..core.geometry import HeadPose, Intrinsics, axis_angle_to_matrix, head_rotations
+from ..core.geometry import HeadPose, Intrinsics, head_rotations
 from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
 from ..core.video import write_video
 from .config import ArkitDriveConfig, DriveConfig, OrbitConfig, RenderConfig, ViewConfig
 from .fidelity import fidelity_meter, summarise
+from .poses import dataset_mean_pose, driven_poses, mean_rotation, orbit_angles, relative_rotations, view_pose
 from .semantic import Calibration, ScoreMap, retarget
-
-# Weight of the prior that keeps a transferred expression among the avatar's own (transfer_shapes),
-# relative to the mean squared norm of the avatar's basis vectors.
-TRANSFER_PRIOR = 0.1
-COVARIANCE_FLOOR = 1e-2  # of the mean variance, added to the own coefficients' covariance (components never seen)
-# How much more a unit of eye or mouth openness or gaze weighs than the landmark motion a unit coefficient makes
-# (transfer_shapes): the openness is what a viewer compares, the rest of the face's motion follows it.
-SIGNAL_WEIGHT = 10.0
-SIGNAL_STEP = 1e-3  # coefficient step of the openness's finite differences
-TRANSFER_STEPS = 3  # Gauss-Newton steps from the avatar's mean expression
-TRANSFER_CHUNK = 128  # driver frames fitted together: each holds E_a stepped shapes (5 MB at 32 coefficients)
-
-
-# ---------------------------------------------------------------------------------------------- poses
-
-
-def mean_pose(rotations: torch.Tensor, translations: torch.Tensor, scales: torch.Tensor) -> HeadPose:
-    """The average of ``(N, 3, 3)`` rotations, ``(N, 3)`` translations and ``(N,)`` scales.
-
-    The mean rotation is :func:`mean_rotation`.
-    """
-    return HeadPose(mean_rotation(rotations), translations.mean(0), float(scales.mean()))
-
-
-def mean_rotation(rotations: torch.Tensor) -> torch.Tensor:
-    """The ``(3, 3)`` rotation nearest (Frobenius norm) to the mean of ``(N, 3, 3)`` rotations: its SVD
-    projection."""
-    u, _, vh = torch.linalg.svd(rotations.double().mean(0))
-    fix = torch.ones(3, dtype=torch.float64)
-    fix[2] = torch.linalg.det(u @ vh).sign()  # a reflection would have determinant -1
-    return (u * fix @ vh).float()
-
-
-def dataset_mean_pose(dataset: TrackedDataset, indices: list[int]) -> HeadPose:
-    return mean_pose(dataset.rotations[indices], dataset.translations[indices], dataset.scales[indices])
-
-
-def driven_poses(avatar_mean: HeadPose, driver: TrackedDataset, indices: list[int]) -> list[HeadPose]:
-    """The driver's head motion relative to its mean pose, applied on top of the avatar's mean pose.
-
-    The relative rotation ``R_rel = R_i R_mean^T`` acts in camera space, so the avatar's head turns the same
-    way on screen as the driver's; translation offsets are scaled by the ratio of the mean depths (the same
-    apparent motion at another distance) and scales by the driver's relative scale.
-    """
-    drv = dataset_mean_pose(driver, list(range(driver.num_frames)))
-    depth_ratio = float(avatar_mean.translation[2] / drv.translation[2])
-    rotations = relative_rotations(avatar_mean, driver.rotations[indices], drv.rotation)
-    return [
-        HeadPose(
-            rotation,
-            avatar_mean.translation + (driver.translations[i] - drv.translation) * depth_ratio,
-            avatar_mean.scale * float(driver.scales[i]) / drv.scale,
-        )
-        for i, rotation in zip(indices, rotations)
-    ]
-
-
-def relative_rotations(avatar_mean: HeadPose, rotations: torch.Tensor, driver_mean: torch.Tensor) -> torch.Tensor:
-    """``(N, 3, 3)`` driver rotations turned relative to the driver's mean rotation ``(3, 3)`` and applied on
-    the avatar's mean: ``R_i R_mean^T R_avatar`` (:func:`driven_poses`)."""
-    return rotations @ (driver_mean.T @ avatar_mean.rotation)
-
-
-def view_pose(mean: HeadPose, yaw_degrees: float, pitch_degrees: float) -> HeadPose:
-    """The pose seen by a camera orbiting the canonical origin, relative to ``mean``.
-
-    The orbit is about the head's own axes: yaw about canonical ``y`` (up), pitch about canonical ``x``.
-    Positive yaw moves the camera towards the head's left (canonical ``+x``), so the head's left side comes
-    into view and the nose moves towards the image's left; positive pitch moves the camera up, so the head is
-    seen from above and the nose moves down in the image. Yaw 0, pitch 0 is ``mean`` itself.
-    Moving the camera by ``Q = R_y(yaw) R_x(-pitch)`` (canonical space) is turning the head by ``Q^T``.
-    """
-    yaw, pitch = math.radians(yaw_degrees), math.radians(pitch_degrees)
-    camera_orbit = axis_angle_to_matrix(torch.tensor([0.0, yaw, 0.0])) @ axis_angle_to_matrix(
-        torch.tensor([-pitch, 0.0, 0.0])
-    )
-    rotation = mean.rotation @ camera_orbit.to(mean.rotation).T
-    return HeadPose(rotation, mean.translation, mean.scale)
-
-
-def orbit_angles(frames: int, yaw_degrees: float, pitch_degrees: float) -> list[tuple[float, float]]:
-    """``(yaw, pitch)`` per frame of a seamless loop that starts at the mean pose: yaw sweeps 0 -> +yaw ->
-    -yaw -> 0 once, pitch nods twice as fast with its own (smaller) amplitude."""
-    phases = [2 * math.pi * i / frames for i in range(frames)]
-    return [(yaw_degrees * math.sin(p), pitch_degrees * math.sin(2 * p)) for p in phases]
-
-
-# ---------------------------------------------------------------------------------------------- expressions
-
-
-def _face_size(neutral: np.ndarray) -> float:
-    """RMS distance of the ``(478, 3)`` neutral landmarks from their centroid."""
-    return float(np.sqrt(np.square(neutral - neutral.mean(0)).sum(-1).mean()))
-
-
-@dataclass
-class TransferTarget:
-    """The avatar's side of an expression transfer (:func:`transfer_shapes`), worked out once per avatar: its
-    face model; the prior's mean ``(E,)`` and weight ``(E, E)``; the weight of the openness signals; the
-    signals ``(5,)`` of its neutral and the range of its own video's signals ``(5,)`` and coefficients ``(E,)``.
-    What an export carries for live driving in the page (docs/export-format.md)."""
-
-    model: FaceModel
-    mean: np.ndarray
-    prior: np.ndarray
-    signal_weight: float
-    neutral_signals: np.ndarray
-    signal_low: np.ndarray
-    signal_high: np.ndarray
-    low: np.ndarray
-    high: np.ndarray
-
-    @cached_property
-    def basis(self) -> np.ndarray:
-        """The face model's basis, ``(E, 478 * 3)`` float64: every frame's fit reads it."""
-        return _flat_basis(self.model)
-
-    @cached_property
-    def gram(self) -> np.ndarray:
-        """``(E, E)`` Gram matrix of :attr:`basis`, worked out once, not per frame."""
-        return self.basis @ self.basis.T
-
-    @staticmethod
-    def of(avatar: FaceModel, own: np.ndarray) -> "TransferTarget":
-        """The target of an avatar whose own coefficients over its video are ``own`` ``(T, E)``."""
-        basis = _flat_basis(avatar)
-        gram = basis @ basis.T
-        neutral_signals, jac = _signals_and_jacobian(avatar, np.zeros((1, len(basis))))  # at the neutral
-        own_signals = expression_signals(avatar.shape(own.astype(np.float64)))
-        mean, precision = _own_distribution(own)
-        return TransferTarget(
-            model=avatar, mean=mean, prior=TRANSFER_PRIOR * max(np.trace(gram) / len(gram), 1e-12) * precision,
-            signal_weight=SIGNAL_WEIGHT * np.trace(gram) / max(float(np.square(jac).sum()), 1e-12),
-            neutral_signals=neutral_signals[0], signal_low=own_signals.min(0), signal_high=own_signals.max(0),
-            low=own.min(0).astype(np.float64), high=own.max(0).astype(np.float64),
-        )
-
-
-def _flat_basis(model: FaceModel) -> np.ndarray:
-    return model.basis.reshape(model.basis.shape[0], -1).astype(np.float64)  # (E, 478 * 3)
-
-
-def transfer_expressions(driver: FaceModel, avatar: FaceModel, expressions: np.ndarray,
-                         own: np.ndarray) -> np.ndarray:
-    """Map ``(N, E_d)`` coefficients of the driver's face model to ``(N, E_a)`` of the avatar's, whose own
-    coefficients over its video are ``own`` ``(T, E_a)``: :func:`transfer_shapes` of the driver model's shapes."""
-    return transfer_shapes(TransferTarget.of(avatar, own), driver.neutral, driver.shape(expressions.astype(np.float64)))
-
-
-def transfer_shapes(target: TransferTarget, driver_neutral: np.ndarray, driver_shapes: np.ndarray) -> np.ndarray:
-    """The avatar's ``(N, E_a)`` coefficients for ``(N, 478, 3)`` canonical landmark shapes of a driver whose
-    neutral shape is ``driver_neutral`` ``(478, 3)``.
-
-    One least-squares fit of three terms. (1) Each frame's landmark deformation from the driver's neutral,
-    ``d = shape - driver_neutral``, scaled by the ratio of the face sizes (about 1: both are in head units
-    normalised by the face width): ``||B^T theta_a - d||^2`` with the avatar's basis ``B`` ``(E_a, 478 * 3)``.
-    (2) The eyes' and the mouth's openness and the gaze
-    (:func:`~avatarmav.capture.tracking.expression_signals`, ratios that compare across faces): the driver's change
-    from its neutral is added to the avatar's neutral's, kept within the range the avatar's own video shows,
-    and matched with the weight :data:`SIGNAL_WEIGHT` (relative to the landmark motion of a unit coefficient,
-    at the avatar's neutral), by :data:`TRANSFER_STEPS` Gauss-Newton steps (:func:`_fit_frames`).
-    (3) A Gaussian prior from the avatar's own coefficients, ``TRANSFER_PRIOR`` times the mean squared norm of
-    the basis vectors times the squared Mahalanobis distance to their mean: the avatar renders well only the
-    combinations of coefficients its video showed (a least-squares fit alone gave combinations 3x farther out
-    than any training frame, and blurred, squinting renders), and a component the video never moved stays at
-    its mean. Each coefficient is then clipped to the range of the avatar's own: further out is far from
-    anything the avatar was trained on.
-    """
-    driver_neutral = driver_neutral.astype(np.float64)
-    shapes = driver_shapes.astype(np.float64)
-    scale = _face_size(target.model.neutral) / _face_size(driver_neutral)
-    deform = (scale * (shapes - driver_neutral)).reshape(len(shapes), -1)
-    driven = expression_signals(shapes) - expression_signals(driver_neutral[None])[0]
-    wanted = np.clip(target.neutral_signals + driven, target.signal_low, target.signal_high)  # (N, 5)
-    theta = np.concatenate([
-        _fit_frames(target, deform[part], wanted[part])
-        for part in np.array_split(np.arange(len(shapes)), max(1, -(-len(shapes) // TRANSFER_CHUNK)))
-    ])
-    return np.clip(theta, target.low, target.high)
-
-
-def _own_distribution(own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean ``(E,)`` and inverse covariance ``(E, E)`` of ``(T, E)`` coefficients, the covariance floored by
-    :data:`COVARIANCE_FLOOR` (a short video has fewer frames than coefficients)."""
-    own = own.astype(np.float64)
-    cov = np.cov(own.T, bias=True).reshape(own.shape[1], own.shape[1])
-    floor = COVARIANCE_FLOOR * max(float(np.trace(cov)) / len(cov), 1e-12)
-    return own.mean(0), np.linalg.inv(cov + floor * np.eye(len(cov)))
-
-
-def _fit_frames(target: TransferTarget, deform: np.ndarray, wanted: np.ndarray) -> np.ndarray:
-    """Gauss-Newton steps of :func:`transfer_shapes`' fit for ``(N, 478 * 3)`` deformations and ``(N, 5)``
-    wanted signals: the openness is a ratio, linear only near a shape."""
-    basis, gram = target.basis, target.gram
-    theta = np.tile(target.mean, (len(deform), 1))
-    for _ in range(TRANSFER_STEPS):
-        signals, jac = _signals_and_jacobian(target.model, theta)  # (N, 5), (N, E_a, 5)
-        normal = gram + target.prior + target.signal_weight * jac @ jac.transpose(0, 2, 1)
-        rhs = (deform - theta @ basis) @ basis.T + target.signal_weight * np.einsum("nes,ns->ne", jac, wanted - signals)
-        step = rhs - (theta - target.mean) @ target.prior
-        theta = theta + np.linalg.solve(normal, step[..., None])[..., 0]
-    return theta
-
-
-def _signals_and_jacobian(model: FaceModel, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`~avatarmav.capture.tracking.expression_signals` of ``model.shape(theta)`` for ``(N, E)`` coefficients,
-    ``(N, S)``, and their derivatives by each coefficient, ``(N, E, S)`` (forward differences)."""
-    shapes = model.shape(theta)  # (N, 478, 3)
-    signals = expression_signals(shapes)
-    stepped = shapes[:, None] + SIGNAL_STEP * model.basis.astype(np.float64)[None]  # (N, E, 478, 3)
-    moved = expression_signals(stepped.reshape(-1, *shapes.shape[1:])).reshape(*stepped.shape[:2], -1)
-    return signals, (moved - signals[:, None]) / SIGNAL_STEP
-
-
-def _face_model(dataset_dir: Path) -> FaceModel | None:
-    path = Path(dataset_dir) / FACE_MODEL_FILE
-    return FaceModel.load(path) if path.exists() else None
+from .transfer import TransferTarget, dataset_face_model, transfer_shapes
 
 
 # ---------------------------------------------------------------------------------------------- the avatar
@@ -334,7 +117,7 @@ class Avatar:
     def transfer_target(self) -> TransferTarget | None:
         """What transferring another person's expressions onto this avatar needs (:class:`TransferTarget`),
         or None when its dataset has no face model (a synthetic one)."""
-        model = _face_model(self.dataset_dir)
+        model = dataset_face_model(self.dataset_dir)
         if model is None:
             return None
         if model.basis.shape[0] != self.dataset.expression_dim:
@@ -429,7 +212,7 @@ def driving_expressions(avatar: Avatar, driver: TrackedDataset, driver_dir: Path
         driver_take = load_arkit(driver_dir, driver)
         if driver_take is not None:
             return avatar.drive_by_scores(driver_take.scores), "arkit"
-    drv_model, target = _face_model(driver_dir), avatar.transfer_target()
+    drv_model, target = dataset_face_model(driver_dir), avatar.transfer_target()
     if drv_model is not None and target is not None:
         shapes = drv_model.shape(driver.expressions.numpy().astype(np.float64))
         return torch.from_numpy(transfer_shapes(target, drv_model.neutral, shapes)).float(), "face models"
