@@ -8,10 +8,11 @@ import pytest
 import torch
 
 from avatarmav.avatar.config import ModelConfig, RunConfig, SynthConfig, TrainConfig
+from avatarmav.avatar.optim import CLEAN_MOMENTS_EVERY, zero_vanishing_moments
 from avatarmav.avatar.render import render_rays
 from avatarmav.avatar.runfolder import CHECKPOINT_FILE, METRICS_FILE, load_avatar
 from avatarmav.avatar.synth import write_synthetic_dataset
-from avatarmav.avatar.train import CLEAN_MOMENTS_EVERY, Trainer, zero_vanishing_moments
+from avatarmav.avatar.train import Trainer
 
 # Stated threshold: 150 iterations of 256 rays on a 32 px synthetic head reach at least 20 dB held-out PSNR
 # (measured: about 23 dB; the untrained fog scores about 12 dB).

@@ -120,12 +120,12 @@ class TrainConfig:
     # (first step, image width) pairs: 256 px, then 512 px from step 6000
     resolution_schedule: tuple[tuple[NonNegativeInt, TrainWidth], ...] = ((0, 256), (6000, 512))
     log_every: PositiveInt = 10  # iterations between lines of metrics.jsonl
-    eval_every: PositiveInt = 1000  # held-out PSNR, estimated (train.HeldOutMonitor)
+    eval_every: PositiveInt = 1000  # held-out PSNR, estimated (monitor.HeldOutMonitor)
     eval_frames: PositiveInt = 8  # held-out frames it is estimated on, spread over all of them
     eval_pixels: PositiveInt | None = 4096  # pixels of each, drawn once; None: whole frames
-    # of each batch's rays drawn in the dataset's focus boxes, the eyes and the mouth (train.RaySampler)
+    # of each batch's rays drawn in the dataset's focus boxes, the eyes and the mouth (sampler.RaySampler)
     focus_share: Fraction = 0.25
-    # frames drawn with weight 1 + rare_frames * |theta|^2 / mean |theta|^2 (train.RaySampler): the rare
+    # frames drawn with weight 1 + rare_frames * |theta|^2 / mean |theta|^2 (sampler.RaySampler): the rare
     # expressions (a blink, a wide-open mouth) more often; 0: every training frame equally often
     rare_frames: NonNegativeFloat = 0.0
     preview_every: PositiveInt = 1000  # iterations between preview images (previews/)

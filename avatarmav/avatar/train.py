@@ -1,7 +1,9 @@
 """Training an avatar on a tracked dataset (paper section 3.2 and 4.1), resumable and crash-safe.
 
 What it trains from is a :class:`~avatarmav.avatar.config.RunConfig`; what it writes (config, checkpoints, metrics,
-previews) goes into a run folder through runfolder.py, which also reads it back, checked, for a resume.
+previews) goes into a run folder through runfolder.py, which also reads it back, checked, for a resume. The loop's
+parts are modules of their own: the rays (sampler.py), the held-out estimate (monitor.py), the optimiser
+(optim.py) and what a training costs (costs.py).
 """
 
 from __future__ import annotations
@@ -12,23 +14,21 @@ import uuid
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
-from PIL import Image
 from tqdm import tqdm
 
 from ..core.dataset import TrackedDataset, load_dataset
-from ..core.errors import DatasetError, RunError
-from ..core.fileio import atomic_path, check_output_folder, one_line
-from ..core.geometry import pixel_grid
-from ..core.metrics import mse, psnr, spread
+from ..core.errors import RunError
+from ..core.fileio import check_output_folder, one_line
+from ..core.metrics import psnr
 from ..core.resources import CpuShare, require_memory, require_space
-from .config import RunConfig, TrainConfig
+from .config import RunConfig
+from .costs import MAX_RAYS_PER_PIXEL, ray_chunk, training_disk, training_memory
 from .model import AvatarField
-from .model.field import sample_bytes, state_bytes
-from .model.occupancy import CHUNK as REFRESH_CHUNK
-from .model.occupancy import OccupancyGrid, grid_bytes
-from .render import Rays, frame_rays, render_pixels, render_rays, to_uint8
+from .model.occupancy import OccupancyGrid
+from .monitor import HeldOutMonitor
+from .optim import CLEAN_MOMENTS_EVERY, build_optimizer, zero_vanishing_moments
+from .render import render_rays
 from .runfolder import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -46,85 +46,7 @@ from .runfolder import (
     save_checkpoint,
     write_run_config,
 )
-
-
-def build_optimizer(model: AvatarField, cfg: TrainConfig):
-    # The fused kernel: one pass per parameter tensor (docs/model.md, "Performance notes"); CPUs and GPUs only.
-    fused = model.bbox_min.device.type in ("cpu", "cuda") or None
-    optimizer = torch.optim.Adam(
-        [{"params": model.grid_parameters(), "lr": cfg.lr_grid}, {"params": model.mlp_parameters(), "lr": cfg.lr_mlp}],
-        fused=fused,
-    )
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=cfg.lr_factor)
-    return optimizer, scheduler
-
-
-# Adam moments smaller than this are zeroed every CLEAN_MOMENTS_EVERY steps (see zero_vanishing_moments).
-VANISHING_MOMENT = 1e-30
-CLEAN_MOMENTS_EVERY = 64
-
-
-def zero_vanishing_moments(optimizer: torch.optim.Optimizer) -> None:
-    """Set Adam's moments below :data:`VANISHING_MOMENT` in magnitude to zero.
-
-    The first moments of grid vertices that no longer get gradients decay by beta_1 = 0.9 per step into
-    denormal floats (below 1.2e-38), which x86 CPUs compute many times slower: after 3000 cpu-preset steps 29 %
-    of the optimizer's moments were denormal (docs/model.md, "Performance notes"). A moment of 1e-30 or more
-    takes 180 steps to get there, so zeroing the smaller ones every 64 steps keeps them out. It changes no
-    update that matters: a parameter moves by lr * m / (sqrt(v) + 1e-8), under lr * 1e-21 for such m, and a
-    v below 1e-30 is under the 1e-8 in the denominator.
-    """
-    for state in optimizer.state.values():
-        for moment in (state["exp_avg"], state["exp_avg_sq"]):
-            moment.masked_fill_(moment.abs() < VANISHING_MOMENT, 0.0)
-
-
-# ---------------------------------------------------------------------------------------------- costs
-
-CPU_RAY_CHUNK = 1024
-RAY_BYTES = 96  # a drawn pixel's ray: index, origin, direction, near, far, hit flag, target colour
-DRAW_FACTOR = 8  # the most pixels drawn per ray wanted (Trainer._rays_crossing_box)
-# A batch draws its rays from one frame, with replacement: more than this many per pixel only repeat pixels (the
-# paper's 4096 rays are 1/16 of a 256 px frame's pixels).
-MAX_RAYS_PER_PIXEL = 16
-# Upper bounds on the files of a run: the checkpoint holds each parameter and Adam's two moments (float32),
-# written beside the last one before it replaces it; a preview is at most a raw RGB image; a metrics line.
-CHECKPOINT_BYTES_PER_PARAMETER = 2 * 3 * 4
-METRICS_LINE_BYTES = 300
-
-
-def ray_chunk(cfg: TrainConfig, device: torch.device) -> int:
-    """Rays per forward/backward pass: ``cfg.ray_chunk``, else 1024 on a CPU and the whole batch on a GPU."""
-    if cfg.ray_chunk is not None:
-        return cfg.ray_chunk
-    return CPU_RAY_CHUNK if device.type == "cpu" else cfg.rays_per_batch
-
-
-def training_memory(config: RunConfig, dataset: TrackedDataset, device: torch.device) -> tuple[int, int]:
-    """Bytes training needs besides the loaded dataset: ``(on the device, in RAM)``. On the device: a pass of
-    ray samples (:func:`~avatarmav.avatar.model.field.sample_bytes`, with nothing skipped, as in the first steps) or
-    an occupancy refresh, the parameters with their gradients and Adam's moments, the grid buffers and a
-    batch's rays; in RAM: the dataset's frames resized to the training widths."""
-    cfg = config.train
-    per_sample = sample_bytes(config.model)
-    samples = min(ray_chunk(cfg, device), cfg.rays_per_batch) * cfg.samples_per_ray * per_sample
-    refresh = REFRESH_CHUNK * per_sample if cfg.occupancy is not None else 0
-    parameters, buffers = state_bytes(config.model)
-    buffers += grid_bytes(config.model.occupancy_resolution)
-    on_device = max(samples, refresh) + 16 * parameters + buffers + DRAW_FACTOR * cfg.rays_per_batch * RAY_BYTES
-    native = dataset.resolution
-    resized = sum(dataset.num_frames * dataset.intrinsics_at(w).height * w * 4 for w in cfg.widths(native)
-                  if w != native)
-    return on_device, resized
-
-
-def training_disk(config: RunConfig, dataset: TrackedDataset) -> int:
-    """Bytes the run folder grows to (upper bound): checkpoints, previews, metrics."""
-    cfg = config.train
-    width = max(cfg.widths(dataset.resolution))
-    previews = (cfg.iterations // cfg.preview_every + 1) * 2 * width * dataset.intrinsics_at(width).height * 3
-    metrics = (cfg.iterations // cfg.log_every + 1) * METRICS_LINE_BYTES
-    return CHECKPOINT_BYTES_PER_PARAMETER * state_bytes(config.model)[0] + previews + metrics
+from .sampler import PixelGrids, RaySampler
 
 
 class TrainingDiverged(RunError):
@@ -133,163 +55,7 @@ class TrainingDiverged(RunError):
 
 # ---------------------------------------------------------------------------------------------- the parts
 # What a step needs besides the optimisation (as gsplat's strategies: small objects the loop uses): where the rays
-# come from, the held-out estimate and previews, when to checkpoint.
-
-
-class PixelGrids:
-    """``(H * W, 2)`` pixel-centre coordinates of the dataset's frames at each width, made once per width."""
-
-    def __init__(self, dataset: TrackedDataset, device: torch.device):
-        self.dataset, self.device, self._grids = dataset, device, {}
-
-    def __call__(self, width: int) -> torch.Tensor:
-        if width not in self._grids:
-            intr = self.dataset.intrinsics_at(width)
-            self._grids[width] = pixel_grid(intr.height, intr.width, self.device)
-        return self._grids[width]
-
-
-class RaySampler:
-    """Where a step's rays come from (docs/training.md, "Where the rays go"): one training frame, drawn uniformly
-    or its rare expressions more often, a share ``focus_share`` of the rays in the frame's eyes and mouth and the
-    rest uniform among the pixels whose ray crosses the canonical box. It draws from the run's one random stream,
-    ``generator`` (saved in the checkpoint), so a resumed run draws what the uninterrupted one would."""
-
-    def __init__(self, dataset: TrackedDataset, bbox_min: torch.Tensor, bbox_max: torch.Tensor, pixels: PixelGrids,
-                 generator: torch.Generator, source: str):
-        self.dataset, self.bbox_min, self.bbox_max, self.source = dataset, bbox_min, bbox_max, source
-        self.pixels, self.generator, self.device = pixels, generator, bbox_min.device
-        self._weights: torch.Tensor | None = None  # of the training frames, when rare_frames > 0
-
-    def sample(self, width: int, cfg: TrainConfig) -> tuple[Rays, torch.Tensor, torch.Tensor]:
-        """One training frame's ``rays_per_batch`` rays (only rays that cross the canonical box), their ``(R, 4)``
-        targets (colour over white and the matte's alpha, in [0, 1]) and the frame's ``(E,)`` expression, at
-        ``width``. ``cfg`` is read at each call: a benchmark changes the rays per batch between steps."""
-        ds, train = self.dataset, self.dataset.train_indices
-        if cfg.rare_frames > 0:
-            frame = train[int(torch.multinomial(self.frame_weights(cfg.rare_frames), 1, generator=self.generator))]
-        else:
-            frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
-        intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self.pixels(width)
-        focus_idx, focus_rays = self.focus_rays(frame, intr, pose, round(cfg.focus_share * cfg.rays_per_batch))
-        idx, rays = self.rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
-        if len(focus_idx):
-            idx, rays = torch.cat([idx, focus_idx]), rays + focus_rays
-        image = ds.images_at(width)[frame].view(-1, 4)
-        target = image[idx.cpu()].to(self.device).float() / 255.0
-        return rays, target, ds.expressions[frame].to(self.device)
-
-    def frame_weights(self, rare_frames: float) -> torch.Tensor:
-        """``(T,)`` sampling weights of the training frames: ``1 + rare_frames * |theta|^2 / mean |theta|^2``.
-
-        Coefficients are centred on the video's mean face, so a frame's squared norm says how far its
-        expression is from the usual one: a blink (eye coefficients near -4) is 4 % of a clip's frames and
-        otherwise gets 4 % of the steps.
-        """
-        if self._weights is None:
-            norms = self.dataset.expressions[self.dataset.train_indices].square().sum(-1)
-            self._weights = 1.0 + rare_frames * norms / norms.mean().clamp_min(1e-12)
-        return self._weights
-
-    def focus_rays(self, frame: int, intr, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
-        """Up to ``count`` pixel indices drawn uniformly in one of the frame's focus boxes (eyes, mouth; chosen
-        uniformly), and their rays; those that miss the canonical box are dropped. None without boxes.
-
-        A blink or a lip's edge is a few hundred pixels of a frame: drawn uniformly, a batch holds a handful of
-        them, and the loss hardly sees an eye close (docs/training.md, "Where the rays go").
-        """
-        boxes = self.dataset.focus_boxes
-        if boxes is None or count == 0:
-            return torch.zeros(0, dtype=torch.long, device=self.device), None
-        width = intr.width
-        box = (boxes[frame] * (width / self.dataset.resolution))[
-            torch.randint(len(boxes[frame]), (count,), generator=self.generator)]
-        u = box[:, 0] + torch.rand(count, generator=self.generator) * (box[:, 2] - box[:, 0])
-        v = box[:, 1] + torch.rand(count, generator=self.generator) * (box[:, 3] - box[:, 1])
-        cols, rows = u.floor().clamp(0, intr.width - 1).long(), v.floor().clamp(0, intr.height - 1).long()
-        draw = (rows * intr.width + cols).to(self.device)
-        rays, hit = frame_rays(intr, pose, self.pixels(width)[draw], self.bbox_min, self.bbox_max)
-        kept = hit.nonzero().squeeze(-1)
-        return draw[kept], rays[kept]
-
-    def rays_crossing_box(self, intr, pose, pixels: torch.Tensor, count: int) -> tuple[torch.Tensor, Rays]:
-        """``(count,)`` indices into ``(P, 2)`` pixels, drawn uniformly (with replacement) among those whose
-        ray crosses the canonical box, and their rays.
-
-        Pixels are drawn over the whole image and those that miss dropped, which is uniform over the hits as
-        well: a few thousand rays are cast instead of the whole frame (a portrait's box covers most of it).
-        A draw of 2, 4, then 8x ``count`` pixels is kept once it holds ``count`` hits; a frame where fewer
-        rays hit is cast whole.
-        """
-        bbox_min, bbox_max = self.bbox_min, self.bbox_max
-        for factor in (2, 4, 8):
-            draw = torch.randint(len(pixels), (factor * count,), generator=self.generator).to(self.device)
-            rays, hit = frame_rays(intr, pose, pixels[draw], bbox_min, bbox_max)
-            kept = hit.nonzero().squeeze(-1)[:count]
-            if len(kept) == count:
-                return draw[kept], rays[kept]
-        rays, hit = frame_rays(intr, pose, pixels, bbox_min, bbox_max)
-        hit_idx = hit.nonzero().squeeze(-1)
-        if hit_idx.numel() == 0:
-            raise DatasetError(f"no pixel's ray of a training frame of {self.source} crosses the canonical "
-                               "box: its tracked head pose does not face the camera; preprocess the video again")
-        idx = hit_idx[torch.randint(hit_idx.numel(), (count,), generator=self.generator).to(self.device)]
-        return idx, rays[idx]
-
-
-class HeldOutMonitor:
-    """Training's view of the held-out frames: the PSNR estimate logged as ``eval_psnr`` and the previews, with
-    eval's metrics and spread of frames (metrics.py)."""
-
-    def __init__(self, dataset: TrackedDataset, model: AvatarField, grid: OccupancyGrid, cfg: TrainConfig,
-                 pixels: PixelGrids):
-        self.dataset, self.model, self.grid, self.cfg, self.pixels = dataset, model, grid, cfg, pixels
-        self.device = model.bbox_min.device
-
-    def eval_indices(self) -> list[int]:
-        """``eval_frames`` held-out frames evenly spaced over all of them (first and last included): the held-out
-        frames right after the training part look like it, so the first alone overestimates."""
-        ev = self.dataset.eval_indices or self.dataset.train_indices[-1:]
-        return [ev[i] for i in spread(len(ev), self.cfg.eval_frames)]
-
-    def render_frame(self, frame: int, width: int) -> torch.Tensor:
-        """``(H, W, 3)`` render of a dataset frame at ``width``."""
-        return self._render(frame, width, self.pixels(width)).view(-1, width, 3)
-
-    def _render(self, frame: int, width: int, pixels_uv: torch.Tensor) -> torch.Tensor:
-        """``(P, 3)`` colours of a dataset frame at ``(P, 2)`` pixel positions of a ``width`` image, on the CPU."""
-        self.model.eval()
-        out = render_pixels(
-            self.model, self.dataset.intrinsics_at(width), self.dataset.pose(frame, self.device),
-            self.dataset.expressions[frame].to(self.device), pixels_uv, self.cfg.samples_per_ray, grid=self.grid,
-        )
-        self.model.train()
-        return out["rgb"].cpu()
-
-    def evaluate(self, width: int, frames: list[int] | None = None) -> float:
-        """Mean PSNR at ``width`` of ``frames`` (default: :meth:`eval_indices`), an estimate of ``avatarmav
-        eval``'s: each frame's error is measured on ``eval_pixels`` pixels drawn uniformly once per frame and
-        width (the same ones at every evaluation, so the curve is not noise), or on all of them."""
-        cfg, values = self.cfg, []
-        for frame in frames if frames is not None else self.eval_indices():
-            target = self.dataset.images_at(width)[frame, ..., :3].reshape(-1, 3).float() / 255.0
-            pixels = torch.arange(len(target))
-            if cfg.eval_pixels is not None and cfg.eval_pixels < len(target):
-                draw = torch.Generator().manual_seed(cfg.seed * 1_000_003 + frame * 8191 + width)
-                pixels = torch.randperm(len(target), generator=draw)[: cfg.eval_pixels]
-            render = self._render(frame, width, self.pixels(width)[pixels.to(self.device)])
-            values.append(psnr(mse(render, target[pixels])))
-        return float(np.mean(values))
-
-    def write_preview(self, path: Path, width: int) -> Path:
-        """Ground truth | render of the first evaluation frame at ``width``, as a PNG at ``path``."""
-        frame = self.eval_indices()[0]
-        target = self.dataset.images_at(width)[frame, ..., :3].float() / 255.0
-        side_by_side = torch.cat([target, self.render_frame(frame, width)], dim=1)
-        path.parent.mkdir(exist_ok=True)
-        with atomic_path(path) as tmp:
-            Image.fromarray(to_uint8(side_by_side)).save(tmp, format="PNG")
-        return path
+# come from (sampler.py), the held-out estimate and previews (monitor.py), when to checkpoint (here).
 
 
 class CheckpointPolicy:
