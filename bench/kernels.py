@@ -24,8 +24,8 @@ from pathlib import Path
 
 import torch
 
-from avatarmav.avatar.model.field import MLP
 from avatarmav.avatar.model.grids import multi_distance_sample, sample_blocks
+from avatarmav.avatar.model.mlp import MLP
 
 
 def median_ms(call, device: torch.device, repeats: int = 7, warmup: int = 2) -> float:

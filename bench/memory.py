@@ -79,7 +79,7 @@ def main() -> None:
         return
 
     from avatarmav.avatar.config import SynthConfig
-    from avatarmav.avatar.model.field import _native_cpu_bfloat16
+    from avatarmav.avatar.model.mlp import _native_cpu_bfloat16
     from avatarmav.avatar.synth import write_synthetic_dataset
 
     precisions = ("float32", "bfloat16") if _native_cpu_bfloat16() else ("float32",)

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from avatarmav.avatar.config import PRESETS, ModelConfig, OccupancyConfig, RunConfig, TrainConfig
-from avatarmav.avatar.model import FAST, REFERENCE
+from avatarmav.avatar.model.kernels import FAST, REFERENCE
 from avatarmav.avatar.render import render_image, sample_along_rays
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.fileio import write_json

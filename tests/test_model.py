@@ -5,11 +5,13 @@ import itertools
 import pytest
 import torch
 
-import avatarmav.avatar.model.field as field_module
+import avatarmav.avatar.model.mlp as mlp_module
 from avatarmav.avatar.config import MOTION_KINDS, ModelConfig, grid_vertices
-from avatarmav.avatar.model import FAST, REFERENCE, AvatarField, Kernels
+from avatarmav.avatar.model import AvatarField
+from avatarmav.avatar.model.kernels import FAST, REFERENCE, Kernels
+from avatarmav.avatar.model.mlp import MLP, matmul_dtype
 from avatarmav.avatar.model.encoding import encoded_dim, positional_encoding, reference_encoding
-from avatarmav.avatar.model.field import MLP, ConcatMotion, matmul_dtype
+from avatarmav.avatar.model.field import ConcatMotion
 from avatarmav.avatar.model.grids import multi_distance_sample, sample_grid
 
 SMALL = dict(appearance_resolution=8, motion_resolution=4, expression_dim=5)
@@ -181,14 +183,14 @@ def test_mlp_precision_auto_means_bfloat16_only_on_cpus_with_bfloat16_instructio
     assert matmul_dtype("float32", cpu) == torch.float32 and matmul_dtype("bfloat16", cpu) == torch.bfloat16
     assert matmul_dtype("auto", gpu) == torch.float32
     for native, dtype in ((True, torch.bfloat16), (False, torch.float32)):
-        monkeypatch.setattr(field_module, "_native_cpu_bfloat16", lambda native=native: native)
+        monkeypatch.setattr(mlp_module, "_native_cpu_bfloat16", lambda native=native: native)
         assert matmul_dtype("auto", cpu) == dtype
     with pytest.raises(ValueError, match="precision"):
         ModelConfig(mlp_precision="half")
 
 
 def test_bucketed_sample_counts_take_16_sizes_per_octave_and_add_at_most_a_sixteenth():
-    sizes = {n: field_module._bucket(n) for n in range(1, 5000)}
+    sizes = {n: mlp_module._bucket(n) for n in range(1, 5000)}
     assert all(n <= size < n * (1 + 1 / 16) for n, size in sizes.items())
     assert len({sizes[n] for n in range(2049, 4097)}) == 16
 

@@ -12,7 +12,7 @@ import torch
 
 from avatarmav.avatar.config import ModelConfig, OccupancyConfig
 from avatarmav.avatar.model import AvatarField, OccupancyGrid
-from avatarmav.avatar.model.field import MLP
+from avatarmav.avatar.model.mlp import MLP
 from avatarmav.avatar.render import render_image
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics
 from avatarmav.use.export import build_export, load_export, write_export
