@@ -29,10 +29,12 @@ from avatarmav.app.pipeline import run_pipeline
 from avatarmav.app.pipelinefolder import STATE_FILE  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.fileio import write_json  # noqa: E402
+from avatarmav.use.fidelity import FidelitySummary  # noqa: E402
 
 VIDEOS = ROOT.parent / "shared" / "data" / "videos"
-COLUMNS = ("psnr", "ssim", "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr",
-           "mouth_amplitude", "landmark_error_pct", "face_missed", "frames", "minutes")
+# eval/summary.json's PSNR, SSIM and fidelity (use/evalfiles.py), the frames scored and the pipeline's minutes
+COLUMNS = ("psnr", "ssim", *(name for name in FidelitySummary.__annotations__ if name != "fidelity_frames"), "frames",
+           "minutes")
 
 
 def run_clip(video: Path, out: Path, cfg: PipelineConfig) -> dict:

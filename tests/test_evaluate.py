@@ -302,3 +302,21 @@ def test_dataset_deleted_after_training(dataset, tmp_path):
     shutil.rmtree(copy)
     with pytest.raises(RunError, match=r"the run's dataset .*data is missing \(moved or deleted\?\)"):
         evaluate_run(tmp_path / "run", EvalConfig(**CPU))
+
+
+def test_the_summary_is_written_by_its_schema_and_a_writer_slip_is_caught():
+    from avatarmav.core.validation import conforming
+    from avatarmav.use.evalfiles import EvalSummary
+
+    summary = {"psnr": 27.0, "ssim": 0.9, "mse": 0.002, "lpips": None, "lpips_unavailable": "no weights",
+               "frames": 3, "resolution": 24, "render_ms_per_frame": 5.0, "step": 60, "dataset": "data",
+               "side_by_side": {"frame": 1, "psnr": 27.0, "resolution": 48, "zoom": {"eyes": 2}}}
+    assert conforming(EvalSummary, summary) is summary
+    with pytest.raises(TypeError, match=r"has no field \['sharpness'\]"):
+        conforming(EvalSummary, {**summary, "sharpness": 1.0})  # a field the schema does not know
+    with pytest.raises(TypeError, match="frames"):
+        conforming(EvalSummary, {**summary, "frames": 3.0})  # not of the schema's type (strict: no 3.0 for 3)
+    with pytest.raises(TypeError, match="step is missing"):
+        conforming(EvalSummary, {k: v for k, v in summary.items() if k != "step"})
+    with pytest.raises(TypeError, match="eye_corr"):
+        conforming(EvalSummary, {**summary, "eye_corr": "high"})  # the fidelity's fields, from its own schema

@@ -58,10 +58,12 @@ from ..core.fileio import (
 from ..core.resources import OUT_OF_MEMORY, keep_freed_memory, usable_cores
 from ..core.validation import STRICT, differences, parse_json
 from ..core.video import VIDEO_SUFFIXES, check_video_file
+from ..use.evalfiles import EvalSummary
+from ..use.fidelity import MEASURES as FIDELITY_MEASURES
 from .config import BatchConfig, PipelineConfig
 from .pipeline import finished, run_pipeline
 from .pipelinefolder import MAX_STATE_BYTES, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state
-from .report import EvalSummary, read_part, render_batch_html
+from .report import read_part, render_batch_html
 
 BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, LOGS_DIR = "batch.json", "summary.csv", "summary.json", "logs"
 BATCH_FOLDER = FolderKind("batch", (BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, REPORT_FILE, f"{LOGS_DIR}/*.log")
@@ -70,8 +72,7 @@ RESERVED = {BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, REPORT_FILE, LOGS_DIR}  # no 
 EXTRA = "pip install -e '.[batch]'"  # where Ray comes from
 WORKER_DIED = "its worker died (killed, or out of memory)"
 OBJECT_STORE_BYTES = 128 << 20
-METRICS = ("psnr", "ssim", "lpips", "eye_corr", "eye_amplitude", "blink_recall", "mouth_corr", "mouth_amplitude",
-           "landmark_error_pct")  # of the subject's eval/summary.json
+METRICS = ("psnr", "ssim", "lpips", *FIDELITY_MEASURES)  # of the subject's eval/summary.json (use/evalfiles.py)
 STAGE_COLUMNS = {"preprocess": ("preprocess", "preprocess driver"), "train": ("train",), "eval": ("eval",),
                  "render": ("render self", "render orbit", "render driven")}  # seconds columns: their stages
 COLUMNS = ("subject", "video", "status", "error", "frames", "steps", *METRICS,

@@ -34,7 +34,7 @@ from ..core.fileio import (
     write_json,
 )
 from ..core.resources import resolve_device
-from ..core.validation import differences
+from ..core.validation import conforming, differences
 from ..core.video import check_video_file
 from .config import CPU_RENDER_WIDTH, DemoConfig, PipelineConfig
 from .pipelinefolder import (
@@ -45,6 +45,7 @@ from .pipelinefolder import (
     PIPELINE_FOLDER,
     RUN_DIR,
     STATE_FILE,
+    RenderEntry,
     read_state,
 )
 
@@ -161,7 +162,7 @@ def _record_render(run_dir: Path, name: str, caption: str, report: dict) -> dict
         raise AvatarMavError(f"{path} is not an index of rendered videos (a JSON object)")
     entry = {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"],
              **({"fidelity": report["fidelity"]} if "fidelity" in report else {})}
-    index[name] = {"caption": caption, **entry}
+    index[name] = conforming(RenderEntry, {"caption": caption, **entry})
     write_json(path, index)
     return entry
 

@@ -17,13 +17,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import with_config
-from typing_extensions import TypedDict
+from typing_extensions import NotRequired, TypedDict
 
 from ..avatar.runfolder import REPORT_FILE, RUN_FOLDER
 from ..core.dataset import DATASET_FOLDER
 from ..core.errors import AvatarMavError
 from ..core.fileio import FolderKind, folder_kind, read_file
-from ..core.validation import STRICT, NonNegativeFloat, parse_json
+from ..core.validation import READS, STRICT, NonNegativeFloat, parse_json
+from ..use.fidelity import SequenceFidelity
 
 STATE_FILE = "pipeline.json"
 MAX_STATE_BYTES = 1 << 24  # of pipeline.json and batch.json: settings and a record per stage or subject
@@ -38,6 +39,17 @@ PIPELINE_FOLDER = (
 class StageRecord(TypedDict):
     seconds: NonNegativeFloat
     result: dict
+
+
+@with_config(READS)
+class RenderEntry(TypedDict):
+    """A rendered video in ``RUN/renders/index.json`` (:func:`~avatarmav.app.pipeline.run_stages` writes it, the
+    report reads it), under its file's name."""
+
+    caption: str
+    frames: int
+    ms_per_frame: float | None
+    fidelity: NotRequired[SequenceFidelity]  # how the render's eyes and mouth follow the driver's
 
 
 @with_config(STRICT)

@@ -23,8 +23,6 @@ from urllib.parse import quote
 
 import numpy as np
 from PIL import Image
-from pydantic import ConfigDict, with_config
-from typing_extensions import NotRequired, TypedDict
 
 from ..avatar.runfolder import (
     COMPARISON_FILE,
@@ -40,6 +38,7 @@ from ..avatar.runfolder import (
     run_dataset_folder,
 )
 from ..capture.prepare import arkit_figure, main_scores
+from ..capture.preprocessreport import PreprocessReport
 from ..core.dataset import (
     CONTACT_SHEET_FILE,
     OVERLAY_FILE,
@@ -52,9 +51,10 @@ from ..core.errors import AvatarMavError, DatasetError, RunError
 from ..core.fileio import atomic_path, check_output_file, file_sha256, open_regular, read_file
 from ..core.metrics import spread
 from ..core.resources import format_bytes
-from ..core.validation import STRICT, parse_json
+from ..core.validation import parse_json
+from ..use.evalfiles import EvalSummary
 from ..use.fidelity import FIELDS as FIDELITY_FIELDS
-from .pipelinefolder import stage_timings
+from .pipelinefolder import RenderEntry, stage_timings
 
 STILLS = 6
 STILL_HEIGHT = 192
@@ -73,83 +73,9 @@ figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { 
 # ---------------------------------------------------------------------------------------------- reading
 
 
-# What the report reads of the stages' files (more fields may be there). A file that does not fit is shown
-# as damaged, in place of its section.
-READS = ConfigDict({**STRICT, "extra": "ignore"})
-
-
-@with_config(READS)
-class SideBySide(TypedDict):
-    frame: int
-    psnr: float
-    resolution: int
-    zoom: dict[str, int]
-
-
-@with_config(READS)
-class EvalSummary(TypedDict):
-    psnr: float
-    ssim: float
-    mse: float
-    lpips: float | None
-    lpips_unavailable: NotRequired[str]
-    frames: int
-    resolution: int
-    render_ms_per_frame: float
-    step: int
-    eye_corr: NotRequired[float | None]  # the expression fidelity (fidelity.summarise), when measured
-    eye_amplitude: NotRequired[float | None]
-    blink_recall: NotRequired[float | None]
-    closed_frames: NotRequired[int]
-    mouth_corr: NotRequired[float | None]
-    mouth_amplitude: NotRequired[float | None]
-    landmark_error_pct: NotRequired[float | None]
-    face_missed: NotRequired[int]
-    fidelity_frames: NotRequired[int]
-    side_by_side: NotRequired[SideBySide]  # what eval/side_by_side.png shows (evaluations since 2026-12-22)
-
-
-@with_config(READS)
-class Reprojection(TypedDict):
-    median: float
-    p95: float
-
-
-@with_config(READS)
-class Coverage(TypedDict):
-    seconds: float
-    closed_frames: int
-    blinks: int
-    mouth_open_p95: float
-    yaw_range_deg: float
-    pitch_range_deg: float
-    advice: list[str]
-
-
-@with_config(READS)
-class PreprocessReport(TypedDict):
-    frames_in: int
-    frames_kept: int
-    reprojection_px: Reprojection
-    seconds: dict[str, float]
-    coverage: NotRequired[Coverage]  # what the training frames show (capture/coverage.py; since 2026-12-22)
-
-
-@with_config(READS)
-class DrivenFidelity(TypedDict):
-    eye_corr: float | None
-    eye_amplitude: float | None
-    mouth_corr: float | None
-    mouth_amplitude: float | None
-    face_missed: int
-    fidelity_frames: int
-
-
-@with_config(READS)
-class RenderEntry(TypedDict):
-    caption: str
-    ms_per_frame: float | None
-    fidelity: NotRequired[DrivenFidelity]  # how the render's eyes and mouth follow the driver's
+# What the report reads of the stages' files, as core/validation.py's READS (more fields may be there): eval's
+# summary and the dataset's report.json by their schemas (use/evalfiles.py, capture/preprocessreport.py), the
+# renders' index by the pipeline's (pipelinefolder.py). A file that does not fit is shown as damaged, in place of its section.
 
 
 MAX_EMBEDDED_BYTES = 1 << 28  # an image or a video the page embeds; beyond, it is listed as too large

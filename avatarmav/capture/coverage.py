@@ -13,6 +13,7 @@ import numpy as np
 
 from ..core.facemesh import closed_threshold, eye_openness, mouth_openness
 from ..core.geometry import head_angles
+from .preprocessreport import Coverage
 
 MIN_SECONDS = 15.0  # of training frames; below, the avatar is softer and its mouth follows less
 MIN_MOUTH_OPEN = 0.1  # the mouth's openness (inner-lip gap over width) that 5 % of the frames should exceed
@@ -20,7 +21,7 @@ MIN_TURN_DEGREES = 10.0  # the head's yaw between its 5th and 95th percentile
 TURN_PERCENTILES = (5, 95)
 
 
-def clip_coverage(landmarks: np.ndarray, rotations: np.ndarray, fps: float) -> dict:
+def clip_coverage(landmarks: np.ndarray, rotations: np.ndarray, fps: float) -> Coverage:
     """What the training frames show. ``landmarks``: ``(N, 478, 2+)`` face-mesh landmarks (any pixel scale);
     ``rotations``: ``(N, 3, 3)`` head rotations (canonical -> camera); ``fps``: the frames' rate.
 

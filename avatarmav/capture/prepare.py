@@ -43,10 +43,12 @@ from ..core.fileio import atomic_folder, check_output_folder, file_sha256, write
 from ..core.geometry import head_angles, project
 from ..core.metrics import spread
 from ..core.resources import require_memory, require_space
+from ..core.validation import conforming
 from ..core.video import VideoInfo, probe_video, read_frames, write_video
 from .config import PrepareConfig, PreprocessConfig
 from .coverage import clip_coverage
 from .preprocess import CropBox, FrameProcessor, draw_overlay, find_head_crop, require_enough_frames
+from .preprocessreport import PreprocessReport
 from .tracking import head_box, track
 
 # Upper bounds per frame and pixel of the crop. In memory: the RGBA frame kept until tracking is done, the
@@ -184,7 +186,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
             if cfg.overlay_video:
                 write_video(tmp / OVERLAY_FILE, (overlay(i) for i in range(len(images))), dataset.fps)
         report["seconds"] = {**timer.seconds, "total": round(sum(timer.seconds.values()), 3)}
-        write_json(tmp / PREPROCESS_REPORT_FILE, report)
+        write_json(tmp / PREPROCESS_REPORT_FILE, conforming(PreprocessReport, report))
     return report
 
 

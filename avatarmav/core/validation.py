@@ -21,6 +21,9 @@ from pydantic import ConfigDict, Field, ValidationError
 from .errors import ConfigError
 
 STRICT = ConfigDict(strict=True, allow_inf_nan=False, extra="forbid")
+# A stage's file as its readers take it (a TypedDict schema next to its writer): every field of the schema checked,
+# as strictly, and fields a newer writer added left alone.
+READS = ConfigDict({**STRICT, "extra": "ignore"})
 
 # Field types shared by the configs.
 PositiveInt = Annotated[int, Field(ge=1)]
@@ -102,6 +105,18 @@ def parse_json(kind: type[T], text: str | bytes, what: str, error: type[Exceptio
     except ValidationError as exc:
         raise error(f"{what} is not valid: {describe(exc)}") from None
 
+
+def conforming(schema: type[T], data: dict) -> T:
+    """``data``, a file about to be written, checked against its ``schema`` (a TypedDict with :data:`READS`): a
+    field missing, of another type or not in the schema is the writer's bug (TypeError), never a user's."""
+    try:
+        _adapter(schema).validate_python(data)
+    except ValidationError as exc:
+        raise TypeError(f"{schema.__name__}: {describe(exc)}") from None
+    unknown = set(data) - set(schema.__annotations__)
+    if unknown:
+        raise TypeError(f"{schema.__name__} has no field {sorted(unknown)}")
+    return data  # type: ignore[return-value]
 
 
 def differences(old: dict, new: dict, prefix: str = "") -> list[str]:

@@ -4,7 +4,7 @@ The metrics are the paper's (MSE, PSNR, SSIM and LPIPS) and the expression fidel
 landmarks). Results go to ``RUN/eval/``:
     frames.csv       frame, mse, psnr, ssim and the fidelity measures of every held-out frame
     summary.json     their means and sequence measures, LPIPS (or why it is unavailable), resolution, render time,
-                     checkpoint step
+                     checkpoint step (evalfiles.EvalSummary, the schema its readers check it by too)
     comparison.png   ground truth | render | error map of a few held-out frames
     side_by_side.png the held-out frame of median PSNR at the dataset's full size, ground truth | render, and
                      below them the eyes, the mouth and the top of the hair of both, magnified pixel for pixel
@@ -39,8 +39,9 @@ from ..core.errors import AvatarMavError, RunError
 from ..core.fileio import atomic_path, require_writable, write_json
 from ..core.metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
 from ..core.resources import resolve_device, sharing_cpu
+from ..core.validation import conforming
 from .config import EvalConfig
-from .fidelity import FIELDS as FIDELITY_FIELDS
+from .evalfiles import FRAME_FIELDS, EvalSummary
 from .fidelity import fidelity_meter, summarise
 
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
@@ -49,6 +50,8 @@ MAX_ZOOM = 4  # the side-by-side's crops are magnified to the image's width, at 
 # the matte's top it starts (so that the outline against the background is in it).
 HAIR_WIDTH, HAIR_HEIGHT, HAIR_ABOVE = 0.5, 0.25, 0.05
 SEPARATOR = 128  # grey of the lines between the side-by-side's rows (the images are over white)
+
+
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -139,7 +142,6 @@ def write_side_by_side(path: Path, target: np.ndarray, render: np.ndarray,
     return zooms
 
 
-FRAME_FIELDS = ("frame", "mse", "psnr", "ssim", *FIDELITY_FIELDS)
 
 
 def write_frames_csv(path: Path, rows: list[dict]) -> None:
@@ -229,5 +231,5 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     out = run_dir / EVAL_DIR
     write_frames_csv(out / FRAMES_FILE, rows)
     write_comparison(out / COMPARISON_FILE, pairs)
-    write_json(out / SUMMARY_FILE, summary)
+    write_json(out / SUMMARY_FILE, conforming(EvalSummary, summary))
     return summary

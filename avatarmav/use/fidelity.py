@@ -22,12 +22,42 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
+from typing import get_type_hints
 
 import numpy as np
+from pydantic import with_config
+from typing_extensions import NotRequired, TypedDict
 
 from ..core.facemesh import LEFT_SIDE, RIGHT_SIDE, Landmarker, closed_threshold, eye_openness, mouth_openness
+from ..core.validation import READS
 
 FIELDS = ("eye_gt", "eye_render", "mouth_gt", "mouth_render", "landmark_error_pct")
+
+
+@with_config(READS)
+class FidelitySummary(TypedDict):
+    """A sequence's expression fidelity (:func:`summarise`), as eval's ``summary.json`` holds it."""
+
+    eye_corr: float | None
+    eye_amplitude: float | None
+    blink_recall: float | None  # None when the reference never closes its eyes
+    closed_frames: int  # the reference's
+    mouth_corr: float | None
+    mouth_amplitude: float | None
+    landmark_error_pct: float | None
+    face_missed: int  # renders without a face
+    fidelity_frames: int
+
+
+# The measures (the table columns of a run or a batch), without the counts of frames.
+MEASURES = tuple(name for name, kind in get_type_hints(FidelitySummary).items() if kind is not int)
+# A driven render's fidelity (reenact.measure_sequence): the landmark error only against the same person, and the
+# reference frames without a face, left out of the rest.
+SequenceFidelity = with_config(READS)(TypedDict("SequenceFidelity", {
+    **{name: NotRequired[kind] if name == "landmark_error_pct" else kind
+       for name, kind in get_type_hints(FidelitySummary).items()},
+    "reference_face_missed": int,
+}))
 
 
 def landmark_error_pct(render: np.ndarray, reference: np.ndarray) -> float:
@@ -102,7 +132,7 @@ def _with_misses(values: list[float | None], reference: np.ndarray) -> np.ndarra
     return out
 
 
-def summarise(frames: Iterable[FrameFidelity]) -> dict:
+def summarise(frames: Iterable[FrameFidelity]) -> FidelitySummary:
     """Sequence measures of per-frame :class:`FrameFidelity` (reference-less frames already left out).
 
     Returns ``eye_corr``, ``eye_amplitude``, ``blink_recall`` (None when the reference never closes its eyes),

@@ -47,7 +47,7 @@ from ..core.geometry import HeadPose, Intrinsics, head_rotations
 from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
 from ..core.video import write_video
 from .config import ArkitDriveConfig, DriveConfig, OrbitConfig, RenderConfig, ViewConfig
-from .fidelity import fidelity_meter, summarise
+from .fidelity import SequenceFidelity, fidelity_meter, summarise
 from .poses import dataset_mean_pose, driven_poses, mean_rotation, orbit_angles, relative_rotations, view_pose
 from .semantic import Calibration, ScoreMap, retarget
 from .transfer import TransferTarget, dataset_face_model, transfer_shapes
@@ -340,7 +340,7 @@ def write_driver_arkit(dataset_dir: Path, out_path: Path) -> int:
     return len(take)
 
 
-def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool = True) -> dict:
+def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool = True) -> SequenceFidelity:
     """:func:`~avatarmav.use.fidelity.summarise` of ``(render, reference)`` uint8 image pairs; without
     ``landmarks`` the landmark error is left out (a reference of another person)."""
     with fidelity_meter() as measure:

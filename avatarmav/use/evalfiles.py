@@ -1,0 +1,51 @@
+"""The files ``avatarmav eval`` writes into ``RUN/eval/`` (evaluate.py), as their writer and their readers (the
+report, batch, the benchmarks) take them: ``summary.json``'s schema (:data:`EvalSummary`) and ``frames.csv``'s
+columns. Without torch: readers check a file by it without eval's code."""
+
+from __future__ import annotations
+
+from typing import get_type_hints
+
+from pydantic import with_config
+from typing_extensions import NotRequired, TypedDict
+
+from ..core.validation import READS
+from .fidelity import FIELDS as FIDELITY_FIELDS
+from .fidelity import FidelitySummary
+
+FRAME_FIELDS = ("frame", "mse", "psnr", "ssim", *FIDELITY_FIELDS)  # frames.csv's columns, a row per held-out frame
+
+
+@with_config(READS)
+class SideBySide(TypedDict):
+    """What ``side_by_side.png`` shows: the frame, its PSNR, its width and each crop's magnification."""
+
+    frame: int
+    psnr: float
+    resolution: int
+    zoom: dict[str, int]
+
+
+@with_config(READS)
+class Scores(TypedDict):
+    """The image metrics of ``summary.json`` and how they were measured."""
+
+    psnr: float
+    ssim: float
+    mse: float
+    lpips: float | None
+    lpips_unavailable: NotRequired[str]  # why LPIPS is None
+    frames: int
+    resolution: int
+    render_ms_per_frame: float
+    step: int
+    dataset: str
+    side_by_side: NotRequired[SideBySide]  # evaluations since 2026-12-22
+    reference_face_missed: NotRequired[int]  # held-out frames without a face, left out of the fidelity
+
+
+# ``summary.json``: the scores and, when measured (EvalConfig.fidelity), the expression fidelity's fields.
+EvalSummary = with_config(READS)(TypedDict("EvalSummary", {
+    **get_type_hints(Scores, include_extras=True),
+    **{name: NotRequired[kind] for name, kind in get_type_hints(FidelitySummary).items()},
+}))
