@@ -11,19 +11,6 @@ from ..core.validation import READS
 
 
 @with_config(READS)
-class Video(TypedDict):
-    """The input video as core/video.py's probe found it."""
-
-    path: str
-    width: int
-    height: int
-    fps: float
-    frame_count: int | None
-    rotation: int
-    duration_s: float | None
-
-
-@with_config(READS)
 class Dropped(TypedDict):
     frame: int  # the frame's index in the video
     reason: str
@@ -52,17 +39,6 @@ class Coverage(TypedDict):
 
 
 @with_config(READS)
-class Camera(TypedDict):
-    fov_degrees: float
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-
-@with_config(READS)
 class Crop(TypedDict):
     """The fixed square head crop in the video's pixels."""
 
@@ -73,7 +49,7 @@ class Crop(TypedDict):
 
 @with_config(READS)
 class PreprocessReport(TypedDict):
-    video: Video
+    video: dict  # core/video.py's VideoInfo, its fields
     frames_in: int
     frames_kept: int
     dropped: list[Dropped]
@@ -81,7 +57,7 @@ class PreprocessReport(TypedDict):
     arkit_missing: NotRequired[int]
     reprojection_px: Reprojection
     coverage: NotRequired[Coverage]  # datasets since 2026-12-22
-    camera: Camera
+    camera: dict  # the crop's camera: fov_degrees and core/geometry.py's Intrinsics, their fields
     crop: Crop
     bbox_min: list[float]
     bbox_max: list[float]
