@@ -62,7 +62,7 @@ def main() -> None:
             dataset = Path(tmp) / "synth"
             write_synthetic_dataset(SynthConfig(), dataset, progress=False)
         # Long runs; no periodic evaluation, so every variant spends its budget on training.
-        train = replace(PRESETS[args.preset], iterations=10**9, eval_every=10**9, preview_every=10**9,
+        train = replace(PRESETS[args.preset].train, iterations=10**9, eval_every=10**9, preview_every=10**9,
                         log_every=100)
         records = []
         for variant in args.variants:

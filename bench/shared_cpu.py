@@ -30,7 +30,7 @@ from avatarmav.core.resources import CpuShare, keep_freed_memory
 
 def worker(dataset: Path, run: Path, seconds: float, adapt: bool) -> None:
     """One training: steps for ``seconds``; prints ``{"median": s/step, "threads": [...]}``."""
-    train = replace(PRESETS["cpu"], resolution_schedule=((0, 256),))
+    train = replace(PRESETS["cpu"].train, resolution_schedule=((0, 256),))
     config = RunConfig(dataset=str(dataset), preset="cpu", model=ModelConfig(), train=train)
     trainer = Trainer.create(dataset, run, config, torch.device("cpu"))
     share = CpuShare() if adapt else None

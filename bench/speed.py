@@ -60,7 +60,7 @@ VIDEOS = ROOT.parent / "shared" / "data" / "videos"
 NEVER = 10**8  # steps: more than any budget reaches (the most TrainConfig takes)
 # The plain reference: the reference kernels, in blocks per CPU thread as the core issue's version had them.
 PLAIN = replace(REFERENCE, layout="auto")
-# each preset's motion variant (avatarmav.avatar.config.PRESET_MODELS), with 16^3 motion grids in both versions
+# each preset's motion variant (avatarmav.avatar.config.PRESETS, the model), with 16^3 motion grids in both versions
 MOTION = {"cpu": "sum", "paper": "concat"}
 
 
@@ -87,10 +87,10 @@ def prepare(args: argparse.Namespace, work: Path) -> dict[str, Path]:
 # ---------------------------------------------------------------- worker: one variant of the package
 def make_trainer(dataset: Path, run: Path, preset: str, motion: str, device: torch.device, variant: str) -> Trainer:
     plain = variant == "plain"
-    train = replace(PRESETS[preset], iterations=NEVER, eval_every=NEVER, preview_every=NEVER,
+    train = replace(PRESETS[preset].train, iterations=NEVER, eval_every=NEVER, preview_every=NEVER,
                     checkpoint_every=NEVER, checkpoint_minutes=1e6, resolution_schedule=((0, 256),),
                     occupancy=None if plain else OccupancyConfig(),
-                    matte_weight=0.0 if plain else PRESETS[preset].matte_weight)
+                    matte_weight=0.0 if plain else PRESETS[preset].train.matte_weight)
     model = ModelConfig(motion=motion, mlp_precision="float32" if plain else "auto")
     config = RunConfig(dataset=str(dataset), preset=preset, model=model, train=train)
     trainer = Trainer.create(dataset, run, config, device)

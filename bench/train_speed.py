@@ -25,7 +25,7 @@ from avatarmav.core.resources import keep_freed_memory
 
 
 def time_iterations(dataset: Path, run: Path, variant: str, preset: str, device: torch.device, iters: int) -> float:
-    train = replace(PRESETS[preset], resolution_schedule=((0, 256),))
+    train = replace(PRESETS[preset].train, resolution_schedule=((0, 256),))
     config = RunConfig(dataset=str(dataset), preset=preset, model=ModelConfig(motion=variant), train=train)
     trainer = Trainer.create(dataset, run, config, device)
     for _ in range(2):  # warm-up: allocator, caches, lazy initialisation
@@ -59,8 +59,8 @@ def main() -> None:
                     run = Path(tmp) / f"run-{device.type}-{preset}-{variant}"
                     seconds = time_iterations(dataset, run, variant, preset, device, args.iters)
                     records.append({
-                        "variant": variant, "preset": preset, "rays": PRESETS[preset].rays_per_batch,
-                        "samples": PRESETS[preset].samples_per_ray, "device": device.type,
+                        "variant": variant, "preset": preset, "rays": PRESETS[preset].train.rays_per_batch,
+                        "samples": PRESETS[preset].train.samples_per_ray, "device": device.type,
                         "seconds_per_iter": round(seconds, 4), "iters": args.iters, "threads": torch.get_num_threads(),
                     })
                     r = records[-1]

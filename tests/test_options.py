@@ -217,7 +217,7 @@ def test_train_flags_reach_the_run_config_over_the_preset():
                      "train": {"offset_weight": 0.5, "rays_per_batch": 128, "occupancy": {"warmup": 64}}}
     config = RunConfig.from_preset("data", "cpu", given["model"], **given["train"])
     assert (config.train.offset_weight, config.train.rays_per_batch, config.train.occupancy.warmup) == (0.5, 128, 64)
-    assert config.train.iterations == PRESETS["cpu"].iterations and config.model.appearance_resolution == 32
+    assert config.train.iterations == PRESETS["cpu"].train.iterations and config.model.appearance_resolution == 32
 
 
 PARSE_ONLY = """

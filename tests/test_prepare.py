@@ -161,7 +161,7 @@ def test_wide_shot_is_cropped_around_the_head(tmp_path_factory):
 def test_training_on_the_preprocessed_video_learns(wojtek, tmp_path):
     """A short CPU-preset run on 80 frames: the held-out PSNR rises well above the untrained model's."""
     out, _ = wojtek
-    train = replace(PRESETS["cpu"], iterations=200, eval_every=200, preview_every=200)
+    train = replace(PRESETS["cpu"].train, iterations=200, eval_every=200, preview_every=200)
     config = RunConfig(dataset=str(out), preset="cpu", model=ModelConfig(motion="sum"), train=train)
     trainer = Trainer.create(out, tmp_path / "run", config, torch.device("cpu"))
     before = trainer.monitor.evaluate(256)

@@ -9,7 +9,7 @@ Training (train.py) reads them; so do eval, render and the report, through runfo
 
 from __future__ import annotations
 
-from dataclasses import asdict, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal, get_args
 
@@ -153,27 +153,29 @@ class TrainConfig:
         return sorted({self.resolution_at(start, native_width) for start, _ in self.resolution_schedule})
 
 
-PRESETS: dict[str, TrainConfig] = {
-    "paper": TrainConfig(),
+@dataclass(frozen=True)
+class Recipe:
+    """A preset: the model and the optimisation it trains with."""
+
+    model: ModelConfig
+    train: TrainConfig
+
+
+PRESETS: dict[str, Recipe] = {
+    "paper": Recipe(ModelConfig(motion="concat"), TrainConfig()),
     # Two CPU cores: a quarter of the rays, all at 256 px; under 2 minutes of training here (docs/pipeline.md).
     # Rare expressions drawn more often: the eyes and the mouth follow better (docs/training.md). The matte loss
-    # clears fog, so that fewer samples are evaluated (docs/training.md, "Speed on every clip").
-    "cpu": TrainConfig(
+    # clears fog, so that fewer samples are evaluated (docs/training.md, "Speed on every clip"). The authors'
+    # code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
+    # iteration as `concat` at 1.7x fewer seconds per iteration, and with 32^3 grids instead of 16^3 the eyes
+    # follow the person's (docs/training.md, "Expression fidelity").
+    "cpu": Recipe(ModelConfig(motion="sum", motion_resolution=32), TrainConfig(
         iterations=1500, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
         log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0, matte_weight=0.5,
-    ),
+    )),
 }
 Preset = Literal[tuple(PRESETS)]
 DEFAULT_PRESET = "paper"  # of `avatarmav train` (`avatarmav run` picks by the device: app/pipeline.py)
-
-# The model each preset uses (--motion may name another variant). `paper`: the paper's. `cpu`: the authors'
-# code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
-# iteration as `concat` at 1.7x fewer seconds per iteration, and with 32^3 grids instead of 16^3 the eyes
-# follow the person's (docs/training.md, "Expression fidelity").
-PRESET_MODELS: dict[str, ModelConfig] = {
-    "paper": ModelConfig(motion="concat"),
-    "cpu": ModelConfig(motion="sum", motion_resolution=32),
-}
 
 
 @config
@@ -199,11 +201,11 @@ class RunConfig:
         """A preset's recipe with the given :class:`TrainConfig` fields replaced (``occupancy``: a dict of its
         fields) and its :class:`ModelConfig` with the fields of ``model``; None values are ignored."""
         given = {k: v for k, v in overrides.items() if v is not None}
-        base = PRESETS[preset]
+        base = PRESETS[preset].train
         if isinstance(given.get("occupancy"), dict):
             given["occupancy"] = replace(base.occupancy or OccupancyConfig(), **given["occupancy"])
         train_cfg = replace(base, **given)
-        model = replace(PRESET_MODELS[preset], **{k: v for k, v in (model or {}).items() if v is not None})
+        model = replace(PRESETS[preset].model, **{k: v for k, v in (model or {}).items() if v is not None})
         return RunConfig(dataset=str(Path(dataset).resolve()), preset=preset, model=model, train=train_cfg)
 
     @staticmethod

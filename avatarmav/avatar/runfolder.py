@@ -277,7 +277,7 @@ def load_run_dataset(run_dir: Path, config: RunConfig, progress: bool = True) ->
 def check_expression_dim(dataset: TrackedDataset, config: RunConfig) -> None:
     if dataset.expression_dim != config.model.expression_dim:
         raise RunError(f"the dataset has {dataset.expression_dim} expression coefficients, the model expects "
-                       f"{config.model.expression_dim}")
+                       f"{config.model.expression_dim} (train --expression-dim)")
 
 
 @dataclass

@@ -171,8 +171,11 @@ def pca_basis(deformations: np.ndarray, dim: int, relative: bool = False) -> tup
     return coeffs, basis.reshape(dim, -1, 3)
 
 
+N_SIGNALS = 5  # expression_signals' columns
+
+
 def expression_signals(shapes: np.ndarray) -> np.ndarray:
-    """``(N, 478, 3)`` canonical shapes -> ``(N, 5)``: the openness of the right and the left eye, the mouth's
+    """``(N, 478, 3)`` canonical shapes -> ``(N, N_SIGNALS)``: the openness of the right and the left eye, the mouth's
     openness and the gaze in x and y (facemesh.py), measured in the canonical x-y plane."""
     return np.concatenate([np.stack([eye_openness(shapes, 0), eye_openness(shapes, 1), mouth_openness(shapes)], -1),
                            gaze(shapes)], -1)

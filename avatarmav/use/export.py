@@ -27,7 +27,7 @@ from ..avatar.config import ModelConfig
 from ..avatar.model import AvatarField
 from ..avatar.model.occupancy import OccupancyGrid
 from ..avatar.runfolder import load_run_config
-from ..capture.tracking import STABLE_LANDMARKS, FaceModel
+from ..capture.tracking import N_SIGNALS, STABLE_LANDMARKS, FaceModel
 from ..core.arkit import NAMES as ARKIT_NAMES
 from ..core.blendshapes import FACE_SQUARE, FACE_SQUARE_SIZE, LOOK_MS, LOOKS
 from ..core.dataset import BOX_LIMIT, CAMERA_LIMIT, EXPRESSION_LIMIT, MAX_SIDE, POSE_LIMIT
@@ -381,7 +381,7 @@ def _extra_shapes(manifest: Manifest) -> dict[str, tuple[int, ...]]:
         shapes |= {"drive.rotations": (n, 3, 3), "drive.translations": (n, 3), "drive.scales": (n,),
                    "drive.expressions": (n, e)}
     if manifest.face:
-        signals = (5,)
+        signals = (N_SIGNALS,)
         shapes |= {"face.neutral": (N_LANDMARKS, 3), "face.basis": (e, N_LANDMARKS, 3), "transfer.mean": (e,),
                    "transfer.prior": (e, e), "transfer.neutral_signals": signals, "transfer.signal_low": signals,
                    "transfer.signal_high": signals, "transfer.low": (e,), "transfer.high": (e,)}

@@ -1,6 +1,6 @@
 // Live driving in the page: one webcam frame's face-mesh landmarks -> the avatar's head pose and expression,
 // the same computation as use/live.py (LiveDriver, its reference: the tests hold one to the other) and so as
-// `render --drive`'s transfer (use/reenact.py, transfer_shapes): rigid alignment onto the avatar's neutral,
+// `render --drive`'s transfer (use/transfer.py, transfer_shapes): rigid alignment onto the avatar's neutral,
 // the driver's neutral and mean pose as running means, projection onto the avatar's face model with its prior
 // and the openness signals, clipping to the avatar's own range. Numbers are doubles, as numpy's.
 "use strict";
@@ -169,7 +169,7 @@ class LiveDriver {
     return out;
   }
 
-  // The avatar's coefficients for an aligned driver shape (use/reenact.py, transfer_shapes and _fit_frames)
+  // The avatar's coefficients for an aligned driver shape (use/transfer.py, transfer_shapes and _fit_frames)
   transfer(aligned, driverNeutral) {
     const E = this.E, V = aligned.length, f = this.face;
     const scale = this.avatarSize / faceSize(driverNeutral);
@@ -182,7 +182,7 @@ class LiveDriver {
     let theta = this.mean.slice();
     for (let step = 0; step < f.steps; step++) {
       const shape = this.shapeOf(theta), signals = this.signals(shape);
-      const jac = [];  // (E, 5) forward differences
+      const jac = [];  // (E, signals) forward differences
       for (let e = 0; e < E; e++) {
         const moved = shape.map((v, i) => v + f.signal_step * this.basis[e * V + i]);
         jac.push(this.signals(moved).map((v, k) => (v - signals[k]) / f.signal_step));
@@ -191,7 +191,7 @@ class LiveDriver {
       for (let a = 0; a < E; a++) {
         for (let b = 0; b < E; b++) {
           let jj = 0;
-          for (let k = 0; k < 5; k++) jj += jac[a][k] * jac[b][k];
+          for (let k = 0; k < wanted.length; k++) jj += jac[a][k] * jac[b][k];
           normal[a * E + b] = this.gram[a * E + b] + this.prior[a * E + b] + f.signal_weight * jj;
         }
         let r = deformB[a], p = 0, w = 0;
@@ -199,7 +199,7 @@ class LiveDriver {
           r -= theta[b] * this.gram[b * E + a];
           p += (theta[b] - this.mean[b]) * this.prior[b * E + a];
         }
-        for (let k = 0; k < 5; k++) w += jac[a][k] * (wanted[k] - signals[k]);
+        for (let k = 0; k < wanted.length; k++) w += jac[a][k] * (wanted[k] - signals[k]);
         rhs[a] = r + f.signal_weight * w - p;
       }
       const delta = choleskySolve(normal, rhs, E);
@@ -241,7 +241,7 @@ class LiveDriver {
   }
 }
 
-function faceSize(shape) {  // RMS distance of the points from their centroid (use/reenact.py, _face_size)
+function faceSize(shape) {  // RMS distance of the points from their centroid (use/transfer.py, _face_size)
   const n = shape.length / 3, c = [0, 0, 0];
   for (let i = 0; i < n; i++) for (let k = 0; k < 3; k++) c[k] += shape[3 * i + k] / n;
   let sum = 0;

@@ -232,7 +232,7 @@ function multiply(a, b) {  // row-major 3x3 products
 
 function transposed(a) { return [a[0], a[3], a[6], a[1], a[4], a[7], a[2], a[5], a[8]]; }
 
-// The pose seen from a camera orbiting the canonical origin (use/reenact.py, view_pose): degrees
+// The pose seen from a camera orbiting the canonical origin (use/poses.py, view_pose): degrees
 function viewPose(mean, yawDegrees, pitchDegrees) {
   const orbit = multiply(rotationAbout([0, 1, 0], yawDegrees * Math.PI / 180),
                          rotationAbout([1, 0, 0], -pitchDegrees * Math.PI / 180));
