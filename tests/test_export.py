@@ -186,7 +186,8 @@ def test_view_serves_the_export_on_this_machine_only_and_leaves_nothing(tiny_run
         url = re.search(r"http://127\.0\.0\.1:\d+/index\.html", server.stdout.readline())[0]
         manifest = json.loads(urllib.request.urlopen(url.replace("index.html", MANIFEST_FILE), timeout=30).read())
         assert manifest["format"] == "avatarmav-export"
-        assert b"AvatarViewer" in urllib.request.urlopen(url, timeout=30).read()
+        assert b'<script src="page.js">' in urllib.request.urlopen(url, timeout=30).read()
+        assert b"new AvatarViewer" in urllib.request.urlopen(url.replace("index.html", "page.js"), timeout=30).read()
     finally:
         server.send_signal(stop)
         try:

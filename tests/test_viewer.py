@@ -52,8 +52,8 @@ def test_the_page_draws_what_the_python_renderer_draws(exported, tmp_path):
         assert psnr(mse(drawn, expected)) >= 35.0, (yaw, pitch)
     # nothing but the page's own files, from 127.0.0.1
     assert all(r.startswith("http://127.0.0.1:") for r in report["resources"]), report["resources"]
-    assert {p.split("?")[0] for p in paths} <= {"/index.html", "/viewer.js", "/live.js", "/avatar.json", "/avatar.bin",
-                                                 "/report"}
+    assert {p.split("?")[0] for p in paths} <= {"/index.html", "/viewer.js", "/live.js", "/page.js", "/avatar.json",
+                                                 "/avatar.bin", "/report"}
 
 
 def test_a_wrong_export_fails_the_comparison(exported, tmp_path):

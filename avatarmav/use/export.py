@@ -52,7 +52,7 @@ from .transfer import SIGNAL_STEP, TRANSFER_STEPS, TransferTarget
 
 MANIFEST_FILE = "avatar.json"
 TENSORS_FILE = "avatar.bin"
-SCRIPTS = ("viewer.js", "live.js")  # the viewer's scripts (use/web/)
+SCRIPTS = ("viewer.js", "live.js", "page.js")  # the viewer's scripts (use/web/), in their order
 PAGE_FILES = ("index.html", *SCRIPTS)  # the viewer, copied beside the avatar
 WEB = Path(__file__).parent / "web"
 FORMAT = "avatarmav-export"

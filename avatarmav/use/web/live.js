@@ -5,6 +5,9 @@
 // and the openness signals, clipping to the avatar's own range. Numbers are doubles, as numpy's.
 "use strict";
 
+(() => {
+const { tensor, multiply, transposed } = globalThis.avatarmav;  // viewer.js
+
 // ------------------------------------------------------------------------------------------ small linear algebra
 function jacobiEigen(a, n) {  // symmetric n x n (row-major array) -> {values, vectors (columns, row-major)}
   a = a.slice();
@@ -296,3 +299,5 @@ function percentile(sorted, p) {  // numpy's percentile (linear) of a sorted lis
   return i + 1 < sorted.length ? sorted[i] + f * (sorted[i + 1] - sorted[i]) : sorted[i];
 }
 
+Object.assign(globalThis.avatarmav, { LiveDriver, LiveScores, ScoreMap });
+})();

@@ -5,6 +5,7 @@
 // over white front to back, a ray dropped once its transmittance is below 1e-3 after a segment of 16 samples.
 "use strict";
 
+(() => {
 const SEGMENT = 16;
 const MIN_TRANSMITTANCE = 1e-3;
 const WEIGHTS_WIDTH = 4096;  // texels per row of the MLP weights' texture
@@ -417,3 +418,6 @@ in vec2 corner; void main() { gl_Position = vec4(corner, 0.0, 1.0); }`));
     return out;
   }
 }
+
+Object.assign(globalThis.avatarmav ??= {}, { AvatarViewer, viewPose, tensor, multiply, transposed });
+})();
