@@ -33,6 +33,7 @@ from .model.field import sample_bytes
 from .model.occupancy import OccupancyGrid
 
 SEGMENT = 16  # samples per ray evaluated together by the early-stopping renderer
+MIN_TRANSMITTANCE = 1e-3  # below it, after a segment, a ray is dropped (early ray termination)
 # Per pixel of a full-image render: its ray (origin view, direction, near, far, hit), colour, alpha, depth
 PIXEL_BYTES = 64
 # Per sample of a chunk's rays: its distance and interval, their copies in occupied-first order and in a
@@ -238,7 +239,7 @@ def render_rays(
 
 @torch.no_grad()
 def render_rays_early_stop(
-    field: Field, rays: Rays, expression: torch.Tensor, n_samples: int, min_transmittance: float = 1e-3,
+    field: Field, rays: Rays, expression: torch.Tensor, n_samples: int, min_transmittance: float = MIN_TRANSMITTANCE,
     segment: int = SEGMENT, grid: OccupancyGrid | None = None,
 ) -> RenderOutput:
     """:func:`render_rays` (bin-centre samples, no gradients) front to back in segments of ``segment``

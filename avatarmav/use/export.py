@@ -26,6 +26,7 @@ from pydantic import Field
 from ..avatar.config import ModelConfig
 from ..avatar.model import AvatarField
 from ..avatar.model.occupancy import OccupancyGrid
+from ..avatar.render import MIN_TRANSMITTANCE, SEGMENT
 from ..avatar.runfolder import load_run_config
 from ..capture.tracking import N_SIGNALS, STABLE_LANDMARKS, FaceModel
 from ..core.arkit import NAMES as ARKIT_NAMES
@@ -85,6 +86,15 @@ class TensorEntry:
     length: Annotated[int, Field(ge=0, le=MAX_TENSORS_BYTES)]
     low: list[float] | None = None
     high: list[float] | None = None
+
+
+@config
+class EarlyStop:
+    """How the page drops a ray, as the Python renderer does (avatar/render.py, render_rays_early_stop): after each
+    ``segment`` of samples, once its transmittance is below ``min_transmittance``."""
+
+    segment: Annotated[int, Field(ge=1, le=4096)] = SEGMENT
+    min_transmittance: Annotated[float, Field(ge=0, lt=1)] = MIN_TRANSMITTANCE
 
 
 @config
@@ -206,6 +216,7 @@ class Manifest:
     face: FaceInfo | None = None  # when the avatar's dataset has a face model: live driving
     arkit_names: list[str] = field(default_factory=lambda: list(ARKIT_NAMES))  # ARKit's 52, in the scores' order
     arkit: ArkitInfo | None = None  # when the avatar's dataset has its blendshapes: named sliders
+    early_stop: EarlyStop = field(default_factory=EarlyStop)  # (exports before 2026-12-22: the same values)
 
     def __post_init__(self) -> None:
         if tuple(self.arkit_names) != ARKIT_NAMES:

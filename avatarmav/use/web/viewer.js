@@ -2,12 +2,11 @@
 // Python renderer (avatar/render.py, fast path) for the same camera, pose and expression: rays through pixel
 // centres into canonical space (docs/conventions.md), bin-centre samples between the ray's entry into and exit
 // from the canonical box, the occupancy grid's two skips, motion offsets, the appearance, alpha compositing
-// over white front to back, a ray dropped once its transmittance is below 1e-3 after a segment of 16 samples.
+// over white front to back, a ray dropped once its transmittance is below a threshold after a segment of samples
+// (the manifest's early_stop, as the Python renderer's).
 "use strict";
 
 (() => {
-const SEGMENT = 16;
-const MIN_TRANSMITTANCE = 1e-3;
 const WEIGHTS_WIDTH = 4096;  // texels per row of the MLP weights' texture
 
 // ------------------------------------------------------------------------------------------ reading an export
@@ -47,7 +46,9 @@ function level(grid, channels, n, k) {
 }
 
 // ------------------------------------------------------------------------------------------ the shader
-function fragmentSource(m) {
+function glslFloat(x) { const s = String(x); return /[.e]/.test(s) ? s : `${s}.0`; }  // a GLSL float literal
+
+function fragmentSource(m, stop) {  // stop: the manifest's early_stop
   const L = m.interp_levels, F = m.n_freqs, H = m.mlp_width;
   const A = m.appearance_channels * L;            // appearance features
   const AE = A * (1 + 2 * F);                     // ... encoded
@@ -211,7 +212,7 @@ void main() {
         T *= 1.0 - alpha;
       }
     }
-    if ((s + 1) % ${SEGMENT} == 0 && T <= ${MIN_TRANSMITTANCE}) break;
+    if ((s + 1) % ${stop.segment} == 0 && T <= ${glslFloat(stop.min_transmittance)}) break;
   }
   colour = vec4(rgb + T, 1.0);
 }`;
@@ -248,7 +249,7 @@ class AvatarViewer {
     this.gl = gl; this.canvas = canvas; this.m = manifest.model; this.manifest = manifest;
     const m = this.m;
     if (m.mlp_depth !== 1) throw new Error(`the viewer draws MLPs of one hidden layer, this avatar has ${m.mlp_depth}`);
-    this.program = this.compile(fragmentSource(m));
+    this.program = this.compile(fragmentSource(m, manifest.early_stop));
     gl.useProgram(this.program);
     this.quad();
     this.loadTensors(manifest, bin);
