@@ -63,7 +63,8 @@ from ..use.fidelity import MEASURES as FIDELITY_MEASURES
 from .config import BatchConfig, PipelineConfig
 from .pipeline import finished, run_pipeline
 from .pipelinefolder import MAX_STATE_BYTES, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state
-from .report import read_part, render_batch_html
+from .report import render_batch_html
+from .reportdata import read_part
 
 BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, LOGS_DIR = "batch.json", "summary.csv", "summary.json", "logs"
 BATCH_FOLDER = FolderKind("batch", (BATCH_FILE, SUMMARY_CSV, SUMMARY_JSON, REPORT_FILE, f"{LOGS_DIR}/*.log")

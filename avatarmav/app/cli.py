@@ -259,7 +259,7 @@ def cmd_get_models(args: argparse.Namespace) -> int:
 def _finished(out: Path, summary: dict, started: float) -> int:
     from ..avatar.runfolder import REPORT_FILE
     from .pipelinefolder import DATA_DIR
-    from .report import clip_advice
+    from .reportdata import clip_advice
 
     print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames. "
           f"Open {out / REPORT_FILE} ({time.perf_counter() - started:.0f} s in this call)")

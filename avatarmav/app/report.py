@@ -4,7 +4,8 @@ It reads only the files the stages write (docs/): the run's ``config.json`` and 
 ``eval/summary.json``, ``eval/frames.csv`` and ``eval/comparison.png``, ``renders/*.mp4`` (captions from
 ``renders/index.json``), the dataset and, when it came from ``avatarmav preprocess``, its ``report.json``,
 ``contact_sheet.png``, ``overlay.mp4`` and source video, and the stage timings of ``pipeline.json`` when a
-pipeline made the run. Missing parts are reported as missing, with the command that makes them.
+pipeline made the run (gathered by reportdata.py; the plots are reportplots.py's). Missing parts are reported as
+missing, with the command that makes them.
 
 Images and videos are embedded as data URIs, so the page can be mailed or moved alone. The numbers shown are
 also embedded as JSON (``<script id="report-data">``) for tools and tests.
@@ -13,48 +14,23 @@ also embedded as JSON (``<script id="report-data">``) for tools and tests.
 from __future__ import annotations
 
 import base64
-import csv
 import html
 import io
 import json
-import os
 from pathlib import Path
 from urllib.parse import quote
 
 import numpy as np
 from PIL import Image
 
-from ..avatar.runfolder import (
-    COMPARISON_FILE,
-    EVAL_DIR,
-    FRAMES_FILE,
-    RENDER_INDEX,
-    RENDERS_DIR,
-    REPORT_FILE,
-    SIDE_BY_SIDE_FILE,
-    SUMMARY_FILE,
-    load_run_config,
-    read_metrics,
-    run_dataset_folder,
-)
-from ..capture.prepare import arkit_figure, main_scores
-from ..capture.preprocessreport import PreprocessReport
-from ..core.dataset import (
-    CONTACT_SHEET_FILE,
-    OVERLAY_FILE,
-    PREPROCESS_REPORT_FILE,
-    TrackedDataset,
-    load_arkit,
-    load_dataset,
-)
+from ..avatar.runfolder import REPORT_FILE
+from ..capture.prepare import arkit_figure
+from ..core.dataset import load_dataset
 from ..core.errors import AvatarMavError, DatasetError, RunError
-from ..core.fileio import atomic_path, check_output_file, file_sha256, open_regular, read_file
+from ..core.fileio import atomic_path, check_output_file, read_file
 from ..core.metrics import spread
-from ..core.resources import format_bytes
-from ..core.validation import parse_json
-from ..use.evalfiles import EvalSummary
-from ..use.fidelity import FIELDS as FIDELITY_FIELDS
-from .pipelinefolder import RenderEntry, stage_timings
+from .reportdata import MAX_EMBEDDED_BYTES, advice_of, gather, source_stills
+from .reportplots import openness_curves_svg, svg, training_curve_svg
 
 STILLS = 6
 STILL_HEIGHT = 192
@@ -68,170 +44,6 @@ img, video { max-width: 100%; } .full { overflow-x: auto; } .full img { max-widt
 figure { display: inline-block; margin: 0.5em 1em 0.5em 0; vertical-align: top; }
 figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { color: #555; }
 """
-
-
-# ---------------------------------------------------------------------------------------------- reading
-
-
-# What the report reads of the stages' files, as core/validation.py's READS (more fields may be there): eval's
-# summary and the dataset's report.json by their schemas (use/evalfiles.py, capture/preprocessreport.py), the
-# renders' index by the pipeline's (pipelinefolder.py). A file that does not fit is shown as damaged, in place of its section.
-
-
-MAX_EMBEDDED_BYTES = 1 << 28  # an image or a video the page embeds; beyond, it is listed as too large
-
-
-def clip_advice(data_dir: Path) -> list[str]:
-    """What the clip of the dataset in ``data_dir`` shows too little of: its ``report.json``'s coverage advice
-    (capture/coverage.py); nothing when it has no such report, one from before the advice, or a damaged one (the
-    report page names that)."""
-    return _advice(read_part(Path(data_dir) / PREPROCESS_REPORT_FILE, PreprocessReport, []))
-
-
-def _advice(preprocess: dict | None) -> list[str]:
-    return (preprocess or {}).get("coverage", {}).get("advice", [])
-
-
-def read_part(path: Path, kind, problems: list[str]):
-    """The JSON in ``path`` once checked as ``kind``; None when it is absent, or damaged (then named in
-    ``problems``)."""
-    if not os.path.lexists(path):
-        return None
-    try:
-        data = read_file(path, AvatarMavError, max_bytes=1 << 26)
-        parse_json(kind, data, str(path), AvatarMavError)
-    except AvatarMavError as exc:
-        problems.append(str(exc))
-        return None
-    return json.loads(data)  # all of it, for the page's embedded data
-
-
-def _embedded(path: Path | None, problems: list[str]) -> str | None:
-    """``path`` as a string when it is there to embed (a regular file within MAX_EMBEDDED_BYTES); a problem
-    named in ``problems`` otherwise (absent: nothing)."""
-    if path is None or not os.path.lexists(path):
-        return None
-    try:
-        with open_regular(path, AvatarMavError) as file:
-            size = os.fstat(file.fileno()).st_size
-    except AvatarMavError as exc:
-        problems.append(f"not shown: {exc}")
-        return None
-    if size > MAX_EMBEDDED_BYTES:
-        problems.append(f"not shown: {path} is larger than {format_bytes(MAX_EMBEDDED_BYTES)}")
-        return None
-    return str(path)
-
-
-def _frame_columns(path: Path, problems: list[str]) -> dict[str, list[float | None]]:
-    """The numeric columns of ``eval/frames.csv``: ``psnr`` (every frame) and the fidelity measures (None
-    where a frame lacks one); {} when the file is absent or damaged (then named in ``problems``)."""
-    if not os.path.lexists(path):
-        return {}
-    try:
-        rows = list(csv.DictReader(io.StringIO(read_file(path, AvatarMavError, max_bytes=1 << 26).decode("utf-8"))))
-        columns = {"psnr": [float(row["psnr"]) for row in rows]}
-        for name in FIDELITY_FIELDS:
-            columns[name] = [float(row[name]) if row.get(name) else None for row in rows]
-    except AvatarMavError as exc:
-        problems.append(str(exc))
-        return {}
-    except (KeyError, TypeError, ValueError, UnicodeDecodeError, csv.Error):
-        problems.append(f"{path} is damaged: its columns cannot be read as numbers")
-        return {}
-    if not all(np.isfinite([v for values in columns.values() for v in values if v is not None])):
-        problems.append(f"{path} holds a value that is not a finite number")
-        return {}
-    return columns
-
-
-def _source_stills(dataset: TrackedDataset, picks: list[int]) -> list[np.ndarray]:
-    """The original video frames behind dataset frames ``picks``, or [] when the video is not readable, or not
-    the one that made the dataset: ``dataset.json`` names it by a path, which only the SHA-256 it records of the
-    video's content binds to that video."""
-    from ..core.video import read_frames
-
-    source = dataset.extra.get("source")
-    if not isinstance(source, dict):
-        return []
-    frames, video, digest = source.get("frames"), source.get("video"), source.get("sha256")
-    if not (source.get("kind") == "video" and isinstance(video, str) and isinstance(digest, str)
-            and isinstance(frames, list) and len(frames) == dataset.num_frames
-            and all(isinstance(f, int) and not isinstance(f, bool) and f >= 0 for f in frames)):
-        return []
-    try:
-        if file_sha256(Path(video), follow=True) != digest:
-            return []
-        wanted = {frames[i] for i in picks}
-        return [rgb for index, rgb in read_frames(Path(video), 0, max(wanted) + 1) if index in wanted]
-    except AvatarMavError:  # missing, not a file, not a readable video
-        return []
-
-
-def gather(run_dir: Path) -> dict:
-    """Everything the report shows, as plain data (paths as strings). Raises RunError for a non-run folder or
-    a damaged config or metrics file; other damaged files are listed under ``problems``."""
-    run_dir = Path(run_dir)
-    config = load_run_config(run_dir)
-    metrics = read_metrics(run_dir)
-    eval_dir = run_dir / EVAL_DIR
-    renders = run_dir / RENDERS_DIR
-    problems: list[str] = []
-    try:
-        data_dir = run_dataset_folder(run_dir, config)
-    except AvatarMavError as exc:
-        data_dir = None
-        problems.append(str(exc))
-    index = read_part(renders / RENDER_INDEX, dict[str, RenderEntry], problems) or {}
-    videos = [{"file": file, "caption": index.get(p.name, {}).get("caption", p.stem),
-               "ms_per_frame": index.get(p.name, {}).get("ms_per_frame"),
-               "fidelity": index.get(p.name, {}).get("fidelity")}
-              for p in sorted(renders.glob("*.mp4")) if (file := _embedded(p, problems))]
-    try:
-        stages = stage_timings(run_dir)
-    except AvatarMavError as exc:
-        stages = None
-        problems.append(str(exc))
-
-    def dataset_file(name: str) -> Path | None:
-        return None if data_dir is None else data_dir / name
-
-    return {
-        "run": str(run_dir.resolve()),
-        "dataset": config.dataset if data_dir is None else str(data_dir),
-        "dataset_bound": data_dir is not None,
-        "config": config.to_json(),
-        "training": {
-            "steps": metrics[-1]["step"] if metrics else 0,
-            "seconds": metrics[-1]["time_s"] if metrics else 0.0,
-            "curve": [{"time_s": m["time_s"], "step": m["step"], "psnr": m["psnr"]} for m in metrics],
-            "held_out": [{"time_s": m["time_s"], "step": m["step"], "psnr": m["eval_psnr"]}
-                         for m in metrics if "eval_psnr" in m],
-        },
-        "eval": read_part(eval_dir / SUMMARY_FILE, EvalSummary, problems),
-        "eval_frames": _frame_columns(eval_dir / FRAMES_FILE, problems),
-        "comparison": _embedded(eval_dir / COMPARISON_FILE, problems),
-        "side_by_side": _embedded(eval_dir / SIDE_BY_SIDE_FILE, problems),
-        "preprocess": data_dir and read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, problems),
-        "contact_sheet": _embedded(dataset_file(CONTACT_SHEET_FILE), problems),
-        "overlay": _embedded(dataset_file(OVERLAY_FILE), problems),
-        "arkit": _arkit_scores(data_dir, problems),
-        "videos": videos,
-        "stages": stages,
-        "problems": problems,
-    }
-
-
-def _arkit_scores(data_dir: Path | None, problems: list[str]) -> dict | None:
-    """The dataset's main ARKit scores over time (prepare.main_scores), or None without them."""
-    if data_dir is None:
-        return None
-    try:
-        take = load_arkit(data_dir)  # the frames are counted where the run loads its dataset
-    except AvatarMavError as exc:
-        problems.append(str(exc))
-        return None
-    return None if take is None else main_scores(take)
 
 
 # ---------------------------------------------------------------------------------------------- HTML parts
@@ -270,59 +82,6 @@ def _table(rows: list[tuple[str, str]], header: tuple[str, str] | None = None) -
     return f"<table>{head}{body}</table>"
 
 
-def training_curve_svg(training: dict) -> str:
-    """PSNR against training seconds as an inline SVG (matplotlib): every logged batch and the held-out frames."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
-    curve = training["curve"]
-    ax.plot([c["time_s"] for c in curve], [c["psnr"] for c in curve], lw=1, color="#9ab", label="training batch")
-    held = training["held_out"]
-    if held:
-        ax.plot([h["time_s"] for h in held], [h["psnr"] for h in held], "o-", color="#c40", label="held-out frames")
-    ax.set_xlabel("training time (s)")
-    ax.set_ylabel("PSNR (dB)")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    return _svg(fig)
-
-
-def openness_curves_svg(columns: dict) -> str:
-    """Eye and mouth openness of the ground truth and the render over the held-out frames, as inline SVG; a
-    render without a face leaves a gap in its curve."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 2.8), dpi=100)
-    frames = np.arange(len(columns["eye_gt"]))
-    for ax, part in zip(axes, ("eye", "mouth")):
-        for source, colour in (("gt", "#333"), ("render", "#c40")):
-            values = [np.nan if v is None else v for v in columns[f"{part}_{source}"]]
-            ax.plot(frames, values, "-", lw=1.2, color=colour, label="ground truth" if source == "gt" else "render")
-        ax.set_title(f"{part} openness", fontsize=10)
-        ax.set_xlabel("held-out frame")
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="lower right", fontsize=8)
-    return _svg(fig)
-
-
-def _svg(fig) -> str:
-    """A matplotlib figure as inline SVG (closed afterwards)."""
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    buffer = io.StringIO()
-    fig.savefig(buffer, format="svg")
-    plt.close(fig)
-    svg = buffer.getvalue()
-    return svg[svg.index("<svg"):]  # drop the XML prologue: the SVG sits inside the HTML
-
-
 def _stills_section(data: dict) -> str:
     if not data["dataset_bound"]:
         return MISSING.format(html.escape(f"the run's dataset {data['dataset']} is not shown: see above"))
@@ -332,7 +91,7 @@ def _stills_section(data: dict) -> str:
         return MISSING.format(html.escape(f"the dataset cannot be read: {exc}"))
     picks = spread(dataset.num_frames, STILLS)
     parts = []
-    originals = _source_stills(dataset, picks)
+    originals = source_stills(dataset, picks)
     if originals:
         imgs = "".join(f'<img alt="input frame" src="{_image_uri(rgb, STILL_HEIGHT)}">' for rgb in originals)
         parts.append(f'<p>Input video frames</p><div class="strip">{imgs}</div>')
@@ -369,7 +128,7 @@ def _preprocess_section(data: dict) -> str:
         parts.append(_video(data["overlay"], "Tracking overlay of every frame"))
     if data["arkit"]:
         parts.append("<p>What the face does: ARKit blendshapes read from each frame (docs/arkit.md)</p>"
-                     + _svg(arkit_figure(data["arkit"], width_inches=9.0)))
+                     + svg(arkit_figure(data["arkit"], width_inches=9.0)))
     return "".join(parts)
 
 
@@ -487,7 +246,7 @@ def render_html(data: dict) -> str:
     ]
     body = "".join(f"<h2>{title}</h2>{content}" for title, content in sections)
     problems = "".join(MISSING.format(html.escape(p)) for p in data["problems"])
-    advice = _advice(data["preprocess"])
+    advice = advice_of(data["preprocess"])
     if advice:
         problems += ("<p>What the clip shows too little of:</p><ul>"
                      + "".join(f'<li class="missing">{html.escape(line)}</li>' for line in advice) + "</ul>")
