@@ -1,7 +1,7 @@
 """How long the command line takes to answer without doing any work: ``avatarmav --help``, a command's ``--help``
 and a refused value, each in a fresh process (issue 37's target: under 1 s). Prints a table and writes JSON.
 
-    python bench/cli_speed.py [OUT.json] [--repeats N]
+    python bench/cli_speed.py [--repeats 5] [--json bench/results/cli_speed.json]
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 CASES = {
     "avatarmav --help": ["--help"],
@@ -31,7 +32,7 @@ def seconds(argv: list[str]) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("out", nargs="?", help="JSON file to write (default: none)")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "cli_speed.json")
     parser.add_argument("--repeats", type=int, default=5, help="runs per case; the median is reported (default: 5)")
     args = parser.parse_args()
     seconds(["--help"])  # the first run fills the file cache
@@ -39,9 +40,8 @@ def main() -> None:
     print("| command | seconds (median) |\n|---|---|")
     for name, value in rows.items():
         print(f"| `{name}` | {value:.2f} |")
-    if args.out:
-        with open(args.out, "w") as file:
-            json.dump(rows, file, indent=1)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
