@@ -134,6 +134,7 @@ def test_every_scalar_field_of_nested_configs_is_a_flag_with_its_comment():
     assert helps["--steps"] == "how many steps (default: 10)"
     assert helps["--width"] == "how wide (default: 3)" and helps["--inner-kind"] == "which one (default: a)"
     assert "--secret" not in helps and "--pairs" not in helps
+    assert "inner (Inner): A nested config:\n  --width" in parser.format_help()  # a nested config's own heading
     built = options.build(parse(options, "--width", "5", "--switch"))
     assert built == Outer(inner=Inner(width=5), switch=True)
     assert options.nested(parse(options, "--inner-kind", "b")) == {"inner": {"kind": "b"}}

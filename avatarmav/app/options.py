@@ -102,6 +102,12 @@ def _kind(hint: Any) -> tuple[Any, tuple | None]:
             return hint, None
 
 
+def _heading(cls: type, path: tuple[str, ...]) -> str:
+    """A nested config's heading in the help: its dotted path and its docstring's first sentence."""
+    first = (cls.__doc__ or "").strip().split("\n\n")[0].split(". ")[0].replace("\n", " ").replace("``", "").rstrip(".")
+    return f"{'.'.join(path)} ({cls.__name__}){': ' + first if first else ''}"
+
+
 def _config_type(hint: Any) -> type | None:
     """The config dataclass a field holds (``Cfg`` or ``Cfg | None``), or None for any other type."""
     kind, choices = _kind(hint)
@@ -178,11 +184,16 @@ class ConfigOptions:
         return next(leaf.flag for leaf in self.leaves() if leaf.dest == name)
 
     def add_to(self, parser: argparse.ArgumentParser) -> None:
-        """Add the flags to ``parser`` (under ``title``)."""
-        group = parser.add_argument_group(self.title) if self.title else parser
+        """Add the flags to ``parser``: under ``title``, and a nested config's under a heading of its own."""
+        top = parser.add_argument_group(self.title) if self.title else parser
+        groups: dict[tuple[str, ...], Any] = {}
         for leaf in self.leaves():
             if self.shared and leaf.flag in parser._option_string_actions:
                 continue
+            outer = leaf.path[:-1]
+            if outer and outer not in groups:
+                groups[outer] = parser.add_argument_group(_heading(leaf.owner, outer))
+            group = groups[outer] if outer else top
             kind, choices = _kind(leaf.hint)
             words = self.defaults.get(leaf.dest, self._default_words(leaf))
             common = {"dest": leaf.dest, "default": argparse.SUPPRESS,
