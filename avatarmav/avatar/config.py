@@ -60,7 +60,9 @@ class ModelConfig:
     deform_mlp_depth: Depth = 3  # its hidden layers
     sum_offset_scale: Annotated[float, Field(gt=0, le=100)] = 0.1  # "sum" scales f_d's output (the authors' code)
     density_shift: Annotated[float, Field(ge=-100, le=100)] = -1.0  # sigma = softplus(raw + shift): thin fog at start
-    occupancy_resolution: GridCells = 64  # cells per axis of the empty-space-skipping grid (occupancy.py)
+    # cells per axis of the empty-space-skipping grid (occupancy.py): the model's, as it shapes the grid saved with
+    # it (checkpoint, export); when and how training keeps the grid is TrainConfig.occupancy's
+    occupancy_resolution: GridCells = 64
     # the MLPs' matrix products: auto (bfloat16 on a CPU with bfloat16 instructions, AVX512-BF16 or AMX, float32
     # elsewhere), float32 or bfloat16 (docs/model.md, "Performance notes")
     mlp_precision: Annotated[Precision, Flag("--precision")] = "auto"
