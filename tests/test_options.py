@@ -9,7 +9,7 @@ import argparse
 import json
 import subprocess
 import sys
-from dataclasses import field
+from dataclasses import field, replace
 from typing import Annotated, Literal
 
 import pytest
@@ -216,7 +216,7 @@ def test_train_flags_reach_the_run_config_over_the_preset():
     given = TRAINING.nested(args)
     assert given == {"preset": "cpu", "model": {"appearance_resolution": 32},
                      "train": {"offset_weight": 0.5, "rays_per_batch": 128, "occupancy": {"warmup": 64}}}
-    config = RunConfig.from_preset("data", "cpu", given["model"], **given["train"])
+    config = replace(TRAINING, base=RunConfig.from_preset("data", "cpu")).build(args)  # as cmd_train builds it
     assert (config.train.offset_weight, config.train.rays_per_batch, config.train.occupancy.warmup) == (0.5, 128, 64)
     assert config.train.iterations == PRESETS["cpu"].train.iterations and config.model.appearance_resolution == 32
 

@@ -27,6 +27,7 @@ from avatarmav.app import webcam
 from avatarmav.app.batch import BATCH_FILE, open_batch
 from avatarmav.app.config import BatchConfig
 from avatarmav.app.report import write_report
+from avatarmav.app.reportdata import clip_advice
 from avatarmav.app.serve import PageServer
 from avatarmav.avatar.config import RunConfig
 from avatarmav.avatar.synth import write_synthetic_dataset
@@ -206,6 +207,35 @@ def test_a_pipe_in_a_shared_folder_is_refused_not_waited_for(tiny_run, tmp_path,
         assert_refused(cli(capsys, "render", run, "--drive", data, "--out", tmp_path / "x.mp4", "--device", "cpu"),
                        "face_model.npz is not a file but a named pipe")
         assert_refused(cli(capsys, "report", tmp_path / "missing"), "is not a folder")
+
+
+def test_the_clips_advice_is_read_only_from_a_regular_report_in_a_real_folder(tmp_path):
+    """The last lines of run and demo read OUT/data/report.json: a link (to it or to the folder), a pipe or a
+    missing folder there gives no advice, never another file's words or a wait."""
+    coverage = {"seconds": 4.0, "closed_frames": 0, "blinks": 0, "mouth_open_p95": 0.2, "yaw_range_deg": 5.0,
+                "pitch_range_deg": 3.0, "advice": ["leaked"]}
+    report = {"video": {}, "frames_in": 10, "frames_kept": 10, "dropped": [], "coverage": coverage,
+              "reprojection_px": {"median": 0.5, "p95": 0.9, "per_frame": [0.5] * 10}, "camera": {},
+              "crop": {"x0": 0.0, "y0": 0.0, "side": 64.0}, "bbox_min": [-1.0] * 3, "bbox_max": [1.0] * 3,
+              "config": {}, "seconds": {"total": 1.0}}
+    secret = tmp_path / "elsewhere"
+    secret.mkdir()
+    (secret / "report.json").write_text(json.dumps(report))
+    real = tmp_path / "real"
+    real.mkdir()
+    (real / "report.json").write_text(json.dumps(report))
+    assert clip_advice(real) == ["leaked"]  # a regular report in a real folder is read
+    (real / "report.json").write_text(json.dumps({"coverage": coverage}))
+    assert clip_advice(real) == []  # not a whole report: its schema refuses it, quietly
+    linked = tmp_path / "linked"
+    linked.symlink_to(secret)  # the folder through a link
+    (tmp_path / "inner").mkdir()
+    (tmp_path / "inner" / "report.json").symlink_to(secret / "report.json")  # the file through a link
+    (tmp_path / "piped").mkdir()
+    os.mkfifo(tmp_path / "piped" / "report.json")
+    with watchdog():
+        for folder in (linked, tmp_path / "inner", tmp_path / "piped", tmp_path / "missing"):
+            assert clip_advice(folder) == []
 
 
 def test_the_report_shows_the_input_video_only_when_it_made_the_dataset(tmp_path):

@@ -105,26 +105,20 @@ def _advise(advice: list[str]) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from ..core.errors import ConfigError
-
     device_name = DEVICE.build(args).device
-    given = TRAINING.nested(args)
-    train = given.get("train", {})
-    iterations = train.pop("iterations", None)
+    given = TRAINING.given(args)
+    iterations = given.get("train.iterations")
     if args.resume:
-        flags = [TRAINING.flag(name) for name in TRAINING.given(args) if name != "train.iterations"]
+        flags = [TRAINING.flag(name) for name in given if name != "train.iterations"]
         if flags:
             raise AvatarMavError(f"--resume continues a run with its saved settings; drop {', '.join(flags)}")
         if args.dataset is not None:
             raise AvatarMavError("--resume takes only the RUN folder: the dataset is read from its config.json")
     elif args.dataset is None:
         raise AvatarMavError("give a DATASET folder to train on (or --resume to continue a run)")
-    else:
-        try:
-            config = RunConfig.from_preset(Path(args.dataset), given.get("preset", DEFAULT_PRESET), given.get("model"),
-                                           iterations=iterations, **train)
-        except ConfigError as exc:
-            raise ConfigError(TRAINING.rename(str(exc), TRAINING.given(args))) from None
+    else:  # the flags given, over their preset's recipe
+        preset = RunConfig.from_preset(Path(args.dataset), given.get("preset", DEFAULT_PRESET))
+        config = dataclasses.replace(TRAINING, base=preset).build(args)
     from ..avatar.train import Trainer
     from ..core.resources import resolve_device
 

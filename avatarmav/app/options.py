@@ -276,17 +276,16 @@ def _walk(cls: type, base: Any, path: tuple[str, ...]) -> Iterable[Leaf]:
 def _replaced(cls: type, base: Any, values: dict[str, Any]) -> Any:
     """``cls`` (or ``base`` with replacements) with ``values``, a nested config's dict applied to its own
     default (or ``base``'s)."""
-    current = base if base is not None else None
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = get_type_hints(cls, include_extras=True)
     built = {}
     for name, value in values.items():
         nested = _config_type(hints[name]) if name in hints else None
         if nested is not None and isinstance(value, dict):
-            inner = getattr(current, name) if current is not None else _default(fields[name])
+            inner = getattr(base, name) if base is not None else _default(fields[name])
             value = _replaced(nested, inner if inner is not None else nested(), value)
         built[name] = value
-    return dataclasses.replace(current, **built) if current is not None else cls(**built)
+    return dataclasses.replace(base, **built) if base is not None else cls(**built)
 
 
 def _default(field: dataclasses.Field) -> Any:

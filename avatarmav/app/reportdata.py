@@ -54,8 +54,12 @@ MAX_EMBEDDED_BYTES = 1 << 28  # an image or a video the page embeds; beyond, it 
 def clip_advice(data_dir: Path) -> list[str]:
     """What the clip of the dataset in ``data_dir`` shows too little of: its ``report.json``'s coverage advice
     (capture/coverage.py); nothing when it has no such report, one from before the advice, or a damaged one (the
-    report page names that)."""
-    return advice_of(read_part(Path(data_dir) / PREPROCESS_REPORT_FILE, PreprocessReport, []))
+    report page names that), or when ``data_dir`` is a link or not a folder (read_part refuses a link, a pipe or a
+    huge file as the report itself)."""
+    data_dir = Path(data_dir)
+    if data_dir.is_symlink() or not data_dir.is_dir():
+        return []
+    return advice_of(read_part(data_dir / PREPROCESS_REPORT_FILE, PreprocessReport, []))
 
 
 def advice_of(preprocess: dict | None) -> list[str]:

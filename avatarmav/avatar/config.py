@@ -200,13 +200,9 @@ class RunConfig:
 
     @staticmethod
     def from_preset(dataset: Path, preset: str, model: dict | None = None, **overrides) -> "RunConfig":
-        """A preset's recipe with the given :class:`TrainConfig` fields replaced (``occupancy``: a dict of its
-        fields) and its :class:`ModelConfig` with the fields of ``model``; None values are ignored."""
-        given = {k: v for k, v in overrides.items() if v is not None}
-        base = PRESETS[preset].train
-        if isinstance(given.get("occupancy"), dict):
-            given["occupancy"] = replace(base.occupancy or OccupancyConfig(), **given["occupancy"])
-        train_cfg = replace(base, **given)
+        """A preset's recipe with the given :class:`TrainConfig` fields replaced and its :class:`ModelConfig` with
+        the fields of ``model``; None values are ignored."""
+        train_cfg = replace(PRESETS[preset].train, **{k: v for k, v in overrides.items() if v is not None})
         model = replace(PRESETS[preset].model, **{k: v for k, v in (model or {}).items() if v is not None})
         return RunConfig(dataset=str(Path(dataset).resolve()), preset=preset, model=model, train=train_cfg)
 

@@ -31,8 +31,6 @@ BBOX_MIN = (-1.2, -1.3, -1.2)
 BBOX_MAX = (1.2, 1.3, 1.2)
 
 
-
-
 def _ellipsoid_sdf(p: torch.Tensor, centre, radii) -> torch.Tensor:
     """Approximate signed distance to an ellipsoid (scaled sphere distance), ``(..., 3) -> (...)``."""
     q = (p - torch.tensor(centre)) / torch.tensor(radii)

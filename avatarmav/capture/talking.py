@@ -45,7 +45,6 @@ from ..core.video import write_video
 from .config import TalkingConfig
 
 
-
 @dataclass
 class TalkingMotion:
     """Per-frame curves, each ``(T,)``: ``mouth``, ``blink``, ``brow``, ``smile`` in [0, 1]; ``yaw``,

@@ -52,8 +52,6 @@ HAIR_WIDTH, HAIR_HEIGHT, HAIR_ABOVE = 0.5, 0.25, 0.05
 SEPARATOR = 128  # grey of the lines between the side-by-side's rows (the images are over white)
 
 
-
-
 # ---------------------------------------------------------------------------------------------- loading
 
 
@@ -140,8 +138,6 @@ def write_side_by_side(path: Path, target: np.ndarray, render: np.ndarray,
     with atomic_path(path) as tmp:
         Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, format="PNG")
     return zooms
-
-
 
 
 def write_frames_csv(path: Path, rows: list[dict]) -> None:
