@@ -39,7 +39,7 @@ from avatarmav.core.resources import CpuShare
 VIDEOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "videos"
 CLIPS = ("mt_wojtek.mp4", "lp_d3.mp4", "mt_duda.mp4")
 # A few frames and iterations each; 60 iterations, so that a training runs long enough to be killed in the middle.
-TINY = PipelineConfig(size=64, max_frames=12, iterations=60, rays=128, render_resolution=32, orbit_views=2,
+TINY = PipelineConfig(size=64, max_frames=12, iterations=60, rays_per_batch=128, render_resolution=32, orbit_views=2,
                       self_frames=2, device="cpu")
 KILLED = "lp_d3"  # the subject whose training worker is killed once
 
@@ -265,6 +265,20 @@ def test_a_batch_folder_continues_only_with_its_own_settings(tmp_path):
     with pytest.raises(AvatarMavError, match="not made by avatarmav batch"):
         open_batch(mine, BatchConfig(pipeline=TINY), [video], overwrite=False)
     assert (mine / "notes.txt").read_text() == "mine"
+
+
+def test_a_batch_folder_of_an_earlier_version_continues(tmp_path):
+    """batch.json written when PipelineConfig's rays_per_batch was named rays (config.RENAMED_FIELDS)."""
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"x")
+    out = tmp_path / "out"
+    open_batch(out, BatchConfig(pipeline=TINY), [video], overwrite=False)
+    state = json.loads((out / "batch.json").read_text())
+    state["pipeline"]["rays"] = state["pipeline"].pop("rays_per_batch")
+    (out / "batch.json").write_text(json.dumps(state))
+    assert open_batch(out, BatchConfig(pipeline=TINY), [video], overwrite=False) == {"clip": video}
+    with pytest.raises(AvatarMavError, match=r"other settings \(changed: rays_per_batch\)"):
+        open_batch(out, BatchConfig(pipeline=replace(TINY, rays_per_batch=64)), [video], overwrite=False)
 
 
 def test_without_ray_the_batch_says_how_to_get_it(monkeypatch):

@@ -8,6 +8,7 @@ import io
 import json
 import re
 import shutil
+from dataclasses import asdict
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 
 from avatarmav.app import pipeline
 from avatarmav.app.cli import main
+from avatarmav.app.config import DemoConfig, PipelineConfig
 from avatarmav.app.pipeline import STATE_FILE, find_shared_video
 from avatarmav.app.report import write_report
 from avatarmav.avatar.runfolder import read_metrics
@@ -173,6 +175,19 @@ def test_report_of_an_unevaluated_run_says_how_to_evaluate(demo, tmp_path):
 def test_the_same_out_with_other_settings_is_refused(demo, capsys):
     assert main(["demo", str(demo["out"]), *TINY[:-2], "--drive", "synthetic", "--seed", "1"]) == 2
     assert "other settings" in capsys.readouterr().err
+
+
+def test_an_out_folder_of_an_earlier_version_continues(tmp_path, capsys):
+    """pipeline.json written when PipelineConfig's rays_per_batch was named rays (config.RENAMED_FIELDS)."""
+    for settings in ({"pipeline": asdict(PipelineConfig())}, {"demo": asdict(DemoConfig()), "driver": "synthetic"}):
+        out = tmp_path / str(len(settings))
+        pipeline.Pipeline(out, settings)
+        state = json.loads((out / STATE_FILE).read_text())
+        earlier = state["settings"].get("demo", state["settings"])["pipeline"]
+        earlier["rays"] = earlier.pop("rays_per_batch")
+        (out / STATE_FILE).write_text(json.dumps(state))
+        pipeline.Pipeline(out, settings)
+        assert "continuing in" in capsys.readouterr().out
 
 
 def test_report_and_run_reject_bad_input_with_one_line(tmp_path, capsys):

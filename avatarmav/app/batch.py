@@ -62,7 +62,7 @@ from ..use.evalfiles import EvalSummary
 from ..use.fidelity import MEASURES as FIDELITY_MEASURES
 from .config import BatchConfig, PipelineConfig
 from .pipeline import finished, run_pipeline
-from .pipelinefolder import MAX_STATE_BYTES, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, read_state
+from .pipelinefolder import MAX_STATE_BYTES, PIPELINE_FOLDER, RUN_DIR, STATE_FILE, current_names, read_state
 from .report import render_batch_html
 from .reportdata import read_part
 
@@ -152,7 +152,7 @@ def read_batch_state(path: Path) -> dict:
     reserved = sorted(set(state["subjects"]) & RESERVED)
     if reserved:
         raise AvatarMavError(f"{path} is not valid: subject {reserved[0]!r} is the name of one of the batch's files")
-    return dict(state)
+    return current_names(dict(state))
 
 
 def plan_batch(out: Path, cfg: BatchConfig, videos: list[Path], overwrite: bool) -> tuple[dict[str, Path], dict]:

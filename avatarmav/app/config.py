@@ -15,6 +15,9 @@ from ..core.validation import (Flag, ImageSide, NonNegativeFloat, NonNegativeInt
                                config)
 
 CPU_RENDER_WIDTH = 128  # default width of the rendered videos on a CPU: a frame costs seconds there
+# PipelineConfig's fields renamed since pipeline.json and batch.json first held them (earlier name -> today's,
+# the stage's own): such a file of an earlier version is read with today's names (pipelinefolder.py).
+RENAMED_FIELDS = {"rays": "rays_per_batch"}
 
 
 @config
@@ -26,7 +29,8 @@ class PipelineConfig:
     preset: Preset | None = None  # training recipe; None: cpu on a CPU, paper on a GPU
     motion: MotionKind | None = None  # motion model; None: the preset's
     iterations: PositiveInt | None = None  # training iterations; None: the preset's
-    rays: PositiveInt | None = None  # rays per training iteration; None: the preset's
+    # rays per training iteration; None: the preset's
+    rays_per_batch: Annotated[PositiveInt | None, Flag("--rays")] = None
     max_minutes: PositiveFloat | None = None  # training budget, minutes
     # width of the rendered videos, px; None: CPU_RENDER_WIDTH on a CPU, the training width on a GPU
     render_resolution: PositiveInt | None = None

@@ -138,7 +138,7 @@ def _train(pipe: Pipeline, cfg: PipelineConfig) -> dict:
     else:
         preset = cfg.preset or ("cpu" if device.type == "cpu" else "paper")
         config = RunConfig.from_preset(data_dir, preset, {"motion": cfg.motion}, iterations=cfg.iterations,
-                                       rays_per_batch=cfg.rays)
+                                       rays_per_batch=cfg.rays_per_batch)
         trainer = Trainer.create(data_dir, run_dir, config, device)
     budget = None if cfg.max_minutes is None else max(0.0, cfg.max_minutes - trainer.train_seconds / 60)
     reason = trainer.train(max_minutes=budget)

@@ -25,6 +25,7 @@ from ..core.errors import AvatarMavError
 from ..core.fileio import FolderKind, folder_kind, read_file
 from ..core.validation import READS, STRICT, NonNegativeFloat, parse_json
 from ..use.fidelity import SequenceFidelity
+from .config import RENAMED_FIELDS
 
 STATE_FILE = "pipeline.json"
 MAX_STATE_BYTES = 1 << 24  # of pipeline.json and batch.json: settings and a record per stage or subject
@@ -63,7 +64,21 @@ class PipelineState(TypedDict):
 def read_state(path: Path) -> dict:
     """The checked content of a ``pipeline.json``; AvatarMavError with one line when it is damaged."""
     data = read_file(path, AvatarMavError, max_bytes=MAX_STATE_BYTES)
-    return dict(parse_json(PipelineState, data, str(path), AvatarMavError))
+    return current_names(dict(parse_json(PipelineState, data, str(path), AvatarMavError)))
+
+
+def current_names(state: dict) -> dict:
+    """A pipeline.json or batch.json of an earlier version with each PipelineConfig in it (a dict under
+    ``"pipeline"``) under today's field names (:data:`~avatarmav.app.config.RENAMED_FIELDS`), so that an
+    unfinished OUT of that version continues."""
+    def renamed(key: str, value):
+        if not isinstance(value, dict):
+            return value
+        if key == "pipeline":
+            value = {RENAMED_FIELDS.get(name, name): inner for name, inner in value.items()}
+        return {name: renamed(name, inner) for name, inner in value.items()}
+
+    return renamed("", state)
 
 
 def stage_timings(run_dir: Path) -> dict[str, float] | None:

@@ -13,6 +13,8 @@ from ..avatar.config import RENDER_CHUNK
 from ..core.resources import AUTO_DEVICE
 from ..core.validation import NO_FLAG, Flag, PositiveInt, config
 
+DriverFrames = Literal["eval", "all"]  # a driving dataset's frames that play: its held-out ones or all
+
 
 @config
 class EvalConfig:
@@ -39,9 +41,9 @@ class ExportConfig:
     # another person's (its motion transferred as render --drive does)
     drive: Path | None = None
     # the driver's held-out frames or all of them; None: eval for the run's own dataset, all for another
-    drive_frames: Literal["eval", "all"] | None = None
+    frames: Annotated[DriverFrames | None, Flag("--drive-frames")] = None
     # play the driver's head motion; None: yes for the run's own dataset, no (the mean pose) for another
-    drive_head_motion: bool | None = None
+    head_motion: Annotated[bool | None, Flag("--drive-head-motion")] = None
     device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
 
 
@@ -61,7 +63,7 @@ class DriveConfig(RenderConfig):
     """Settings of :func:`~avatarmav.use.reenact.render_driven`."""
 
     # the driver's held-out frames or all of them; None: eval for self reenactment, all for another driver
-    frames: Literal["eval", "all"] | None = None
+    frames: DriverFrames | None = None
     # how another person's expressions become the avatar's: their ARKit blendshapes (docs/arkit.md), the two
     # face models (docs/rendering.md), or auto: the blendshapes where both datasets have them (they follow the
     # eyes and the mouth more closely, docs/arkit.md "Measured"), else the face models
