@@ -8,7 +8,9 @@ pipeline made the run (gathered by reportdata.py; the plots are reportplots.py's
 missing, with the command that makes them.
 
 Images and videos are embedded as data URIs, so the page can be mailed or moved alone. The numbers shown are
-also embedded as JSON (``<script id="report-data">``) for tools and tests.
+also embedded as JSON (``<script id="report-data">``) for tools and tests. The page's HTML is the jinja2 templates
+in templates/ (report.html.j2, and batch.html.j2 for ``avatarmav batch``'s page, both in page.html.j2's frame),
+which escape every value they print; this module computes what they show: the values, the data URIs, the plots.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from pathlib import Path
 from urllib.parse import quote
 
 import numpy as np
+from jinja2 import Environment, PackageLoader, StrictUndefined
+from markupsafe import Markup
 from PIL import Image
 
 from ..avatar.runfolder import REPORT_FILE
@@ -34,19 +38,23 @@ from .reportplots import openness_curves_svg, svg, training_curve_svg
 
 STILLS = 6
 STILL_HEIGHT = 192
-MISSING = '<p class="missing">{}</p>'
-STYLE = """
-body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; padding: 0 1em; color: #222; }
-h1 { margin-bottom: 0.2em; } h2 { margin-top: 1.8em; border-bottom: 1px solid #ddd; }
-table { border-collapse: collapse; margin: 0.5em 0; } td, th { padding: 0.25em 0.8em; border-bottom: 1px solid #eee; }
-th { text-align: left; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
-img, video { max-width: 100%; } .full { overflow-x: auto; } .full img { max-width: none; } .strip img { height: 160px; margin: 2px; }
-figure { display: inline-block; margin: 0.5em 1em 0.5em 0; vertical-align: top; }
-figcaption { font-size: 0.9em; color: #555; } .missing { color: #a33; } .lead { color: #555; }
-"""
 
 
-# ---------------------------------------------------------------------------------------------- HTML parts
+def _printed(value):
+    """What a template prints of ``value``: markup as it is, anything else escaped."""
+    if hasattr(value, "__html__"):
+        return value
+    # html.escape's entities (&#x27;, not markupsafe's &#39;): those the page always had, so it is the same bytes
+    return Markup(html.escape(str(value), quote=True))
+
+
+# The pages' templates (templates/*.html.j2), every value they print escaped: only Markup goes in as it is (the
+# plots' SVG, the embedded JSON, the templates' own macros).
+PAGES = Environment(loader=PackageLoader(__package__, "templates"), autoescape=True, finalize=_printed,
+                    undefined=StrictUndefined, keep_trailing_newline=True)
+
+
+# ---------------------------------------------------------------------------------------------- what the page shows
 
 
 def _data_uri(data: bytes, mime: str) -> str:
@@ -62,49 +70,31 @@ def _image_uri(rgb: np.ndarray, height: int | None = None, fmt: str = "JPEG") ->
     return _data_uri(buffer.getvalue(), f"image/{fmt.lower()}")
 
 
-def _file_bytes(path: str) -> bytes:
-    return read_file(Path(path), AvatarMavError, max_bytes=MAX_EMBEDDED_BYTES)
+def _file_uri(path: str | None, mime: str = "image/png") -> str | None:
+    """The file at ``path`` as a data URI; None without a path."""
+    if not path:
+        return None
+    return _data_uri(read_file(Path(path), AvatarMavError, max_bytes=MAX_EMBEDDED_BYTES), mime)
 
 
-def _file_img(path: str, alt: str) -> str:
-    return f'<img alt="{html.escape(alt)}" src="{_data_uri(_file_bytes(path), "image/png")}">'
-
-
-def _video(path: str, caption: str) -> str:
-    uri = _data_uri(_file_bytes(path), "video/mp4")
-    return (f'<figure><video controls loop muted autoplay playsinline src="{uri}"></video>'
-            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
-
-
-def _table(rows: list[tuple[str, str]], header: tuple[str, str] | None = None) -> str:
-    head = f"<tr><th>{header[0]}</th><th>{header[1]}</th></tr>" if header else ""
-    body = "".join(f'<tr><th>{html.escape(k)}</th><td class="num">{html.escape(v)}</td></tr>' for k, v in rows)
-    return f"<table>{head}{body}</table>"
-
-
-def _stills_section(data: dict) -> str:
+def _stills(data: dict) -> dict:
+    """The input section: frames of the source video (when it is the dataset's) and the same frames of the dataset,
+    as data URIs; or, under ``missing``, why not."""
     if not data["dataset_bound"]:
-        return MISSING.format(html.escape(f"the run's dataset {data['dataset']} is not shown: see above"))
+        return {"missing": f"the run's dataset {data['dataset']} is not shown: see above"}
     try:
         dataset = load_dataset(Path(data["dataset"]), progress=False)
     except DatasetError as exc:
-        return MISSING.format(html.escape(f"the dataset cannot be read: {exc}"))
+        return {"missing": f"the dataset cannot be read: {exc}"}
     picks = spread(dataset.num_frames, STILLS)
-    parts = []
-    originals = source_stills(dataset, picks)
-    if originals:
-        imgs = "".join(f'<img alt="input frame" src="{_image_uri(rgb, STILL_HEIGHT)}">' for rgb in originals)
-        parts.append(f'<p>Input video frames</p><div class="strip">{imgs}</div>')
-    imgs = "".join(f'<img alt="matted frame" src="{_image_uri(dataset.images[i, ..., :3].numpy(), STILL_HEIGHT)}">'
-                   for i in picks)
-    parts.append(f'<p>The same frames in the tracked dataset (head crop, matte, white background)</p>'
-                 f'<div class="strip">{imgs}</div>')
-    return "".join(parts)
+    return {"missing": None, "originals": [_image_uri(rgb, STILL_HEIGHT) for rgb in source_stills(dataset, picks)],
+            "matted": [_image_uri(dataset.images[i, ..., :3].numpy(), STILL_HEIGHT) for i in picks]}
 
 
-def _preprocess_section(data: dict) -> str:
-    parts = []
-    pre = data["preprocess"]
+def _tracking(data: dict) -> dict:
+    """The matte and tracking section: the preprocessing report's rows (None without one), the contact sheet, the
+    overlay video and the ARKit scores' plot (None where absent)."""
+    pre, rows = data["preprocess"], None
     if pre is not None:
         rows = [("frames kept / read", f"{pre['frames_kept']} / {pre['frames_in']}"),
                 ("reprojection error, median", f"{pre['reprojection_px']['median']:.2f} px"),
@@ -117,25 +107,16 @@ def _preprocess_section(data: dict) -> str:
                      ("head turn (yaw / pitch, 5th-95th percentile)",
                       f"{shown['yaw_range_deg']:.0f} / {shown['pitch_range_deg']:.0f} degrees")]
         rows += [(f"seconds: {k}", f"{v:.1f}") for k, v in pre["seconds"].items()]
-        parts.append(_table(rows))
-    else:
-        parts.append('<p class="lead">The dataset was not made by avatarmav preprocess: no tracking report.</p>')
-    if data["contact_sheet"]:
-        parts.append("<p>Matte edge (magenta), detected landmarks (cyan), fitted face model (orange), head pose axes "
-                     "(x red, y green, z blue)</p>"
-                     + _file_img(data["contact_sheet"], "contact sheet"))
-    if data["overlay"]:
-        parts.append(_video(data["overlay"], "Tracking overlay of every frame"))
-    if data["arkit"]:
-        parts.append("<p>What the face does: ARKit blendshapes read from each frame (docs/arkit.md)</p>"
-                     + svg(arkit_figure(data["arkit"], width_inches=9.0)))
-    return "".join(parts)
+    return {"rows": rows, "contact_sheet": _file_uri(data["contact_sheet"]),
+            "overlay": _file_uri(data["overlay"], "video/mp4"),
+            "arkit": Markup(svg(arkit_figure(data["arkit"], width_inches=9.0))) if data["arkit"] else None}
 
 
-def _eval_section(data: dict) -> str:
+def _evaluation(data: dict) -> dict | None:
+    """The evaluation section: eval's table, its expression fidelity and the images it wrote; None before eval."""
     summary = data["eval"]
     if summary is None:
-        return MISSING.format(f"not evaluated yet: run <code>avatarmav eval {html.escape(data['run'])}</code>")
+        return None
     lpips = (f"{summary['lpips']:.4f}" if summary.get("lpips") is not None
              else f"unavailable ({summary.get('lpips_unavailable', '')})")
     rows = [("PSNR", f"{summary['psnr']:.2f} dB"), ("SSIM", f"{summary['ssim']:.4f}"),
@@ -147,29 +128,23 @@ def _eval_section(data: dict) -> str:
     if per_frame:
         rows.append(("PSNR per frame: min / median / max",
                      f"{min(per_frame):.2f} / {float(np.median(per_frame)):.2f} / {max(per_frame):.2f} dB"))
-    grid = ""
-    if data["comparison"]:
-        grid = ("<p>Held-out frames: ground truth | render | error map</p>"
-                + _file_img(data["comparison"], "comparison grid"))
-    return _table(rows) + _fidelity_part(summary, data["eval_frames"]) + _side_by_side_part(data) + grid
+    return {"rows": rows, "comparison": _file_uri(data["comparison"]),
+            "fidelity": _fidelity(summary, data["eval_frames"]), "side_by_side": _side_by_side(data)}
 
 
-def _side_by_side_part(data: dict) -> str:
+def _side_by_side(data: dict) -> dict | None:
+    """The full-size frame of eval's ``side_by_side.png``, with what its caption says; None without it."""
     side = data["eval"].get("side_by_side")
     if not (side and data["side_by_side"]):
-        return ""
-    crops = ", ".join(f"{html.escape(name)} {zoom}x" for name, zoom in side["zoom"].items())
-    caption = (f"Held-out frame {side['frame']} (the median PSNR, {side['psnr']:.2f} dB), ground truth | render at "
-               f"the dataset's full size ({side['resolution']} px), pixel for pixel; below, the same parts of both, "
-               f"magnified: {crops}")
-    return f'<p>{caption}</p><div class="full">{_file_img(data["side_by_side"], "side by side")}</div>'
+        return None
+    return {"frame": side["frame"], "psnr": f"{side['psnr']:.2f}", "resolution": side["resolution"],
+            "crops": list(side["zoom"].items()), "image": _file_uri(data["side_by_side"])}
 
 
-def _fidelity_part(summary: dict, columns: dict) -> str:
-    """The expression fidelity table and the openness curves, when eval measured them."""
+def _fidelity(summary: dict, columns: dict) -> dict | None:
+    """The expression fidelity table and the openness curves, when eval measured them (else None)."""
     if summary.get("eye_corr", "absent") == "absent":
-        return ('<p class="lead">Expression fidelity was not measured: run <code>avatarmav eval</code> without '
-                "<code>--no-fidelity</code>.</p>")
+        return None
 
     def num(key: str, fmt: str = ".2f") -> str:
         value = summary.get(key)
@@ -182,15 +157,14 @@ def _fidelity_part(summary: dict, columns: dict) -> str:
             ("landmark error, % of the face width", num("landmark_error_pct")),
             ("renders where no face was found",
              f"{summary.get('face_missed', 0)} of {summary.get('fidelity_frames', 0)}")]
-    curves = openness_curves_svg(columns) if columns.get("eye_gt") else ""
-    lead = "<p>Expression fidelity (mediapipe's face mesh on each render and its ground truth)</p>"
-    return lead + _table(rows) + curves
+    return {"rows": rows, "curves": Markup(openness_curves_svg(columns)) if columns.get("eye_gt") else None}
 
 
-def _training_section(data: dict) -> str:
+def _training(data: dict) -> dict | None:
+    """The training section: its table and curve; None before the first logged step."""
     training, config = data["training"], data["config"]
     if not training["curve"]:
-        return MISSING.format("no training steps logged yet")
+        return None
     rows = [("preset", config["preset"]), ("motion model", config["model"]["motion"]),
             ("steps", f"{training['steps']} of {config['train']['iterations']}"),
             ("rays x samples per step", f"{config['train']['rays_per_batch']} x {config['train']['samples_per_ray']}"),
@@ -198,22 +172,20 @@ def _training_section(data: dict) -> str:
     if training["held_out"]:
         last = training["held_out"][-1]
         rows.append(("last held-out PSNR during training", f"{last['psnr']:.2f} dB at step {last['step']}"))
-    return _table(rows) + training_curve_svg(training)
+    return {"rows": rows, "curve": Markup(training_curve_svg(training))}
 
 
-def _stages_section(data: dict) -> str:
-    stages = data["stages"]
+def _stage_rows(stages: dict | None) -> list[tuple[str, str]] | None:
     if not stages:
-        return '<p class="lead">This run was not made by avatarmav run or demo: no stage timings.</p>'
+        return None
     rows = [(name, f"{seconds:.1f} s") for name, seconds in stages.items()]
-    rows.append(("total", f"{sum(stages.values()):.1f} s"))
-    return _table(rows, ("stage", "time"))
+    return rows + [("total", f"{sum(stages.values()):.1f} s")]
 
 
-def _videos_section(data: dict) -> str:
-    if not data["videos"]:
-        return MISSING.format("no rendered videos in renders/ yet: see <code>avatarmav render --help</code>")
-    return "".join(_video(v["file"], v["caption"] + _follows(v.get("fidelity"))) for v in data["videos"])
+def _videos(data: dict) -> list[dict]:
+    """The rendered videos as data URIs, each with its caption."""
+    return [{"uri": _file_uri(v["file"], "video/mp4"), "caption": v["caption"] + _follows(v.get("fidelity"))}
+            for v in data["videos"]]
 
 
 def _follows(fidelity: dict | None) -> str:
@@ -230,32 +202,16 @@ def _follows(fidelity: dict | None) -> str:
 
 
 def render_html(data: dict) -> str:
-    """The report page for :func:`gather`'s data."""
+    """The report page for :func:`gather`'s data (templates/report.html.j2)."""
     summary = data["eval"]
     lead = (f"Held-out PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} frames "
             f"after {data['training']['steps']} steps ({data['training']['seconds']:.0f} s of training)."
             if summary else f"{data['training']['steps']} training steps so far; not evaluated yet.")
-    sections = [
-        ("Stage timings", _stages_section(data)),
-        ("Input", _stills_section(data)),
-        ("Matte and tracking", _preprocess_section(data)),
-        ("Training", _training_section(data)),
-        ("Evaluation", _eval_section(data)),
-        ("Rendered videos", _videos_section(data)),
-        ("Run configuration", f"<pre>{html.escape(json.dumps(data['config'], indent=2))}</pre>"),
-    ]
-    body = "".join(f"<h2>{title}</h2>{content}" for title, content in sections)
-    problems = "".join(MISSING.format(html.escape(p)) for p in data["problems"])
-    advice = advice_of(data["preprocess"])
-    if advice:
-        problems += ("<p>What the clip shows too little of:</p><ul>"
-                     + "".join(f'<li class="missing">{html.escape(line)}</li>' for line in advice) + "</ul>")
-    return (
-        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>avatarmav report</title>'
-        f"<style>{STYLE}</style></head><body><h1>avatarmav report</h1>"
-        f'<p class="lead">Run <code>{html.escape(data["run"])}</code>. {lead}</p>{problems}{body}'
-        f'<script type="application/json" id="report-data">{script_json(data)}</script></body></html>\n'
-    )
+    return PAGES.get_template("report.html.j2").render(
+        run=data["run"], lead=lead, stages=_stage_rows(data["stages"]), stills=_stills(data),
+        tracking=_tracking(data), training=_training(data), evaluation=_evaluation(data), videos=_videos(data),
+        config=json.dumps(data["config"], indent=2), problems=data["problems"], advice=advice_of(data["preprocess"]),
+        data_json=Markup(script_json(data)))
 
 
 # The batch table's columns as a paper's table shows them: (column, heading, format).
@@ -267,34 +223,26 @@ BATCH_TABLE = (("frames", "frames", "d"), ("steps", "steps", "d"), ("psnr", "PSN
                ("seconds_render", "render s", ".0f"), ("seconds_total", "total s", ".0f"))
 
 
-def _cell(value, fmt: str) -> str:
+def _cell(value, fmt: str) -> str | None:
+    """A number of the batch table as shown; None for none (a dash on the page)."""
     if not isinstance(value, (int, float)) or isinstance(value, bool):
-        return '<td class="num">&ndash;</td>'
-    return f'<td class="num">{format(round(value) if fmt == "d" else value, fmt)}</td>'
+        return None
+    return format(round(value) if fmt == "d" else value, fmt)
 
 
 def render_batch_html(data: dict, out: Path) -> str:
-    """The page of ``avatarmav batch``'s ``summary.json`` data (batch.py): a row per subject, linked to its
-    report when it has one, and the mean."""
-    head = "".join(f"<th>{html.escape(title)}</th>" for _, title, _ in BATCH_TABLE)
+    """The page of ``avatarmav batch``'s ``summary.json`` data (batch.py; templates/batch.html.j2): a row per
+    subject, linked to its report when it has one, and the mean."""
     rows = []
     for row in [*data["subjects"], data["mean"]]:
-        name = html.escape(str(row["subject"]))
         linked = row is not data["mean"] and (Path(out) / str(row["subject"]) / REPORT_FILE).is_file()
-        label = f'<a href="{html.escape(quote(str(row["subject"])))}/{REPORT_FILE}">{name}</a>' if linked else name
-        status = html.escape(str(row["status"]) + (f": {row['error']}" if row.get("error") else ""))
-        cells = "".join(_cell(row.get(key), fmt) for key, _, fmt in BATCH_TABLE)
-        rows.append(f"<tr><th>{label}</th><td>{status}</td>{cells}</tr>")
-    mean = data["mean"]
-    return (
-        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>avatarmav batch</title>'
-        f"<style>{STYLE} body {{ max-width: none; }} table {{ font-size: 0.9em; }}</style></head>"
-        f"<body><h1>avatarmav batch</h1>"
-        f'<p class="lead">{html.escape(str(mean["status"]))}. Held-out scores of each subject\'s own eval '
-        f"(eval/summary.json); the mean is over the finished subjects. Seconds per stage from each pipeline.json."
-        f"</p><table><tr><th>subject</th><th>status</th>{head}</tr>{''.join(rows)}</table>"
-        f'<script type="application/json" id="report-data">{script_json(data)}</script></body></html>\n'
-    )
+        rows.append({"name": str(row["subject"]),
+                     "href": f"{quote(str(row['subject']))}/{REPORT_FILE}" if linked else None,
+                     "status": str(row["status"]) + (f": {row['error']}" if row.get("error") else ""),
+                     "cells": [_cell(row.get(key), fmt) for key, _, fmt in BATCH_TABLE]})
+    return PAGES.get_template("batch.html.j2").render(
+        status=str(data["mean"]["status"]), headings=[title for _, title, _ in BATCH_TABLE], rows=rows,
+        data_json=Markup(script_json(data)))
 
 
 def script_json(data) -> str:
