@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from PIL import Image
 
 from avatarmav.core import geometry
 from avatarmav.core.dataset import DATASET_FILE, TrackedDataset, load_dataset
+from avatarmav.core.datasetschema import DatasetFile, Frame
 from avatarmav.core.errors import AvatarMavError, DatasetError
 from avatarmav.core.geometry import Intrinsics
 
@@ -308,6 +310,35 @@ def test_loader_rejects(tmp_path, corrupt, message):
     corrupt(root)
     with pytest.raises(DatasetError, match=message):
         load_dataset(root, progress=False)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda ds: ds.translations.__setitem__((1, 2), -5.0), "frame 1: translation z is -5: the head must be in front"),
+    (lambda ds: ds.rotations.__setitem__(2, 2 * ds.rotations[2]), "frame 2: rotation is not a rotation matrix"),
+    (lambda ds: ds.expressions.__setitem__((0, 1), math.nan), "frame 0: expression contains NaN or infinity"),
+    (lambda ds: setattr(ds, "fps", 0.0), r"fps must be in \(0, 1000\]"),
+])
+def test_the_writer_refuses_what_the_reader_would(tmp_path, change, message):
+    dataset = make_dataset(n=4)
+    change(dataset)
+    with pytest.raises(DatasetError, match=f"the dataset.json to write: {message}"):
+        dataset.save(tmp_path / "ds")
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_the_schema_holds_the_documented_fields():
+    """docs/dataset-format.md's tables name exactly the schema's fields (the file's and a frame's)."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset-format.md").read_text()
+    top, frame = doc.split("## dataset.json")[1].split("Each entry of `frames`")
+    frame = frame.split("The pose maps")[0]
+
+    def documented(section: str) -> set[str]:
+        rows = [line.split("|")[1] for line in section.splitlines() if line.startswith("| `")]
+        return {name for row in rows for name in re.findall(r"`(\w+)`", row)}
+
+    assert documented(top) == set(DatasetFile.model_fields)
+    assert documented(frame) == set(Frame.model_fields)
+    assert DatasetFile.model_config["extra"] == "allow" and Frame.model_config["strict"]
 
 
 def test_loader_rejects_missing_folder(tmp_path):

@@ -36,8 +36,8 @@ from ..core.dataset import (
     PREPROCESS_REPORT_FILE,
     TrackedDataset,
     focus_boxes,
-    num_eval_frames,
 )
+from ..core.datasetformat import num_eval_frames
 from ..core.errors import PreprocessError
 from ..core.fileio import atomic_folder, check_output_folder, file_sha256, write_json
 from ..core.geometry import head_angles, project

@@ -10,12 +10,11 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import os
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -29,6 +28,7 @@ from .datasetformat import (
     CONTACT_SHEET_FILE,
     DATASET_FILE,
     DEFAULT_EVAL_FRACTION,
+    DEFAULT_FPS,
     FACE_MODEL_FILE,
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -36,11 +36,13 @@ from .datasetformat import (
     LANDMARKS_FILE,
     OVERLAY_FILE,
     PREPROCESS_REPORT_FILE,
+    num_eval_frames,
 )
+from .datasetschema import DatasetFile, read_dataset_file
 from .errors import DatasetError
 from .facemesh import EYES, IRIS_CENTRES, LOWER_OUTER_LIP, UPPER_OUTER_LIP
 from .fileio import FolderKind, atomic_folder, check_tree, read_file, write_json
-from .geometry import HeadPose, Intrinsics, is_rotation
+from .geometry import HeadPose, Intrinsics
 from .resources import require_memory
 
 DATASET_FOLDER = FolderKind("dataset", (
@@ -51,11 +53,6 @@ DATASET_FOLDER = FolderKind("dataset", (
 
 EYE_POINTS = tuple(upper + lower + (IRIS_CENTRES[eye],) for eye, (upper, lower) in enumerate(EYES))  # lids, iris
 LIP_POINTS = UPPER_OUTER_LIP + LOWER_OUTER_LIP
-
-
-def num_eval_frames(eval_fraction: float, num_frames: int) -> int:
-    """``ceil(eval_fraction * num_frames)``, immune to float round-off (0.14 * 100 is 14.000000000000002)."""
-    return math.ceil(round(eval_fraction * num_frames, 6))
 
 
 @dataclass
@@ -86,7 +83,7 @@ class TrackedDataset:
     bbox_min: torch.Tensor
     bbox_max: torch.Tensor
     eval_fraction: float = DEFAULT_EVAL_FRACTION
-    fps: float = 25.0
+    fps: float = DEFAULT_FPS
     extra: dict = field(default_factory=dict)
     fingerprint: str | None = None
     focus_boxes: torch.Tensor | None = None
@@ -177,7 +174,7 @@ class TrackedDataset:
             **self.extra,
             "frames": frames,
         }
-        _parse_meta(meta, folder)
+        read_dataset_file(meta, f"the {DATASET_FILE} to write")
         (folder / FRAMES_DIR).mkdir()
 
         def encode(i: int) -> None:
@@ -190,46 +187,10 @@ class TrackedDataset:
 
 # ---------------------------------------------------------------------------------------------- loading
 
-# Physically sensible magnitudes (docs/dataset-format.md): a tracker's coefficients are a few standard
-# deviations at most; poses, boxes and cameras beyond these are broken numbers, not a head in front of a camera.
-EXPRESSION_LIMIT = 100.0
-POSE_LIMIT = 1e4  # translation (camera units) and scale
-BOX_LIMIT = 1e4  # canonical head units
-CAMERA_LIMIT = 1e6  # pixels
-MAX_SIDE = 8192  # pixels per image side
-
-
-def _require(cond: bool, message: str) -> None:
-    if not cond:
-        raise DatasetError(message)
-
-
-def _is_numbers(value) -> bool:
-    """JSON numbers, or (nested) lists of them: not strings, booleans or nulls."""
-    if isinstance(value, list):
-        return all(_is_numbers(v) for v in value)
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _number_array(value, shape: tuple[int, ...], what: str, limit: float | None = None) -> np.ndarray:
-    """``value`` as a float64 array of ``shape``: finite JSON numbers, at most ``limit`` in magnitude."""
-    _require(_is_numbers(value), f"{what} is not a list of numbers" if shape else f"{what} is not a number")
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except ValueError:  # ragged lists
-        raise DatasetError(f"{what} is not a list of numbers") from None
-    _require(arr.shape == shape, f"{what} has shape {list(arr.shape)}, expected {list(shape)}")
-    # float32 is what training computes in: 1e300 is finite here and infinite there.
-    finite = np.isfinite(arr) & (np.abs(arr) <= np.finfo(np.float32).max)
-    _require(bool(finite.all()), f"{what} contains NaN or infinity")
-    if limit is not None:
-        _require(bool((np.abs(arr) <= limit).all()),
-                 f"{what} has a value beyond {limit:g} in magnitude (largest {float(np.abs(arr).max()):g})")
-    return arr
-
 
 def _read_meta(root: Path) -> tuple[dict, bytes]:
-    """``dataset.json`` of the folder ``root``, parsed, and its bytes."""
+    """``dataset.json`` of the folder ``root``, parsed, and its bytes: a JSON object of this format and version
+    (which decide the schema it is read by)."""
     _require(root.exists(), f"dataset folder {root} does not exist")
     _require(root.is_dir(), f"{root} is not a folder (a dataset is a folder with {DATASET_FILE})")
     meta_path = root / DATASET_FILE
@@ -250,117 +211,9 @@ def _read_meta(root: Path) -> tuple[dict, bytes]:
     return meta, data
 
 
-def _parse_camera(meta: dict) -> Intrinsics:
-    width, height = meta["width"], meta["height"]
-    _require(
-        all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_SIDE for v in (width, height)),
-        f"width and height must be whole numbers from 1 to {MAX_SIDE}, got {width!r} x {height!r}",
-    )
-    cam = meta["camera"]
-    _require(isinstance(cam, dict), "'camera' must be an object with fx, fy, cx, cy")
-    values = [_number_array(cam.get(k), (), f"camera.{k}", CAMERA_LIMIT) for k in ("fx", "fy", "cx", "cy")]
-    _require(values[0] > 0 and values[1] > 0, "camera focal lengths fx, fy must be positive")
-    return Intrinsics(*(float(v) for v in values), width=width, height=height)
-
-
-def _check_image_name(name, where: str) -> None:
-    """A frame's image path must be relative and stay inside the dataset folder."""
-    _require(isinstance(name, str) and name != "", f"{where}: 'image' must be a file name")
-    path = PurePosixPath(name)
-    _require(not path.is_absolute() and ".." not in path.parts,
-             f"{where}: image {name!r} must be a path inside the dataset folder")
-
-
-def _parse_frames(meta: dict, expression_dim: int) -> dict[str, np.ndarray]:
-    frames = meta["frames"]
-    _require(isinstance(frames, list) and len(frames) > 0, "'frames' must be a non-empty list")
-    rot, trans, scale, expr, focus = [], [], [], [], []
-    with_focus = isinstance(frames[0], dict) and "focus" in frames[0]
-    for i, fr in enumerate(frames):
-        where = f"frame {i}"
-        _require(isinstance(fr, dict), f"{where}: must be an object")
-        for key in ("image", "rotation", "translation", "scale", "expression"):
-            _require(key in fr, f"{where}: field '{key}' is missing")
-        _check_image_name(fr["image"], where)
-        r = _number_array(fr["rotation"], (3, 3), f"{where}: rotation")
-        _require(is_rotation(r), f"{where}: rotation is not a rotation matrix (orthonormal, determinant +1)")
-        rot.append(r)
-        t = _number_array(fr["translation"], (3,), f"{where}: translation", POSE_LIMIT)
-        _require(t[2] > 0, f"{where}: translation z is {t[2]:g}: the head must be in front of the camera (z > 0)")
-        trans.append(t)
-        s = _number_array(fr["scale"], (), f"{where}: scale", POSE_LIMIT)
-        _require(s > 0, f"{where}: scale must be positive, got {float(s)}")
-        scale.append(s)
-        n_expr = len(fr["expression"]) if isinstance(fr["expression"], list) else None
-        _require(
-            n_expr == expression_dim,
-            f"{where}: expression has {n_expr} coefficients but expression_dim is {expression_dim}",
-        )
-        expr.append(_number_array(fr["expression"], (expression_dim,), f"{where}: expression", EXPRESSION_LIMIT))
-        _require(("focus" in fr) == with_focus, f"{where}: 'focus' must be given for every frame or for none")
-        if with_focus:
-            focus.append(_parse_focus(fr["focus"], where, focus[0].shape[0] if focus else None, meta))
-    arrays = {
-        "rotations": np.stack(rot),
-        "translations": np.stack(trans),
-        "scales": np.stack(scale),
-        "expressions": np.stack(expr),
-    }
-    if with_focus:
-        arrays["focus"] = np.stack(focus)
-    return arrays
-
-
-MAX_FOCUS_BOXES = 8
-
-
-def _parse_focus(value, where: str, count: int | None, meta: dict) -> np.ndarray:
-    """A frame's ``focus``: ``K`` boxes ``[u0, v0, u1, v1]`` (1 to 8, as many as the first frame's) within the
-    frame, each with ``u0 <= u1`` and ``v0 <= v1``."""
-    k = len(value) if isinstance(value, list) else 0
-    _require(0 < k <= MAX_FOCUS_BOXES and (count is None or k == count),
-             f"{where}: focus must hold {count or f'1 to {MAX_FOCUS_BOXES}'} boxes [u0, v0, u1, v1]")
-    boxes = _number_array(value, (k, 4), f"{where}: focus")
-    inside = ((boxes[:, 0::2] >= 0) & (boxes[:, 0::2] <= meta["width"])).all() and \
-        ((boxes[:, 1::2] >= 0) & (boxes[:, 1::2] <= meta["height"])).all()
-    _require(bool(inside) and bool((boxes[:, 2:] >= boxes[:, :2]).all()),
-             f"{where}: a focus box is not [u0, v0, u1, v1] within the {meta['width']}x{meta['height']} frame")
-    return boxes
-
-
-@dataclass
-class _Meta:
-    """What :func:`_parse_meta` checked, ready to build a :class:`TrackedDataset`."""
-
-    intrinsics: Intrinsics
-    arrays: dict[str, np.ndarray]
-    bbox_min: np.ndarray
-    bbox_max: np.ndarray
-    eval_fraction: float
-    fps: float
-
-
-def _parse_meta(meta: dict, root: Path) -> _Meta:
-    """Check every field of a dataset's metadata (docs/dataset-format.md, "What the loader checks")."""
-    for key in ("width", "height", "camera", "bbox_min", "bbox_max", "expression_dim", "frames"):
-        _require(key in meta, f"{root / DATASET_FILE}: required field '{key}' is missing")
-    intr = _parse_camera(meta)
-    expression_dim = meta["expression_dim"]
-    _require(
-        isinstance(expression_dim, int) and not isinstance(expression_dim, bool) and 0 < expression_dim <= 1024,
-        "expression_dim must be a whole number from 1 to 1024",
-    )
-    bbox_min = _number_array(meta["bbox_min"], (3,), "bbox_min", BOX_LIMIT)
-    bbox_max = _number_array(meta["bbox_max"], (3,), "bbox_max", BOX_LIMIT)
-    _require(bool((bbox_max > bbox_min).all()), "bbox_max must be larger than bbox_min on every axis")
-    eval_fraction = float(_number_array(meta.get("eval_fraction", DEFAULT_EVAL_FRACTION), (), "eval_fraction"))
-    _require(0.0 <= eval_fraction < 1.0, f"eval_fraction must be in [0, 1), got {eval_fraction}")
-    fps = float(_number_array(meta.get("fps", 25.0), (), "fps"))
-    _require(0 < fps <= 1000, f"fps must be in (0, 1000], got {fps:g}")
-    arrays = _parse_frames(meta, expression_dim)
-    n = len(meta["frames"])
-    _require(n - num_eval_frames(eval_fraction, n) >= 1, f"{n} frame(s) leave no training frame after the split")
-    return _Meta(intr, arrays, bbox_min, bbox_max, eval_fraction, fps)
+def _require(cond: bool, message: str) -> None:
+    if not cond:
+        raise DatasetError(message)
 
 
 def _decode_frame(root: Path, name: str, index: int, width: int, height: int) -> np.ndarray:
@@ -387,41 +240,47 @@ def fingerprint(meta_bytes: bytes) -> str:
     return hashlib.sha256(meta_bytes).hexdigest()[:16]
 
 
+def _read(root: Path) -> tuple[DatasetFile, bytes]:
+    """The folder's ``dataset.json`` read by its schema, and the file's bytes."""
+    meta, meta_bytes = _read_meta(root)
+    return read_dataset_file(meta, str(root / DATASET_FILE)), meta_bytes
+
+
 def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
     """Read and validate a tracked dataset folder. Raises :class:`DatasetError` on any problem, and
     :class:`~avatarmav.core.errors.ResourceError` when its frames do not fit in memory."""
     root = Path(path)
-    meta, meta_bytes = _read_meta(root)
-    parsed = _parse_meta(meta, root)
-    intr, arrays = parsed.intrinsics, parsed.arrays
-    n = len(meta["frames"])
+    meta, meta_bytes = _read(root)
+    n, intr = len(meta.frames), Intrinsics(meta.camera.fx, meta.camera.fy, meta.camera.cx, meta.camera.cy,
+                                           width=meta.width, height=meta.height)
     require_memory(n * intr.height * intr.width * 4, f"the {n} frames of {root} ({intr.width}x{intr.height} px)",
                    torch.device("cpu"))
     images = torch.empty((n, intr.height, intr.width, 4), dtype=torch.uint8)
 
     def decode(i: int) -> None:
-        images[i] = torch.from_numpy(_decode_frame(root, meta["frames"][i]["image"], i, intr.width, intr.height))
+        images[i] = torch.from_numpy(_decode_frame(root, meta.frames[i].image, i, intr.width, intr.height))
 
     # PIL releases the GIL while decoding, so threads decode PNGs in parallel.
     with ThreadPoolExecutor(max_workers=4) as pool:
         list(tqdm(pool.map(decode, range(n)), total=n, desc="loading frames", unit="frame", disable=not progress))
 
-    known = {"format", "version", "width", "height", "camera", "bbox_min", "bbox_max", "expression_dim",
-             "eval_fraction", "fps", "frames"}
+    def stacked(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.stack([getattr(frame, name) for frame in meta.frames])).float()
+
     return TrackedDataset(
         intrinsics=intr,
         images=images,
-        rotations=torch.from_numpy(arrays["rotations"]).float(),
-        translations=torch.from_numpy(arrays["translations"]).float(),
-        scales=torch.from_numpy(arrays["scales"]).float(),
-        expressions=torch.from_numpy(arrays["expressions"]).float(),
-        bbox_min=torch.from_numpy(parsed.bbox_min).float(),
-        bbox_max=torch.from_numpy(parsed.bbox_max).float(),
-        eval_fraction=parsed.eval_fraction,
-        fps=parsed.fps,
-        extra={k: v for k, v in meta.items() if k not in known},
+        rotations=stacked("rotation"),
+        translations=stacked("translation"),
+        scales=stacked("scale"),
+        expressions=stacked("expression"),
+        bbox_min=torch.from_numpy(meta.bbox_min).float(),
+        bbox_max=torch.from_numpy(meta.bbox_max).float(),
+        eval_fraction=meta.eval_fraction,
+        fps=meta.fps,
+        extra=dict(meta.model_extra),
         fingerprint=fingerprint(meta_bytes),
-        focus_boxes=torch.from_numpy(arrays["focus"]).float() if "focus" in arrays else None,
+        focus_boxes=stacked("focus") if meta.frames[0].focus is not None else None,
     )
 
 
@@ -433,8 +292,8 @@ def load_arkit(path: Path, dataset: TrackedDataset | None = None) -> ArkitTake |
     clock in its timecodes). :class:`DatasetError` when it cannot be read or does not match."""
     root = Path(path)
     if dataset is None:
-        meta, _ = _read_meta(root)
-        frames, fps = len(meta["frames"]), _parse_meta(meta, root).fps
+        meta, _ = _read(root)
+        frames, fps = len(meta.frames), meta.fps
     else:
         frames, fps = dataset.num_frames, dataset.fps
     file = root / ARKIT_FILE

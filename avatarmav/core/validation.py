@@ -5,7 +5,8 @@ the command line, from code, by ``dataclasses.replace``) and when one is read fr
 (:func:`parse_json`). Types are strict (``"2"`` is not a number, ``true`` is not 1), floats must be finite,
 bounds are declared on the fields (``Annotated[int, Field(ge=1)]``), unknown keys are refused, and cross-field
 rules live in ``__post_init__``. A failure is a :class:`~avatarmav.core.errors.ConfigError` naming the field, the
-value and the rule. What the tracked dataset holds is checked by its loader (dataset.py) in the same spirit.
+value and the rule. The files avatarmav reads have schemas of the same strictness next to their writers (a TypedDict
+with :data:`READS`; the tracked dataset's a pydantic model of its own, core/datasetschema.py, for its messages).
 """
 
 from __future__ import annotations

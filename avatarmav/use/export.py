@@ -31,7 +31,7 @@ from ..avatar.runfolder import load_run_config
 from ..capture.tracking import N_SIGNALS, STABLE_LANDMARKS, FaceModel
 from ..core.arkit import NAMES as ARKIT_NAMES
 from ..core.blendshapes import FACE_SQUARE, FACE_SQUARE_SIZE, LOOK_MS, LOOKS
-from ..core.dataset import BOX_LIMIT, CAMERA_LIMIT, EXPRESSION_LIMIT, MAX_SIDE, POSE_LIMIT
+from ..core.datasetschema import BOX_LIMIT, CAMERA_LIMIT, EXPRESSION_LIMIT, MAX_SIDE, POSE_LIMIT, pose_problem
 from ..core.errors import AvatarMavError, OutputError
 from ..core.facemesh import EYE_CORNERS, INNER_LIP_PAIRS, IRIS_CENTRES, LID_PAIRS, MOUTH_CORNERS, N_LANDMARKS
 from ..core.fileio import (
@@ -43,7 +43,7 @@ from ..core.fileio import (
     check_tree,
     read_file,
 )
-from ..core.geometry import HeadPose, Intrinsics, is_rotation
+from ..core.geometry import HeadPose, Intrinsics
 from ..core.resources import require_memory
 from ..core.validation import PositiveInt, config, parse_json
 from .config import ExportConfig
@@ -118,7 +118,7 @@ class Camera:
 @config
 class Pose:
     """The avatar's mean head pose (canonical -> camera, docs/conventions.md): a rotation, the head in front of
-    the camera, within the magnitudes a dataset may hold (core/dataset.py)."""
+    the camera, within the magnitudes a dataset may hold (core/datasetschema.py)."""
 
     rotation: Annotated[list[Floats3], Field(min_length=3, max_length=3)]
     translation: Floats3
@@ -128,18 +128,6 @@ class Pose:
         problem = pose_problem(np.array(self.rotation), np.array(self.translation), self.scale)
         if problem:
             raise ValueError(problem)
-
-
-def pose_problem(rotation: np.ndarray, translation: np.ndarray, scale: float) -> str | None:
-    """What makes a ``(3, 3)`` rotation, ``(3,)`` translation and scale not a head pose a dataset may hold
-    (core/dataset.py: a rotation, the head in front of the camera, magnitudes within POSE_LIMIT); None if
-    nothing."""
-    if not is_rotation(rotation):
-        return "the rotation is not a rotation matrix (orthonormal, determinant +1)"
-    if not (translation[2] > 0 and np.abs(translation).max() <= POSE_LIMIT and 0 < scale <= POSE_LIMIT):
-        return (f"the translation {translation.tolist()} and scale {scale:g} do not put the head in front of the "
-                f"camera (z > 0), within {POSE_LIMIT:g}")
-    return None
 
 
 @config
@@ -253,8 +241,8 @@ def run_export(run_dir: Path, cfg: ExportConfig = ExportConfig(), progress: bool
                           f"presets'); this run was trained with --motion {motion}, an ablation: train it with one "
                           "of those to view it in a browser")
     avatar = Avatar.load(run_dir, cfg.device, progress=progress)
-    sequence = None if cfg.drive is None else driving_sequence(avatar, cfg.drive, cfg.drive_frames,
-                                                                cfg.drive_head_motion, progress=progress)
+    sequence = None if cfg.drive is None else driving_sequence(avatar, cfg.drive, cfg.frames,
+                                                                cfg.head_motion, progress=progress)
     return build_export(avatar.field, avatar.grid, avatar.intrinsics(None), avatar.mean_pose, avatar.samples,
                         float(avatar.dataset.fps), cfg.grid_bits, sequence, avatar.transfer_target(),
                         avatar.score_map, avatar.calibration)
