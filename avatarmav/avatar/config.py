@@ -15,7 +15,7 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import Field
 
-from ..core.datasetformat import DEFAULT_EVAL_FRACTION
+from ..core.datasetformat import DEFAULT_EVAL_FRACTION, DEFAULT_EXPRESSION_DIM, MAX_EXPRESSION_DIM
 from ..core.errors import RunError
 from ..core.validation import (NO_FLAG, FieldOfView, Flag, Fraction, ImageSide, NonNegativeFloat, NonNegativeInt,
                                PositiveInt, Probability, Seed, config, parse_json)
@@ -47,7 +47,8 @@ class ModelConfig:
 
     # concat (the paper), sum (the authors' code), or an ablation: mlp, direct, none (no decoupling)
     motion: MotionKind = "concat"
-    expression_dim: Annotated[int, Field(ge=1, le=1024)] = 32  # expression coefficients per frame: the dataset's
+    # expression coefficients per frame: the dataset's
+    expression_dim: Annotated[int, Field(ge=1, le=MAX_EXPRESSION_DIM)] = DEFAULT_EXPRESSION_DIM
     appearance_channels: Width = 4  # feature channels of the appearance grid
     appearance_resolution: GridCells = 64  # cells per axis of the appearance grid
     motion_channels: Width = 2  # feature channels of each motion voxel grid
@@ -221,7 +222,8 @@ class SynthConfig:
 
     frames: Annotated[int, Field(ge=1, le=100_000)] = 100  # number of frames
     size: ImageSide = 128  # square image side, pixels
-    expression_dim: Annotated[int, Field(ge=ACTIVE_COEFFICIENTS, le=1024)] = 32  # expression coefficients per frame
+    # expression coefficients per frame
+    expression_dim: Annotated[int, Field(ge=ACTIVE_COEFFICIENTS, le=MAX_EXPRESSION_DIM)] = DEFAULT_EXPRESSION_DIM
     fov_degrees: FieldOfView = 30.0  # horizontal field of view of the camera, degrees
     # outside the box (its corners are 2.2 units from the origin), close enough to fill the frame
     camera_distance: Annotated[float, Field(ge=2.5, le=100)] = 4.5

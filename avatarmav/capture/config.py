@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from ..core.datasetformat import DEFAULT_EVAL_FRACTION
+from ..core.datasetformat import DEFAULT_EVAL_FRACTION, DEFAULT_EXPRESSION_DIM
 from ..core.validation import (FieldOfView, Flag, Fraction, ImageSide, NonNegativeFloat, NonNegativeInt,
                                PositiveFloat, PositiveInt, Probability, Seed, config)
 
@@ -98,7 +98,7 @@ class PreprocessConfig:
 class TrackingConfig:
     """Settings of the tracker; ``fov_degrees`` is the horizontal field of view of the square crop."""
 
-    expression_dim: Annotated[int, Field(ge=1, le=256)] = 32  # expression coefficients per frame
+    expression_dim: Annotated[int, Field(ge=1, le=256)] = DEFAULT_EXPRESSION_DIM  # expression coefficients per frame
     # horizontal field of view of the head crop, degrees, 1 to 90 (20: a portrait lens)
     fov_degrees: Annotated[FieldOfView, Flag("--fov")] = 20.0
     iterations: NonNegativeInt = 300  # steps of the joint refinement

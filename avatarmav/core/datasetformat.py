@@ -10,6 +10,9 @@ DATASET_FILE = "dataset.json"
 FRAMES_DIR = "frames"
 DEFAULT_EVAL_FRACTION = 0.15  # share of the frames, at the end of the video, held out for evaluation
 DEFAULT_FPS = 25.0  # a dataset's frame rate where its file gives none (informative)
+# expression coefficients per frame: of the datasets avatarmav makes (tracking, synth), so of its models by default
+DEFAULT_EXPRESSION_DIM = 32
+MAX_EXPRESSION_DIM = 1024  # the most a dataset may hold
 # Files `avatarmav preprocess` adds to a dataset (docs/preprocessing.md).
 FACE_MODEL_FILE = "face_model.npz"
 ARKIT_FILE = "arkit.csv"  # each frame's ARKit blendshapes and head angles (core/arkit.py's Live Link Face layout)

@@ -16,7 +16,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, PlainValidator, TypeAdapter, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
-from .datasetformat import DEFAULT_EVAL_FRACTION, DEFAULT_FPS, FORMAT_NAME, FORMAT_VERSION, num_eval_frames
+from .datasetformat import (DEFAULT_EVAL_FRACTION, DEFAULT_FPS, FORMAT_NAME, FORMAT_VERSION, MAX_EXPRESSION_DIM,
+                            num_eval_frames)
 from .errors import DatasetError
 from .geometry import is_rotation
 from .validation import READS, STRICT
@@ -28,7 +29,6 @@ POSE_LIMIT = 1e4  # translation (camera units) and scale
 BOX_LIMIT = 1e4  # canonical head units
 CAMERA_LIMIT = 1e6  # pixels
 MAX_SIDE = 8192  # pixels per image side
-MAX_EXPRESSION_DIM = 1024
 MAX_FOCUS_BOXES = 8
 BOX = "[u0, v0, u1, v1]"
 
@@ -121,7 +121,8 @@ def _in(low: float, high: float, bounds: str) -> Callable[[float], PydanticCusto
 
 
 Side = whole(1, MAX_SIDE, f"width and height must be whole numbers from 1 to {MAX_SIDE} ({{name}} is {{value!r}})")
-Focal = numbers((), CAMERA_LIMIT, lambda f: None if f > 0 else _sentence("camera focal lengths fx, fy must be positive"))
+Focal = numbers((), CAMERA_LIMIT, lambda f: None if f > 0 else _sentence(
+    "camera focal lengths fx, fy must be positive"))
 Pixel = numbers((), CAMERA_LIMIT)
 Point3 = numbers((3,), BOX_LIMIT)
 ImageName = Annotated[str, PlainValidator(_image_name)]
