@@ -45,6 +45,16 @@ def test_help_explains_every_command():
         assert option in train_help
 
 
+def test_train_takes_the_datasets_expression_dim_unless_given(tmp_path):
+    data = tmp_path / "data"
+    write_synthetic_dataset(SynthConfig(frames=6, size=16, samples=16, expression_dim=6), data, progress=False)
+    assert run_cli("train", data, tmp_path / "run", *TINY, "--iterations", 2).returncode == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["expression_dim"] == 6
+    assert_user_error(run_cli("train", data, tmp_path / "other", *TINY, "--iterations", 2, "--expression-dim", 32),
+                      "the dataset has 6 expression coefficients, the model expects 32 (train --expression-dim)")
+    assert not (tmp_path / "other").exists()
+
+
 def test_synth_writes_a_loadable_dataset_and_refuses_to_overwrite(tmp_path):
     out = tmp_path / "synth"
     result = run_cli("synth", out, "--frames", 4, "--size", 16)

@@ -37,7 +37,8 @@ CLIP = ConfigOptions(TalkingConfig)
 PREPARE = ConfigOptions(PrepareConfig)
 # train: each field's default is its preset's (--preset), shown per preset where they differ
 PRESET_RUNS = tuple((name, RunConfig.from_preset(Path("."), name)) for name in PRESETS)
-TRAINING = ConfigOptions(RunConfig, alternatives=PRESET_RUNS, defaults={"preset": DEFAULT_PRESET})
+TRAINING = ConfigOptions(RunConfig, alternatives=PRESET_RUNS,
+                         defaults={"preset": DEFAULT_PRESET, "model.expression_dim": "the dataset's"})
 DEVICE = ConfigOptions(RenderConfig, ("device",))
 EVAL = ConfigOptions(EvalConfig)
 RENDER = ConfigOptions(RenderConfig)
@@ -127,7 +128,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         trainer = Trainer.resume(Path(args.run), device, iterations=iterations)
         print(f"resuming {args.run} at step {trainer.step}")
     else:
-        trainer = Trainer.create(Path(args.dataset), Path(args.run), config, device)
+        trainer = Trainer.create(Path(args.dataset), Path(args.run), config, device,
+                                 dataset_expression_dim="model.expression_dim" not in given)
     reason = trainer.train(max_minutes=args.max_minutes)
     messages = {
         "done": f"finished {trainer.step} iterations",

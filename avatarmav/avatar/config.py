@@ -47,7 +47,7 @@ class ModelConfig:
 
     # concat (the paper), sum (the authors' code), or an ablation: mlp, direct, none (no decoupling)
     motion: MotionKind = "concat"
-    # expression coefficients per frame: the dataset's
+    # expression coefficients per frame, as many as the dataset has
     expression_dim: Annotated[int, Field(ge=1, le=MAX_EXPRESSION_DIM)] = DEFAULT_EXPRESSION_DIM
     appearance_channels: Width = 4  # feature channels of the appearance grid
     appearance_resolution: GridCells = 64  # cells per axis of the appearance grid

@@ -124,14 +124,18 @@ class Trainer:
 
     # ------------------------------------------------------------------ run folder
     @classmethod
-    def create(cls, dataset_path: Path, run_dir: Path, config: RunConfig, device: torch.device) -> "Trainer":
-        """A new run in ``run_dir``, which must not exist yet or be empty."""
+    def create(cls, dataset_path: Path, run_dir: Path, config: RunConfig, device: torch.device,
+               dataset_expression_dim: bool = False) -> "Trainer":
+        """A new run in ``run_dir``, which must not exist yet or be empty; ``dataset_expression_dim``: the model takes
+        the dataset's expression_dim (where the user gave none) instead of refusing one that differs."""
         run_dir = Path(run_dir)
         if (run_dir / CONFIG_FILE).exists():
             raise RunError(f"{run_dir} already holds a run: pass --resume to continue it, or choose another folder")
         check_output_folder(run_dir, RUN_FOLDER, overwrite=None)
         dataset = load_dataset(dataset_path)
         config = replace(config, run_id=uuid.uuid4().hex, dataset_fingerprint=dataset.fingerprint)
+        if dataset_expression_dim:
+            config = replace(config, model=replace(config.model, expression_dim=dataset.expression_dim))
         trainer = cls(run_dir, config, dataset, device)
         require_space(run_dir, training_disk(config, dataset), "the run folder")
         create_run_folder(run_dir, config)
