@@ -21,6 +21,7 @@ from avatarmav.app.pipeline import STATE_FILE, find_shared_video
 from avatarmav.app.report import write_report
 from avatarmav.avatar.runfolder import read_metrics
 from avatarmav.avatar.train import Trainer
+from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.video import probe_video
 
 # The shortened demo: a 2 s clip, 64 px crops, 30 iterations of 128 rays, 32 px videos.
@@ -188,6 +189,19 @@ def test_an_out_folder_of_an_earlier_version_continues(tmp_path, capsys):
         (out / STATE_FILE).write_text(json.dumps(state))
         pipeline.Pipeline(out, settings)
         assert "continuing in" in capsys.readouterr().out
+
+
+def test_the_renders_index_is_extended_and_read_by_its_schema(tmp_path):
+    (tmp_path / "renders").mkdir()
+    pipeline._record_render(tmp_path, "self.mp4", "the avatar", {"frames": 3, "ms_per_frame": 2.0})
+    pipeline._record_render(tmp_path, "orbit.mp4", "an orbit", {"frames": 4, "ms_per_frame": None})
+    index = json.loads((tmp_path / "renders" / "index.json").read_text())
+    assert index == {"self.mp4": {"caption": "the avatar", "frames": 3, "ms_per_frame": 2.0},
+                     "orbit.mp4": {"caption": "an orbit", "frames": 4, "ms_per_frame": None}}
+    index["self.mp4"]["frames"] = "three"
+    (tmp_path / "renders" / "index.json").write_text(json.dumps(index))
+    with pytest.raises(AvatarMavError, match=r"index.json is not valid: self.mp4.frames"):
+        pipeline._record_render(tmp_path, "driven.mp4", "driven", {"frames": 1, "ms_per_frame": 1.0})
 
 
 def test_report_and_run_reject_bad_input_with_one_line(tmp_path, capsys):

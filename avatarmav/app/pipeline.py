@@ -29,12 +29,12 @@ from ..core.fileio import (
     check_tree,
     folder_kind,
     mark_folder,
-    read_json,
+    read_file,
     remove_owned_folder,
     write_json,
 )
 from ..core.resources import resolve_device
-from ..core.validation import conforming, differences
+from ..core.validation import conforming, differences, parse_json
 from ..core.video import check_video_file
 from .config import CPU_RENDER_WIDTH, DemoConfig, PipelineConfig
 from .pipelinefolder import (
@@ -42,6 +42,7 @@ from .pipelinefolder import (
     DRIVER_DIR,
     DRIVER_VIDEO,
     INPUT_VIDEO,
+    MAX_STATE_BYTES,
     PIPELINE_FOLDER,
     RUN_DIR,
     STATE_FILE,
@@ -157,9 +158,10 @@ def _render_width(cfg: PipelineConfig) -> int | None:
 def _record_render(run_dir: Path, name: str, caption: str, report: dict) -> dict:
     """Add a rendered video to ``RUN/renders/index.json`` (read by the report), with its fidelity if measured."""
     path = run_dir / RENDERS_DIR / RENDER_INDEX
-    index = read_json(path) if path.exists() else {}
-    if not isinstance(index, dict):
-        raise AvatarMavError(f"{path} is not an index of rendered videos (a JSON object)")
+    index = {}
+    if path.exists():  # the earlier renders' entries, read by their schema as the report reads them
+        data = read_file(path, AvatarMavError, max_bytes=MAX_STATE_BYTES)
+        index = dict(parse_json(dict[str, RenderEntry], data, str(path), AvatarMavError))
     entry = {"frames": report["frames"], "ms_per_frame": report["ms_per_frame"],
              **({"fidelity": report["fidelity"]} if "fidelity" in report else {})}
     index[name] = conforming(RenderEntry, {"caption": caption, **entry})

@@ -28,7 +28,7 @@ from ..use.fidelity import SequenceFidelity
 from .config import RENAMED_FIELDS
 
 STATE_FILE = "pipeline.json"
-MAX_STATE_BYTES = 1 << 24  # of pipeline.json and batch.json: settings and a record per stage or subject
+MAX_STATE_BYTES = 1 << 24  # of pipeline.json, batch.json and renders/index.json: a record per stage, subject or video
 INPUT_VIDEO, DRIVER_VIDEO = "input.mp4", "driver.mp4"  # the demo's clips
 RUN_DIR, DATA_DIR, DRIVER_DIR = "run", "data", "driver"
 PIPELINE_FOLDER = (
