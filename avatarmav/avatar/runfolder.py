@@ -29,6 +29,7 @@ from pydantic import with_config
 from typing_extensions import NotRequired, TypedDict
 
 from ..core.dataset import DATASET_FILE, TrackedDataset, fingerprint, load_dataset
+from ..core.datasetformat import MAX_DATASET_FILE_BYTES
 from ..core.errors import DatasetError, RunError
 from ..core.fileio import (
     FolderKind,
@@ -255,7 +256,8 @@ def run_dataset_folder(run_dir: Path, config: RunConfig) -> Path:
     (fileio.check_tree) and its ``dataset.json`` has the run's fingerprint, without loading its frames."""
     path = _named_dataset(run_dir, config)
     check_tree(path, RunError)
-    if fingerprint(read_file(path / DATASET_FILE, RunError)) != config.dataset_fingerprint:
+    meta = read_file(path / DATASET_FILE, RunError, max_bytes=MAX_DATASET_FILE_BYTES)
+    if fingerprint(meta) != config.dataset_fingerprint:
         raise _changed(path, run_dir)
     return path
 

@@ -34,6 +34,7 @@ from .datasetformat import (
     FORMAT_VERSION,
     FRAMES_DIR,
     LANDMARKS_FILE,
+    MAX_DATASET_FILE_BYTES,
     OVERLAY_FILE,
     PREPROCESS_REPORT_FILE,
     num_eval_frames,
@@ -196,7 +197,7 @@ def _read_meta(root: Path) -> tuple[dict, bytes]:
     meta_path = root / DATASET_FILE
     _require(os.path.lexists(meta_path), f"{meta_path} is missing: {root} is not a tracked dataset")
     check_tree(root, DatasetError)  # a shared dataset: nothing in it leads outside it
-    data = read_file(meta_path, DatasetError)
+    data = read_file(meta_path, DatasetError, max_bytes=MAX_DATASET_FILE_BYTES)
     try:
         meta = json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:

@@ -7,6 +7,7 @@ import math
 FORMAT_NAME = "avatarmav-tracked-dataset"
 FORMAT_VERSION = 1
 DATASET_FILE = "dataset.json"
+MAX_DATASET_FILE_BYTES = 1 << 28  # 256 MiB: a dataset.json of 400,000 frames; beyond, not a file avatarmav reads
 FRAMES_DIR = "frames"
 DEFAULT_EVAL_FRACTION = 0.15  # share of the frames, at the end of the video, held out for evaluation
 DEFAULT_FPS = 25.0  # a dataset's frame rate where its file gives none (informative)

@@ -20,7 +20,7 @@ from .datasetformat import (DEFAULT_EVAL_FRACTION, DEFAULT_FPS, FORMAT_NAME, FOR
                             num_eval_frames)
 from .errors import DatasetError
 from .geometry import is_rotation
-from .validation import READS, STRICT
+from .validation import READS, STRICT, describe, said
 
 # Physically sensible magnitudes: a tracker's coefficients are a few standard deviations at most; poses, boxes and
 # cameras beyond these are broken numbers, not a head in front of a camera.
@@ -253,23 +253,20 @@ def pose_problem(rotation: np.ndarray, translation: np.ndarray, scale: float) ->
     return None
 
 
-def _describe(exc: ValidationError) -> str:
-    """The first problem in one line, named by its frame and field (``frame 1: scale must be positive``)."""
-    errors = exc.errors(include_url=False)
-    first, loc = errors[0], errors[0]["loc"]
+def _said(error: dict) -> str:
+    """A problem named by its frame and field (``frame 1: scale must be positive``)."""
+    loc = error["loc"]
     frame = f"frame {loc[1]}" if loc[:1] == ("frames",) and len(loc) > 1 else None
     name = ".".join(str(part) for part in (loc[2:] if frame else loc))
-    if first["type"] == "missing":
-        text = f"field '{name}' is missing" if frame else f"{name} is missing" if "." in name else \
-            f"required field '{name}' is missing"
-    elif first["type"] == "predicate":
-        text = f"{name} {first['msg']}"
-    elif first["type"] == "sentence":
-        text = first["msg"]
-    else:  # pydantic's own words (a wrong format or version in what a writer made)
-        text = f"{name} = {first.get('input')!r}: {first['msg']}"
-    text = f"{frame}: {text}" if frame else text
-    return text + (f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else "")
+    if error["type"] == "missing" and (frame or "." not in name):
+        text = f"field '{name}' is missing" if frame else f"required field '{name}' is missing"
+    elif error["type"] == "predicate":
+        text = f"{name} {error['msg']}"
+    elif error["type"] == "sentence":
+        text = error["msg"]
+    else:  # in the configs' words (camera.cy missing; a wrong format or version in what a writer made)
+        text = said({**error, "loc": (name,)})
+    return f"{frame}: {text}" if frame else text
 
 
 def read_dataset_file(meta: Any, what: str) -> DatasetFile:
@@ -278,4 +275,4 @@ def read_dataset_file(meta: Any, what: str) -> DatasetFile:
     try:
         return DatasetFile.model_validate(meta)
     except ValidationError as exc:
-        raise DatasetError(f"{what}: {_describe(exc)}") from None
+        raise DatasetError(f"{what}: {describe(exc, _said)}") from None

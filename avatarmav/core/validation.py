@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from typing import Annotated, TypeVar
 
 import pydantic
@@ -60,21 +61,24 @@ class NoFlag:
 NO_FLAG = NoFlag()
 
 
-def describe(exc: ValidationError) -> str:
-    """One line for pydantic's (multi-line) report: the first problem, and how many more there are."""
-    errors = exc.errors(include_url=False)
-    first = errors[0]
-    where = ".".join(str(part) for part in first["loc"])
-    value = repr(first.get("input"))
+def said(error: dict) -> str:
+    """One of pydantic's errors in a setting's words: ``samples = 0: Input should be greater than or equal to 1``."""
+    where = ".".join(str(part) for part in error["loc"])
+    value = repr(error.get("input"))
     value = value if len(value) <= 60 else value[:57] + "..."
-    if first["type"] == "missing":
-        text = f"{where} is missing"
-    elif first["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
-        text = f"{where} is not a known setting"
-    else:
-        message = first["msg"].removeprefix("Value error, ")
-        text = f"{where} = {value}: {message}" if where else message
-    return text + (f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else "")
+    if error["type"] == "missing":
+        return f"{where} is missing"
+    if error["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
+        return f"{where} is not a known setting"
+    message = error["msg"].removeprefix("Value error, ")
+    return f"{where} = {value}: {message}" if where else message
+
+
+def describe(exc: ValidationError, say: Callable[[dict], str] = said) -> str:
+    """One line for pydantic's (multi-line) report: the first problem (in ``say``'s words), and how many more
+    there are."""
+    errors = exc.errors(include_url=False)
+    return say(errors[0]) + (f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else "")
 
 
 def config(cls: type[T]) -> type[T]:
