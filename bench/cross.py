@@ -8,6 +8,12 @@ Each (RUN, DATASET) pair is ``avatarmav render RUN --drive DATASET --fidelity`` 
 first ``--frames`` frames of the driver, once per ``--through``; prints one Markdown row per pair and way (eye and
 mouth correlation and amplitude, blinks caught) and writes them as JSON. The runs and datasets come from
 ``bench/fidelity.py OUT`` (``avatarmav run`` with its defaults).
+
+Where the mouth's amplitude goes (docs/arkit.md, "Where a driven mouth's amplitude goes"), as three factors whose
+product is ``mouth_amplitude``: ``mouth_ceiling``, the avatar's own mouth range over the driver's (the detected
+openness of the avatar's training frames and of all the driver's, between the percentiles the calibration takes:
+what a calibration to each person's range can ask of the avatar at most); ``mouth_reach``, the driven coefficients' mouth in the avatar's face model (their range over the
+driver's played frames', over the ceiling); ``mouth_render``, the render's range over the face model's.
 """
 
 from __future__ import annotations
@@ -17,16 +23,47 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from avatarmav.capture.tracking import expression_signals  # noqa: E402
+from avatarmav.core.datasetformat import LANDMARKS_FILE  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
+from avatarmav.core.facemesh import mouth_openness  # noqa: E402
 from avatarmav.core.fileio import write_json  # noqa: E402
 from avatarmav.core.resources import keep_freed_memory  # noqa: E402
-from avatarmav.use.config import DriveConfig
-from avatarmav.use.reenact import render_driven
+from avatarmav.use.config import DriveConfig  # noqa: E402
+from avatarmav.use.reenact import Avatar, driving_sequence, render_driven  # noqa: E402
+from avatarmav.use.semantic import SPREAD_PERCENTILES  # noqa: E402
+from avatarmav.use.transfer import dataset_face_model  # noqa: E402
 
-COLUMNS = ("eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude")
+COLUMNS = ("eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
+           "mouth_ceiling", "mouth_reach", "mouth_render")
+
+
+def detected_mouth(dataset: Path) -> np.ndarray:
+    """``(N,)`` mouth openness of every frame of a preprocessed dataset, from its detected landmarks."""
+    with np.load(dataset / LANDMARKS_FILE) as landmarks:
+        return mouth_openness(landmarks["detected"])
+
+
+def mouth_factors(run: Path, dataset: Path, cfg: DriveConfig, amplitude: float | None) -> dict:
+    """``mouth_ceiling``, ``mouth_reach`` and ``mouth_render`` of one pair (module docstring); None where the
+    avatar's dataset has no face model or landmarks."""
+    avatar = Avatar.load(run, "cpu", progress=False)
+    model = dataset_face_model(avatar.dataset_dir)
+    if model is None or not (avatar.dataset_dir / LANDMARKS_FILE).exists():
+        return dict.fromkeys(("mouth_ceiling", "mouth_reach", "mouth_render"))
+    sequence = driving_sequence(avatar, dataset, head_motion=False, max_frames=cfg.max_frames, progress=False,
+                                through=cfg.through)
+    own, driver = detected_mouth(avatar.dataset_dir)[avatar.dataset.train_indices], detected_mouth(dataset)
+    ceiling = np.ptp(np.percentile(own, SPREAD_PERCENTILES)) / np.ptp(np.percentile(driver, SPREAD_PERCENTILES))
+    asked = np.ptp(expression_signals(model.shape(sequence.expressions.numpy().astype(np.float64)))[:, 2])
+    reach = asked / np.ptp(driver[sequence.indices]) / ceiling
+    render = None if amplitude is None else amplitude / (reach * ceiling)
+    return {"mouth_ceiling": float(ceiling), "mouth_reach": float(reach), "mouth_render": render}
 
 
 def cell(value) -> str:
@@ -56,8 +93,9 @@ def main() -> int:
                 except AvatarMavError as exc:  # a refused folder or setting: said in one line, the other pairs run
                     print(f"{run} driven by {dataset}: {exc}", file=sys.stderr)
                     continue
-            row = {"avatar": str(run), "driver": str(dataset), "through": through,
-                   **{c: fidelity.get(c) for c in COLUMNS}}
+            row = {"avatar": str(run), "driver": str(dataset), "through": through, **fidelity,
+                   **mouth_factors(run, dataset, cfg, fidelity.get("mouth_amplitude"))}
+            row = {k: row.get(k) for k in ("avatar", "driver", "through", *COLUMNS)}
             rows.append(row)
             write_json(args.json, rows)
             print(f"| {run} | {dataset} | {through} | " + " | ".join(cell(row[c]) for c in COLUMNS) + " |",

@@ -247,3 +247,35 @@ def test_rare_expressions_are_drawn_more_often(synth_dataset, tmp_path):
     assert ((counts - expected).abs() < 5 * expected.sqrt()).all()
     assert counts[3] > 3 * counts.median()  # drawn several times as often as a usual frame
     assert len(trainer.sampler.sample(32, trainer.config.train)[0]) == SMALL_TRAIN.rays_per_batch
+
+
+def test_the_finish_gives_half_of_each_last_step_to_the_rarest_frames(synth_dataset, tmp_path):
+    cfg = replace(SMALL_TRAIN, rare_frames=1.0, finish_steps=40, finish_share=0.1)
+    assert [cfg.finishing(step) for step in (0, 109, 110, 149)] == [False, False, True, True]  # the last 40 of 150
+    assert [replace(cfg, iterations=20).finishing(step) for step in (9, 10)] == [False, True]  # at most half
+    assert not any(replace(cfg, finish_steps=0).finishing(step) for step in range(150))
+    trainer = make_trainer(synth_dataset, tmp_path / "run", cfg)
+    train = trainer.dataset.train_indices
+    for frame, gain in ((train[3], 4.0), (train[7], 3.0)):  # two rare expressions, far from the usual ones
+        trainer.dataset.expressions[frame] *= gain
+    norms = trainer.dataset.expressions[train].square().sum(-1)
+    rarest = trainer.sampler.rarest(cfg.finish_share)
+    assert len(rarest) == round(0.1 * len(train)) and {train[3], train[7]} <= set(rarest)
+    assert rarest == sorted(train[i] for i in norms.argsort(descending=True)[:len(rarest)].tolist())
+
+    def frame_of(expression: torch.Tensor) -> int:
+        return next(frame for frame in train if torch.equal(expression, trainer.dataset.expressions[frame]))
+
+    steps = [trainer.sampler.step_batches(32, cfg, finishing=True) for _ in range(60)]
+    assert all([len(rays) for rays, _, _ in step] == [128, 128] for step in steps)  # half and half
+    assert {frame_of(step[0][2]) for step in steps} == set(rarest)  # every one of the rarest, and only them
+    assert len({frame_of(step[1][2]) for step in steps}) > len(rarest)  # the other half drawn as before
+    assert [len(rays) for rays, _, _ in trainer.sampler.step_batches(32, cfg, finishing=False)] == [256]
+    asked = []
+    step_batches = trainer.sampler.step_batches
+    trainer.sampler.step_batches = lambda width, cfg, finishing: asked.append(finishing) or step_batches(
+        width, cfg, finishing)
+    trainer.train_step()
+    trainer.step = 110
+    trainer.train_step()
+    assert asked == [False, True]

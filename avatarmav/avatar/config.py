@@ -131,6 +131,12 @@ class TrainConfig:
     # frames drawn with weight 1 + rare_frames * |theta|^2 / mean |theta|^2 (sampler.RaySampler): the rare
     # expressions (a blink, a wide-open mouth) more often; 0: every training frame equally often
     rare_frames: NonNegativeFloat = 0.0
+    # the last finish_steps iterations (at most half of them) give half of each step's rays to one of the rarest
+    # training frames and half to a frame drawn as before (sampler.RaySampler): the eyes close at the blinks and
+    # the mouth opens wider, at 0.2-0.4 dB of held-out PSNR, so no preset has it (docs/training.md, "A closed
+    # eye"); 0: no finish
+    finish_steps: NonNegativeInt = 0
+    finish_share: Fraction = 0.03  # of the training frames, those of largest |theta|^2, the finish's rarest
     preview_every: PositiveInt = 1000  # iterations between preview images (previews/)
     checkpoint_every: PositiveInt = 500  # iterations between checkpoints (also every checkpoint_minutes and on stop)
     checkpoint_minutes: Annotated[float, Field(gt=0, le=1e6)] = 2.0  # also checkpoint at least this often
@@ -141,6 +147,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not any(start == 0 for start, _ in self.resolution_schedule):
             raise ValueError("resolution_schedule must give the width of step 0")
+
+    def finishing(self, step: int) -> bool:
+        """Whether ``step`` (0-based) is one of the finish's, the last ``finish_steps`` (at most half the run)."""
+        return step >= self.iterations - min(self.finish_steps, self.iterations // 2)
 
     def resolution_at(self, step: int, native_width: int) -> int:
         """Training image width at ``step``, never above the dataset's own (upsampled targets add nothing)."""

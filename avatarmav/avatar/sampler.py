@@ -1,6 +1,6 @@
 """Where a training step's rays come from (:class:`RaySampler`, used by train.py): a frame drawn (the rare
-expressions more often), its pixels drawn (a share in the eyes' and the mouth's focus boxes), the rays that cross
-the canonical box."""
+expressions more often; at the finish a second one among the rarest), its pixels drawn (a share in the eyes' and
+the mouth's focus boxes), the rays that cross the canonical box."""
 
 from __future__ import annotations
 
@@ -28,8 +28,9 @@ class PixelGrids:
 
 class RaySampler:
     """Where a step's rays come from (docs/training.md, "Where the rays go"): one training frame, drawn uniformly
-    or its rare expressions more often, a share ``focus_share`` of the rays in the frame's eyes and mouth and the
-    rest uniform among the pixels whose ray crosses the canonical box. It draws from the run's one random stream,
+    or its rare expressions more often (during the finish, half the rays from one of the rarest frames), a share
+    ``focus_share`` of the rays in the frame's eyes and mouth and the rest uniform among the pixels whose ray
+    crosses the canonical box. It draws from the run's one random stream,
     ``generator`` (saved in the checkpoint), so a resumed run draws what the uninterrupted one would."""
 
     def __init__(self, dataset: TrackedDataset, bbox_min: torch.Tensor, bbox_max: torch.Tensor, pixels: PixelGrids,
@@ -37,19 +38,39 @@ class RaySampler:
         self.dataset, self.bbox_min, self.bbox_max, self.source = dataset, bbox_min, bbox_max, source
         self.pixels, self.generator, self.device = pixels, generator, bbox_min.device
         self._weights: torch.Tensor | None = None  # of the training frames, when rare_frames > 0
+        self._rarest: tuple[float, list[int]] | None = None  # the finish's share and frames
 
-    def sample(self, width: int, cfg: TrainConfig) -> tuple[Rays, torch.Tensor, torch.Tensor]:
-        """One training frame's ``rays_per_batch`` rays (only rays that cross the canonical box), their ``(R, 4)``
-        targets (colour over white and the matte's alpha, in [0, 1]) and the frame's ``(E,)`` expression, at
-        ``width``. ``cfg`` is read at each call: a benchmark changes the rays per batch between steps."""
+    def step_batches(self, width: int, cfg: TrainConfig, finishing: bool) -> list[tuple[Rays, torch.Tensor,
+                                                                                   torch.Tensor]]:
+        """A step's rays, a :meth:`sample` per frame: one frame's ``rays_per_batch``; during the finish
+        (``finishing``) half of them from one of the rarest frames (:meth:`rarest`) and half from a frame drawn as
+        before, which keeps the rest of the face where it was while the rare expression is learnt."""
+        if not finishing:
+            return [self.sample(width, cfg)]
+        rare = max(1, cfg.rays_per_batch // 2)
+        batches = [self.sample(width, cfg, count=rare, rarest=True)]
+        if cfg.rays_per_batch > rare:
+            batches.append(self.sample(width, cfg, count=cfg.rays_per_batch - rare))
+        return batches
+
+    def sample(self, width: int, cfg: TrainConfig, count: int | None = None,
+               rarest: bool = False) -> tuple[Rays, torch.Tensor, torch.Tensor]:
+        """One training frame's ``count`` rays (default ``rays_per_batch``; only rays that cross the canonical
+        box), their ``(R, 4)`` targets (colour over white and the matte's alpha, in [0, 1]) and the frame's
+        ``(E,)`` expression, at ``width``; ``rarest``: the frame is one of :meth:`rarest`'s. ``cfg`` is read at
+        each call: a benchmark changes the rays per batch between steps."""
         ds, train = self.dataset, self.dataset.train_indices
-        if cfg.rare_frames > 0:
+        count = cfg.rays_per_batch if count is None else count
+        if rarest:
+            frames = self.rarest(cfg.finish_share)
+            frame = frames[int(torch.randint(len(frames), (1,), generator=self.generator))]
+        elif cfg.rare_frames > 0:
             frame = train[int(torch.multinomial(self.frame_weights(cfg.rare_frames), 1, generator=self.generator))]
         else:
             frame = train[int(torch.randint(len(train), (1,), generator=self.generator))]
         intr, pose, pixels = ds.intrinsics_at(width), ds.pose(frame, self.device), self.pixels(width)
-        focus_idx, focus_rays = self.focus_rays(frame, intr, pose, round(cfg.focus_share * cfg.rays_per_batch))
-        idx, rays = self.rays_crossing_box(intr, pose, pixels, cfg.rays_per_batch - len(focus_idx))
+        focus_idx, focus_rays = self.focus_rays(frame, intr, pose, round(cfg.focus_share * count))
+        idx, rays = self.rays_crossing_box(intr, pose, pixels, count - len(focus_idx))
         if len(focus_idx):
             idx, rays = torch.cat([idx, focus_idx]), rays + focus_rays
         image = ds.images_at(width)[frame].view(-1, 4)
@@ -67,6 +88,21 @@ class RaySampler:
             norms = self.dataset.expressions[self.dataset.train_indices].square().sum(-1)
             self._weights = 1.0 + rare_frames * norms / norms.mean().clamp_min(1e-12)
         return self._weights
+
+    def rarest(self, share: float) -> list[int]:
+        """The ``share`` of the training frames (at least one) whose expressions are farthest from the video's mean
+        face (largest ``|theta|^2``), in video order.
+
+        A blink is a few frames among hundreds: drawn among all of them, even more often (``rare_frames``), what it
+        taught is undone by the steps that follow, and the avatar's eyes stay half open on the very frames it
+        trained on. Trained on last, these frames close them (docs/training.md, "A closed eye").
+        """
+        if self._rarest is None or self._rarest[0] != share:
+            train = self.dataset.train_indices
+            norms = self.dataset.expressions[train].square().sum(-1)
+            count = max(1, round(share * len(train)))
+            self._rarest = share, sorted(train[int(i)] for i in torch.topk(norms, count).indices)
+        return self._rarest[1]
 
     def focus_rays(self, frame: int, intr, pose, count: int) -> tuple[torch.Tensor, Rays | None]:
         """Up to ``count`` pixel indices drawn uniformly in one of the frame's focus boxes (eyes, mouth; chosen

@@ -227,34 +227,35 @@ class Trainer:
     def train_step(self) -> dict:
         cfg = self.config.train
         width = cfg.resolution_at(self.step, self.dataset.resolution)
-        rays, target, expression = self.sampler.sample(width, cfg)
-        n_rays = len(rays)
+        batches = self.sampler.step_batches(width, cfg, cfg.finishing(self.step))  # a (rays, target, theta) per frame
+        n_rays = sum(len(rays) for rays, _, _ in batches)
         chunk = self.ray_chunk()
         self.optimizer.zero_grad(set_to_none=True)
         loss_sum, squared_error = 0.0, 0.0
         # The batch is processed in chunks whose gradients add up to the whole batch's: the same update,
         # with small temporaries that stay in the CPU caches and the allocator's pool.
         skipping = cfg.occupancy is not None
-        for start in range(0, n_rays, chunk):
-            part = slice(start, start + chunk)
-            out = render_rays(
-                self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
-                generator=self._device_generator(), grid=self.grid if skipping else None, seen_only=skipping,
-            )
-            if skipping:
-                self.grid.observe(out.sample_points, out.sample_transmittance)
-            # eq. 8 (L1 over colour channels + lambda * sum over samples of ||delta x||), the matte and the
-            # distortion terms, averaged over rays
-            residual = out.rgb - target[part, :3]
-            loss = residual.abs().sum(dim=-1).sum() + cfg.offset_weight * out.offset_norms.sum()
-            if cfg.matte_weight:
-                loss = loss + cfg.matte_weight * (out.alpha - target[part, 3]).abs().sum()
-            if cfg.distortion_weight:
-                loss = loss + cfg.distortion_weight * out.distortion.sum()
-            loss = loss / n_rays
-            loss.backward()
-            loss_sum += loss.item()
-            squared_error += residual.detach().square().sum().item()
+        for rays, target, expression in batches:
+            for start in range(0, len(rays), chunk):
+                part = slice(start, start + chunk)
+                out = render_rays(
+                    self.model, rays[part], expression, cfg.samples_per_ray, stratified=True,
+                    generator=self._device_generator(), grid=self.grid if skipping else None, seen_only=skipping,
+                )
+                if skipping:
+                    self.grid.observe(out.sample_points, out.sample_transmittance)
+                # eq. 8 (L1 over colour channels + lambda * sum over samples of ||delta x||), the matte and the
+                # distortion terms, averaged over rays
+                residual = out.rgb - target[part, :3]
+                loss = residual.abs().sum(dim=-1).sum() + cfg.offset_weight * out.offset_norms.sum()
+                if cfg.matte_weight:
+                    loss = loss + cfg.matte_weight * (out.alpha - target[part, 3]).abs().sum()
+                if cfg.distortion_weight:
+                    loss = loss + cfg.distortion_weight * out.distortion.sum()
+                loss = loss / n_rays
+                loss.backward()
+                loss_sum += loss.item()
+                squared_error += residual.detach().square().sum().item()
         if not math.isfinite(loss_sum):  # no update from it: the model stays as it was after the last step
             raise TrainingDiverged(f"the loss became {loss_sum} at step {self.step + 1}")
         self.optimizer.step()
