@@ -12,8 +12,9 @@ mouth correlation and amplitude, blinks caught) and writes them as JSON. The run
 Where the mouth's amplitude goes (docs/arkit.md, "Where a driven mouth's amplitude goes"), as three factors whose
 product is ``mouth_amplitude``: ``mouth_ceiling``, the avatar's own mouth range over the driver's (the detected
 openness of the avatar's training frames and of all the driver's, between the percentiles the calibration takes:
-what a calibration to each person's range can ask of the avatar at most); ``mouth_reach``, the driven coefficients' mouth in the avatar's face model (their range over the
-driver's played frames', over the ceiling); ``mouth_render``, the render's range over the face model's.
+what a calibration to each person's range can ask of the avatar at most); ``mouth_reach``, the driven
+coefficients' mouth in the avatar's face model (its range over the driver's played frames', over the ceiling);
+``mouth_render``, the render's range over the face model's.
 """
 
 from __future__ import annotations
@@ -51,10 +52,10 @@ def detected_mouth(dataset: Path) -> np.ndarray:
 
 def mouth_factors(run: Path, dataset: Path, cfg: DriveConfig, amplitude: float | None) -> dict:
     """``mouth_ceiling``, ``mouth_reach`` and ``mouth_render`` of one pair (module docstring); None where the
-    avatar's dataset has no face model or landmarks."""
+    avatar's dataset has no face model or either dataset no landmarks (a synthetic one)."""
     avatar = Avatar.load(run, "cpu", progress=False)
     model = dataset_face_model(avatar.dataset_dir)
-    if model is None or not (avatar.dataset_dir / LANDMARKS_FILE).exists():
+    if model is None or not all((folder / LANDMARKS_FILE).is_file() for folder in (avatar.dataset_dir, dataset)):
         return dict.fromkeys(("mouth_ceiling", "mouth_reach", "mouth_render"))
     sequence = driving_sequence(avatar, dataset, head_motion=False, max_frames=cfg.max_frames, progress=False,
                                 through=cfg.through)
