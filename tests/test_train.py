@@ -2,6 +2,7 @@
 
 import json
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,9 @@ from avatarmav.avatar.optim import CLEAN_MOMENTS_EVERY, zero_vanishing_moments
 from avatarmav.avatar.render import render_rays
 from avatarmav.avatar.runfolder import CHECKPOINT_FILE, METRICS_FILE, load_avatar
 from avatarmav.avatar.synth import write_synthetic_dataset
+from avatarmav.avatar import train as train_module
 from avatarmav.avatar.train import Trainer
+from avatarmav.core.resources import CpuShare
 
 # Stated threshold: 150 iterations of 256 rays on a 32 px synthetic head reach at least 20 dB held-out PSNR
 # (measured: about 23 dB; the untrained fog scores about 12 dB).
@@ -80,7 +83,9 @@ def test_training_beats_untrained_model_and_threshold(synth_dataset, tmp_path):
     assert avatar.config.train == SMALL_TRAIN and not avatar.field.training and avatar.step == 150
 
 
-def test_resume_continues_the_same_run(synth_dataset, tmp_path):
+def test_resume_continues_the_same_run(synth_dataset, tmp_path, monkeypatch):
+    # Threads held where they are: a thread count that follows the machine's load sums in another order.
+    monkeypatch.setattr(train_module, "CpuShare", partial(CpuShare, busy_seconds=lambda: None))
     short = replace(SMALL_TRAIN, iterations=24, checkpoint_every=1000, eval_every=1000, preview_every=1000)
     straight = make_trainer(synth_dataset, tmp_path / "straight", short, motion="concat")
     straight.train(progress=False)
