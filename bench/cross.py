@@ -15,6 +15,13 @@ openness of the avatar's training frames and of all the driver's, between the pe
 what a calibration to each person's range can ask of the avatar at most); ``mouth_reach``, the driven
 coefficients' mouth in the avatar's face model (its range over the driver's played frames', over the ceiling);
 ``mouth_render``, the render's range over the face model's.
+
+How far a driven blink closes the avatar's eyes in its coefficients (docs/arkit.md, "Blinks"): ``blink_reach``,
+the driven coefficients at the driver's closed-eyed frames (openness under half its median) projected on the
+avatar's own closure (the mean of its closed-eyed training frames' coefficients less the mean of all, each
+coefficient in units of its spread over the training frames): 1 where a driven blink asks for what the avatar's
+own blinks had, 0 where it asks for an average eye. All of the coefficients, for a blink is carried by the PCA's
+rest as well as by the eyes' two named ones.
 """
 
 from __future__ import annotations
@@ -32,39 +39,59 @@ sys.path.insert(0, str(ROOT))
 from avatarmav.capture.tracking import expression_signals  # noqa: E402
 from avatarmav.core.datasetformat import LANDMARKS_FILE  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
-from avatarmav.core.facemesh import mouth_openness  # noqa: E402
+from avatarmav.core.facemesh import closed_threshold, eye_openness, mouth_openness  # noqa: E402
 from avatarmav.core.fileio import write_json  # noqa: E402
 from avatarmav.core.resources import keep_freed_memory  # noqa: E402
 from avatarmav.use.config import DriveConfig  # noqa: E402
-from avatarmav.use.reenact import Avatar, driving_sequence, render_driven  # noqa: E402
+from avatarmav.use.reenact import Avatar, DrivingSequence, driving_sequence, render_driven  # noqa: E402
 from avatarmav.use.semantic import SPREAD_PERCENTILES  # noqa: E402
 from avatarmav.use.transfer import dataset_face_model  # noqa: E402
 
-COLUMNS = ("eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
-           "mouth_ceiling", "mouth_reach", "mouth_render")
+COLUMNS = ("eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "blink_reach", "mouth_corr",
+           "mouth_amplitude", "mouth_ceiling", "mouth_reach", "mouth_render")
 
 
-def detected_mouth(dataset: Path) -> np.ndarray:
-    """``(N,)`` mouth openness of every frame of a preprocessed dataset, from its detected landmarks."""
+def detected(dataset: Path, openness) -> np.ndarray:
+    """``(N,)`` ``openness`` (a facemesh measure) of every frame of a preprocessed dataset's detected landmarks."""
     with np.load(dataset / LANDMARKS_FILE) as landmarks:
-        return mouth_openness(landmarks["detected"])
+        return openness(landmarks["detected"])
 
 
-def mouth_factors(run: Path, dataset: Path, cfg: DriveConfig, amplitude: float | None) -> dict:
-    """``mouth_ceiling``, ``mouth_reach`` and ``mouth_render`` of one pair (module docstring); None where the
-    avatar's dataset has no face model or either dataset no landmarks (a synthetic one)."""
+def blink_reach(avatar: Avatar, dataset: Path, sequence: DrivingSequence) -> float | None:
+    """``blink_reach`` of one pair (module docstring); None where the driver's played frames or the avatar's
+    training frames never close their eyes, or either dataset has no landmarks."""
+    if not all((folder / LANDMARKS_FILE).is_file() for folder in (avatar.dataset_dir, dataset)):
+        return None
+    own_eye, driver_eye = detected(avatar.dataset_dir, eye_openness), detected(dataset, eye_openness)
+    train = np.array(avatar.dataset.train_indices)
+    theta = avatar.dataset.expressions.numpy()[train]
+    own_closed = own_eye[train] < closed_threshold(own_eye[train])
+    driver_closed = driver_eye[sequence.indices] < closed_threshold(driver_eye)
+    if not own_closed.any() or not driver_closed.any():
+        return None
+    mean, spread = theta.mean(0), theta.std(0) + 1e-9
+    closure = (theta[own_closed].mean(0) - mean) / spread
+    driven = (sequence.expressions.numpy()[driver_closed] - mean) / spread
+    return float((driven @ closure).mean() / (closure @ closure))
+
+
+def factors(run: Path, dataset: Path, cfg: DriveConfig, amplitude: float | None) -> dict:
+    """``blink_reach``, ``mouth_ceiling``, ``mouth_reach`` and ``mouth_render`` of one pair (module docstring);
+    None where the avatar's dataset has no face model or either dataset no landmarks (a synthetic one)."""
     avatar = Avatar.load(run, "cpu", progress=False)
-    model = dataset_face_model(avatar.dataset_dir)
-    if model is None or not all((folder / LANDMARKS_FILE).is_file() for folder in (avatar.dataset_dir, dataset)):
-        return dict.fromkeys(("mouth_ceiling", "mouth_reach", "mouth_render"))
     sequence = driving_sequence(avatar, dataset, head_motion=False, max_frames=cfg.max_frames, progress=False,
                                 through=cfg.through)
-    own, driver = detected_mouth(avatar.dataset_dir)[avatar.dataset.train_indices], detected_mouth(dataset)
+    blink = {"blink_reach": blink_reach(avatar, dataset, sequence)}
+    model = dataset_face_model(avatar.dataset_dir)
+    if model is None or not all((folder / LANDMARKS_FILE).is_file() for folder in (avatar.dataset_dir, dataset)):
+        return blink | dict.fromkeys(("mouth_ceiling", "mouth_reach", "mouth_render"))
+    own = detected(avatar.dataset_dir, mouth_openness)[avatar.dataset.train_indices]
+    driver = detected(dataset, mouth_openness)
     ceiling = np.ptp(np.percentile(own, SPREAD_PERCENTILES)) / np.ptp(np.percentile(driver, SPREAD_PERCENTILES))
     asked = np.ptp(expression_signals(model.shape(sequence.expressions.numpy().astype(np.float64)))[:, 2])
     reach = asked / np.ptp(driver[sequence.indices]) / ceiling
     render = None if amplitude is None else amplitude / (reach * ceiling)
-    return {"mouth_ceiling": float(ceiling), "mouth_reach": float(reach), "mouth_render": render}
+    return blink | {"mouth_ceiling": float(ceiling), "mouth_reach": float(reach), "mouth_render": render}
 
 
 def cell(value) -> str:
@@ -95,7 +122,7 @@ def main() -> int:
                     print(f"{run} driven by {dataset}: {exc}", file=sys.stderr)
                     continue
             row = {"avatar": str(run), "driver": str(dataset), "through": through, **fidelity,
-                   **mouth_factors(run, dataset, cfg, fidelity.get("mouth_amplitude"))}
+                   **factors(run, dataset, cfg, fidelity.get("mouth_amplitude"))}
             row = {k: row.get(k) for k in ("avatar", "driver", "through", *COLUMNS)}
             rows.append(row)
             write_json(args.json, rows)

@@ -186,6 +186,24 @@ def test_calibration_carries_an_offset_in_units_of_each_persons_range():
     np.testing.assert_allclose(mapped, avatar, atol=1e-9)
 
 
+def test_a_blink_maps_to_a_blink_whatever_each_persons_rest_and_how_often_they_blink():
+    """A score is one-sided: its jitter at rest below the neutral and the expression above it differ from person to
+    person. One range for both sides made one person's blink another's half-closed eye."""
+    rng = np.random.default_rng(3)
+
+    def person(rest, jitter, closed, share):
+        blink = np.full(400, rest) + rng.normal(0, jitter, 400)
+        blink[:int(share * 400)] = closed
+        scores = np.tile(rng.uniform(0.2, 0.3, (400, 1)), (1, 52))
+        scores[:, INDEX["eyeBlinkLeft"]] = np.clip(blink, 0, 1)
+        return scores
+
+    driver, avatar = person(0.16, 0.05, 0.78, 0.10), person(0.09, 0.005, 0.70, 0.05)
+    mapped = retarget(driver, Calibration.of(driver), Calibration.of(avatar))[:, INDEX["eyeBlinkLeft"]]
+    np.testing.assert_allclose(mapped[:40], 0.70, atol=0.01)  # the driver's blinks: the avatar's closed eye
+    assert abs(np.median(mapped[40:]) - 0.09) < 0.005  # its rest: the avatar's rest
+
+
 def test_the_score_map_recovers_a_linear_relation():
     rng = np.random.default_rng(2)
     scores = rng.uniform(0, 1, (300, 52))
@@ -193,6 +211,57 @@ def test_the_score_map_recovers_a_linear_relation():
     theta = 0.2 + scores @ weights
     score_map = ScoreMap.fit(scores, theta)
     assert np.corrcoef(score_map(scores[:50]).ravel(), theta[:50].ravel())[0, 1] > 0.995
+
+
+def test_a_blink_is_the_blink_scores_even_where_the_avatars_face_reads_another_score_with_it():
+    """The avatar's tracker reads browDown along with each blink; a driver whose face does not still closes the
+    avatar's eyes fully (a map that shared the blink among both scores half-closed them)."""
+    rng = np.random.default_rng(4)
+    scores = rng.uniform(0.0, 0.1, (500, 52))
+    blink = np.where(rng.uniform(size=500) < 0.06, rng.uniform(0.6, 0.8, 500), rng.uniform(0.05, 0.15, 500))
+    scores[:, INDEX["eyeBlinkLeft"]] = scores[:, INDEX["eyeBlinkRight"]] = blink
+    scores[:, INDEX["browDownLeft"]] = scores[:, INDEX["browDownRight"]] = 0.1 + 0.8 * (blink - 0.1)
+    theta = np.stack([-4.0 * blink, scores[:, INDEX["mouthSmileLeft"]]], axis=1)  # a blink closes coefficient 0
+    driven = np.median(scores, axis=0)
+    driven[INDEX["eyeBlinkLeft"]] = driven[INDEX["eyeBlinkRight"]] = 0.7  # a blink, the brows at rest
+    closed = ScoreMap.fit(scores, theta)(driven[None])[0, 0]
+    assert closed == pytest.approx(-4.0 * 0.7, rel=0.1)
+
+
+def test_a_jaw_that_opened_with_a_smile_in_the_avatars_video_opens_alone_where_the_driver_only_opens_it():
+    """The leading scores take what they share with the others only where those do not tell it apart."""
+    rng = np.random.default_rng(6)
+    jaw = rng.uniform(0.0, 0.6, 400)
+    smile = np.clip(0.6 * jaw + rng.uniform(0.0, 0.3, 400), 0, 1)  # often together in this video
+    scores = rng.uniform(0.0, 0.05, (400, 52))
+    scores[:, INDEX["jawOpen"]], scores[:, INDEX["mouthSmileLeft"]] = jaw, smile
+    theta = np.stack([3.0 * jaw, 2.0 * smile], axis=1)
+    driven = np.median(scores, axis=0)
+    driven[INDEX["jawOpen"]] = 0.6  # the jaw alone
+    opened = ScoreMap.fit(scores, theta)(driven[None])[0]
+    assert opened[0] == pytest.approx(3.0 * 0.6, rel=0.1)
+    assert abs(opened[1] - 2.0 * np.median(smile)) < 0.1 * np.ptp(theta[:, 1])  # no smile
+
+
+def test_a_blink_plays_no_deformation_of_the_pose_that_the_avatars_face_read_as_a_blink():
+    """A look down reads as a half blink, and the coefficients deform with the pose: given the frames' head angles,
+    the map learns the blink's effect at the mean pose, so that another face's blink does not bow the head."""
+    rng = np.random.default_rng(5)
+    frames = 600
+    pitch = rng.uniform(-0.4, 0.4, frames)
+    closed = rng.uniform(size=frames) < 0.06
+    scores = rng.uniform(0.0, 0.1, (frames, 52))
+    blink = np.clip(0.1 + 0.8 * np.maximum(pitch, 0) + 0.6 * closed, 0, 1)
+    scores[:, INDEX["eyeBlinkLeft"]] = scores[:, INDEX["eyeBlinkRight"]] = blink
+    theta = np.stack([2.0 * pitch, -4.0 * closed], axis=1)  # a pose's deformation, the lids
+    head = np.stack([np.zeros(frames), pitch, np.zeros(frames)], axis=1)
+    driven = np.median(scores, axis=0)
+    driven[INDEX["eyeBlinkLeft"]] = driven[INDEX["eyeBlinkRight"]] = 0.7  # a blink
+    with_pose = ScoreMap.fit(scores, theta, head)(driven[None])[0]
+    without = ScoreMap.fit(scores, theta)(driven[None])[0]
+    assert abs(with_pose[0] - theta[:, 0].mean()) < 0.05 * np.ptp(theta[:, 0])  # the head's deformation at rest
+    assert abs(without[0] - theta[:, 0].mean()) > 0.15 * np.ptp(theta[:, 0])  # what the angles spare it
+    assert with_pose[1] < 0.75 * -4.0 and with_pose[1] < without[1]  # the lids closed, further than without
 
 
 def test_a_datasets_take_has_its_rows_and_its_frame_rate(tmp_path):

@@ -88,7 +88,7 @@ def test_a_damaged_or_crafted_export_is_refused_with_one_line(tiny_run, tmp_path
     refused(lambda d: d["tensors"]["appearance"].update(shape=[1, 2, 3]), "has shape")
     refused(lambda d: d["tensors"].pop("f_a.layers.0.weight"), "missing")
     refused(lambda d: d["tensors"]["appearance"].update(low=None), "needs")
-    refused(lambda d: d.update(version=1), "an export of format version 1; this avatarmav reads version 2")
+    refused(lambda d: d.update(version=1), "an export of format version 1; this avatarmav reads version 3")
     refused(lambda d: d["model"].update(motion="mlp"), "not one an export holds")
     # the types, places and sizes the tensors are stored as
     refused(lambda d: d["tensors"]["f_a.layers.0.weight"].update(dtype="uint8"), "is stored as uint8; an export")

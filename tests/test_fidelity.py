@@ -89,6 +89,13 @@ def test_eyes_that_stay_open_or_half_close_are_caught():
     assert one["blink_recall"] == 0.5
 
 
+def test_another_persons_face_closes_its_eyes_by_its_own_openness():
+    driver = np.array([0.22, 0.21, 0.05, 0.23, 0.22, 0.04, 0.22, 0.21])  # closed under 0.11
+    render = np.array([0.34, 0.33, 0.15, 0.35, 0.34, 0.24, 0.34, 0.33])  # a wider eye: closed under 0.17
+    assert summarise(sequence(driver, render))["blink_recall"] == 0.0  # by the driver's eye: 0.15 is open
+    assert summarise(sequence(driver, render), own_eyes=True)["blink_recall"] == 0.5  # 0.24 is not closed
+
+
 def test_a_render_without_a_face_is_a_miss_not_a_skip():
     eye = np.array([0.3, 0.31, 0.05, 0.29, 0.3, 0.04, 0.32, 0.3])
     render = [0.3, 0.31, None, 0.29, 0.3, 0.04, 0.32, None]

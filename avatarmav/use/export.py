@@ -57,7 +57,7 @@ SCRIPTS = ("viewer.js", "live.js", "page.js")  # the viewer's scripts (use/web/)
 PAGE_FILES = ("index.html", *SCRIPTS)  # the viewer, copied beside the avatar
 WEB = Path(__file__).parent / "web"
 FORMAT = "avatarmav-export"
-VERSION = 2  # 2: the manifest holds avatar.bin's SHA-256
+VERSION = 3  # 2: the manifest holds avatar.bin's SHA-256; 3: the ARKit calibration's two spreads
 EXPORT_FOLDER = FolderKind("export", (MANIFEST_FILE, TENSORS_FILE, *PAGE_FILES))
 # Motion models the page draws: the two presets' (paper: concat, cpu: sum). The ablations are refused.
 EXPORTABLE_MOTIONS = ("sum", "concat")
@@ -354,7 +354,7 @@ def _target_tensors(target: TransferTarget) -> dict[str, torch.Tensor]:
 
 
 MAP_ARRAYS = ("feature_mean", "weights", "mean", "low", "high")  # arkit.*, of the ScoreMap
-CALIBRATION_ARRAYS = ("neutral", "spread")  # arkit.*, of the Calibration
+CALIBRATION_ARRAYS = ("neutral", "below", "above")  # arkit.*, of the Calibration
 
 
 def _arkit_tensors(score_map: ScoreMap, calibration: Calibration) -> dict[str, torch.Tensor]:
@@ -387,7 +387,7 @@ def _extra_shapes(manifest: Manifest) -> dict[str, tuple[int, ...]]:
     if manifest.arkit:
         k, f = (len(ARKIT_NAMES),), (2 * len(ARKIT_NAMES),)  # scores, features (semantic.features)
         shapes |= {"arkit.feature_mean": f, "arkit.weights": (*f, e), "arkit.mean": (e,), "arkit.low": (e,),
-                   "arkit.high": (e,), "arkit.neutral": k, "arkit.spread": k}
+                   "arkit.high": (e,), "arkit.neutral": k, "arkit.below": k, "arkit.above": k}
     return shapes
 
 

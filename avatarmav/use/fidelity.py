@@ -13,8 +13,10 @@ frame and on its reference (the ground truth, or the driving frame), both at the
 Over a sequence (:func:`summarise`): the correlation of the render's openness with the reference's, its
 amplitude (the render's range over the reference's) and, for the eyes, the blink recall: the share of the
 reference's closed-eye frames (openness under facemesh's :func:`closed_threshold`, half its median) that are
-closed in the render by the same threshold. A render where no face is found is a miss: it counts as not closed, and its openness
-as the render's least faithful value (see :func:`summarise`); a reference without a face is left out.
+closed in the render by the same threshold, or, for a render of another person's face (``own_eyes``), by its
+own: half the render's median (a face whose eyes open 0.35 closes at 0.17, whatever its driver's open to). A
+render where no face is found is a miss: it counts as not closed, and its openness as the render's least faithful
+value (see :func:`summarise`); a reference without a face is left out.
 """
 
 from __future__ import annotations
@@ -132,8 +134,9 @@ def _with_misses(values: list[float | None], reference: np.ndarray) -> np.ndarra
     return out
 
 
-def summarise(frames: Iterable[FrameFidelity]) -> FidelitySummary:
-    """Sequence measures of per-frame :class:`FrameFidelity` (reference-less frames already left out).
+def summarise(frames: Iterable[FrameFidelity], own_eyes: bool = False) -> FidelitySummary:
+    """Sequence measures of per-frame :class:`FrameFidelity` (reference-less frames already left out); with
+    ``own_eyes`` a render's eye is closed below half its own median (another person's face, module docstring).
 
     Returns ``eye_corr``, ``eye_amplitude``, ``blink_recall`` (None when the reference never closes its eyes),
     ``closed_frames`` (the reference's), ``mouth_corr``, ``mouth_amplitude``, ``landmark_error_pct`` (mean over
@@ -148,10 +151,11 @@ def summarise(frames: Iterable[FrameFidelity]) -> FidelitySummary:
     mouth_gt = np.array([f.mouth_gt for f in frames])
     eye = _with_misses([f.eye_render for f in frames], eye_gt)
     mouth = _with_misses([f.mouth_render for f in frames], mouth_gt)
-    found = [f.eye_render is not None for f in frames]
+    found = np.array([f.eye_render is not None for f in frames], dtype=bool)
     threshold = closed_threshold(eye_gt)
+    render_threshold = closed_threshold(eye[found]) if own_eyes and found.any() else threshold
     closed = eye_gt < threshold
-    recalled = closed & (eye < threshold) & np.array(found, dtype=bool)
+    recalled = closed & (eye < render_threshold) & found
     errors = [f.landmark_error_pct for f in frames if f.landmark_error_pct is not None]
     return {
         "eye_corr": _correlation(eye, eye_gt),
@@ -161,7 +165,7 @@ def summarise(frames: Iterable[FrameFidelity]) -> FidelitySummary:
         "mouth_corr": _correlation(mouth, mouth_gt),
         "mouth_amplitude": _amplitude(mouth, mouth_gt),
         "landmark_error_pct": float(np.mean(errors)) if errors else None,
-        "face_missed": int(len(frames) - sum(found)),
+        "face_missed": int(len(frames) - found.sum()),
         "fidelity_frames": len(frames),
     }
 

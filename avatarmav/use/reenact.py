@@ -43,7 +43,7 @@ from ..core.dataset import (FACE_MODEL_FILE, TrackedDataset, load_arkit, load_da
                             require_arkit)
 from ..core.errors import AvatarMavError, OutputError, RunError
 from ..core.fileio import check_output_file, require_writable
-from ..core.geometry import HeadPose, Intrinsics, head_rotations
+from ..core.geometry import HeadPose, Intrinsics, head_angles, head_rotations
 from ..core.resources import AUTO_DEVICE, resolve_device, sharing_cpu
 from ..core.video import write_video
 from .config import ArkitDriveConfig, DriveConfig, OrbitConfig, RenderConfig, ViewConfig
@@ -133,11 +133,12 @@ class Avatar:
     @cached_property
     def score_map(self) -> ScoreMap | None:
         """Its coefficients from its scores (:class:`~avatarmav.use.semantic.ScoreMap`), fitted on its training
-        frames; None without its ARKit take."""
+        frames with their head angles; None without its ARKit take."""
         if self.own_arkit is None:
             return None
         train = self.dataset.train_indices
-        return ScoreMap.fit(self.own_arkit.scores[train], self.dataset.expressions[train].numpy())
+        return ScoreMap.fit(self.own_arkit.scores[train], self.dataset.expressions[train].numpy(),
+                            head_angles(self.dataset.rotations[train].numpy()))
 
     @cached_property
     def calibration(self) -> Calibration | None:
@@ -342,10 +343,11 @@ def write_driver_arkit(dataset_dir: Path, out_path: Path) -> int:
 
 def measure_sequence(pairs: list[tuple[np.ndarray, np.ndarray]], landmarks: bool = True) -> SequenceFidelity:
     """:func:`~avatarmav.use.fidelity.summarise` of ``(render, reference)`` uint8 image pairs; without
-    ``landmarks`` the landmark error is left out (a reference of another person)."""
+    ``landmarks`` the landmark error is left out and the render's eyes close by their own openness (a reference
+    of another person)."""
     with fidelity_meter() as measure:
         measured = [measure(render, reference) for render, reference in pairs]
-    summary = summarise(m for m in measured if m is not None)
+    summary = summarise((m for m in measured if m is not None), own_eyes=not landmarks)
     if not landmarks:
         summary.pop("landmark_error_pct")
     return {**summary, "reference_face_missed": sum(m is None for m in measured)}

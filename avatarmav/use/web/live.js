@@ -260,7 +260,8 @@ class ScoreMap {
   constructor(manifest, bin) {
     const get = (name) => Array.from(tensor(manifest, bin, `arkit.${name}`).values);
     this.featureMean = get("feature_mean"); this.weights = get("weights"); this.mean = get("mean");
-    this.low = get("low"); this.high = get("high"); this.neutral = get("neutral"); this.spread = get("spread");
+    this.low = get("low"); this.high = get("high"); this.neutral = get("neutral");
+    this.below = get("below"); this.above = get("above");
   }
 
   theta(scores) {  // 52 scores -> E coefficients
@@ -286,8 +287,10 @@ class LiveScores {
     const [low, high] = this.info.spread_percentiles;
     const mine = scores.map((score, j) => {
       const column = this.seen.map((frame) => frame[j]).sort((a, b) => a - b);
-      const spread = Math.max(percentile(column, high) - percentile(column, low), this.info.min_spread);
-      const value = this.map.neutral[j] + (score - percentile(column, 50)) / spread * this.map.spread[j];
+      const neutral = percentile(column, 50), offset = score - neutral, floor = this.info.min_spread;
+      const value = this.map.neutral[j] + (offset > 0
+        ? offset / Math.max(percentile(column, high) - neutral, floor) * this.map.above[j]
+        : offset / Math.max(neutral - percentile(column, low), floor) * this.map.below[j]);
       return Math.min(1, Math.max(0, value));
     });
     return this.map.theta(mine);
