@@ -147,7 +147,7 @@ def test_the_page_fetches_its_live_input_only_beside_itself(sequence, tmp_path):
 
 # ------------------------------------------------------------------------------ the webcam, from a shared clip
 FRAMES = 40  # of each clip: a few seconds
-# The fake camera shows each frame for HOLD_S seconds: the page (software WebGL, wasm) takes about 1.4 s a step
+# The fake camera shows each frame for HOLD_S seconds: the page (software WebGL, wasm) takes 0.6-1.4 s a step
 # here, so it sees most frames; each still it scores is matched to the frame it shows.
 HOLD_S = 2
 LOOP_S = FRAMES * HOLD_S

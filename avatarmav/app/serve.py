@@ -34,7 +34,9 @@ HEADERS = {
                                "form-action 'none'; object-src 'none'",
 }
 FETCH_SITES = (None, "same-origin", "none")  # "none": the user opened the address
-MAX_POST_BYTES = 64 << 20  # a report of the page's pixels and its live frames
+# a report of the page's pixels and its live frames: tests/test_live.py's webcam run, 160 s at 0.8 s a step
+# with a 512 px still and its face's square every 2nd step, posts 85 MB
+MAX_POST_BYTES = 256 << 20
 REQUEST_TIMEOUT_S = 30  # a connection that sends nothing holds a thread no longer
 
 
@@ -96,7 +98,7 @@ class PageHandler(http.server.BaseHTTPRequestHandler):
             return
         length = self.headers.get("Content-Length", "")
         if not length.isdigit() or int(length) > MAX_POST_BYTES:
-            self._send(411 if not length.isdigit() else 413, b"a report needs its length, at most 64 MB\n")
+            self._send(411 if not length.isdigit() else 413, b"a report needs its length, at most 256 MB\n")
             return
         self.server.on_report(self.rfile.read(int(length)))
         self._send(204)

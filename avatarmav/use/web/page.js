@@ -333,9 +333,11 @@ async function report(viewer, ui, draw) {
   const resources = performance.getEntriesByType("resource").map((r) => r.name);
   extra.sliders = [...document.querySelectorAll("#sliders label")].map((label) => label.textContent);
   extra.theta = Array.from(ui.theta);
-  await fetch("report", { method: "POST", body: JSON.stringify({
+  const posted = await fetch("report", { method: "POST", body: JSON.stringify({
     width: viewer.canvas.width, height: viewer.canvas.height, rgba: btoa(text), errors, resources,
     ms_per_frame: msPerFrame, ...extra }) });
+  // a refused report (too large) is said in a small one, not left for the caller to wait for
+  if (!posted.ok) throw new Error(`the report was refused: ${posted.status} ${await posted.text()}`);
 }
 
 main().catch((e) => {
