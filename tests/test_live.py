@@ -248,6 +248,6 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
                                                       expression_signals(expected_motion).T)]
     print(f"webcam against render --drive: motion correlation {correlation:.3f}, eyes, mouth, gaze "
           f"{np.round(signals, 3)}, {len(page)} steps in {page[-1]['time'] - page[0]['time']:.0f} s")
-    # 0.975 measured (eyes 0.96 and 0.98, mouth 0.99; the target: 0.95). What is left: the page's scores
+    # 0.975 measured, 0.962 with the map of 2026-12-24 (the target: 0.95). What is left: the page's scores
     # of a frame are the dataset's at 0.996, and the avatar's map amplifies the difference
     assert correlation >= 0.93
