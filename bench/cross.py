@@ -58,10 +58,8 @@ def detected(dataset: Path, openness) -> np.ndarray:
 
 
 def blink_reach(avatar: Avatar, dataset: Path, sequence: DrivingSequence) -> float | None:
-    """``blink_reach`` of one pair (module docstring); None where the driver's played frames or the avatar's
-    training frames never close their eyes, or either dataset has no landmarks."""
-    if not all((folder / LANDMARKS_FILE).is_file() for folder in (avatar.dataset_dir, dataset)):
-        return None
+    """``blink_reach`` of one pair whose datasets have landmarks (module docstring); None where the driver's
+    played frames or the avatar's training frames never close their eyes."""
     own_eye, driver_eye = detected(avatar.dataset_dir, eye_openness), detected(dataset, eye_openness)
     train = np.array(avatar.dataset.train_indices)
     theta = avatar.dataset.expressions.numpy()[train]
@@ -81,9 +79,11 @@ def factors(run: Path, dataset: Path, cfg: DriveConfig, amplitude: float | None)
     avatar = Avatar.load(run, "cpu", progress=False)
     sequence = driving_sequence(avatar, dataset, head_motion=False, max_frames=cfg.max_frames, progress=False,
                                 through=cfg.through)
+    if not all((folder / LANDMARKS_FILE).is_file() for folder in (avatar.dataset_dir, dataset)):
+        return dict.fromkeys(("blink_reach", "mouth_ceiling", "mouth_reach", "mouth_render"))
     blink = {"blink_reach": blink_reach(avatar, dataset, sequence)}
     model = dataset_face_model(avatar.dataset_dir)
-    if model is None or not all((folder / LANDMARKS_FILE).is_file() for folder in (avatar.dataset_dir, dataset)):
+    if model is None:
         return blink | dict.fromkeys(("mouth_ceiling", "mouth_reach", "mouth_render"))
     own = detected(avatar.dataset_dir, mouth_openness)[avatar.dataset.train_indices]
     driver = detected(dataset, mouth_openness)

@@ -98,7 +98,8 @@ class PageHandler(http.server.BaseHTTPRequestHandler):
             return
         length = self.headers.get("Content-Length", "")
         if not length.isdigit() or int(length) > MAX_POST_BYTES:
-            self._send(411 if not length.isdigit() else 413, b"a report needs its length, at most 256 MB\n")
+            self._send(411 if not length.isdigit() else 413,
+                       f"a report needs its length, at most {MAX_POST_BYTES >> 20} MB\n".encode())
             return
         self.server.on_report(self.rfile.read(int(length)))
         self._send(204)

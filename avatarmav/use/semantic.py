@@ -12,9 +12,9 @@ Two steps, each fitted on a person's own video:
    scores and their square roots (:func:`features`), a ridge regression over its training frames that
    penalises the scores naming a motion outright (:data:`LEADING`) less than the others, so that a blink is the
    blink scores' and not the other scores' that move with it on this face; the head's pose is taken out of
-   both first (:meth:`ScoreMap.fit`). What the scores leave unexplained (the part
-   of the coefficients that follows the head's pose, docs/training.md) stays at its mean. Coefficients are
-   clipped to the range of the avatar's own.
+   both first (:meth:`ScoreMap.fit`). What the scores leave unexplained (the part of the coefficients that
+   follows the head's pose, docs/training.md) stays at its mean. Coefficients are clipped to the range of the
+   avatar's own.
 """
 
 from __future__ import annotations
@@ -107,7 +107,8 @@ class ScoreMap:
         if head is not None:
             x, y = _without(x, head), _without(y, head)
         gram = x.T @ x
-        ridge = np.where(np.isin(np.tile(NAMES, 2), LEADING), LEADING_RIDGE, RIDGE)
+        leading = features(np.isin(NAMES, LEADING)[None].astype(np.float64))[0] > 0  # their features
+        ridge = np.where(leading, LEADING_RIDGE, RIDGE)
         ridge = ridge * max(float(np.trace(gram)) / len(gram), 1e-12)
         weights = np.linalg.solve(gram + np.diag(ridge), x.T @ y)
         return ScoreMap(feature_mean, weights, mean, expressions.min(0), expressions.max(0))
