@@ -206,7 +206,7 @@ class ConfigOptions:
                 group.add_argument(leaf.flag, type=PARSERS[kind], metavar=_metavar(kind), **common)
 
     def _default_words(self, leaf: Leaf) -> Any:
-        """The default, or each alternative's where they differ (``paper: 10000, cpu: 1500``)."""
+        """The default, or each alternative's where they differ (``paper: 10000, cpu: 3000``)."""
         values = [(name, _at(instance, leaf.path)) for name, instance in self.alternatives]
         values = [(name, value) for name, value in values if value is not _MISSING]
         if len({repr(value) for _, value in values}) > 1:

@@ -176,14 +176,16 @@ class Recipe:
 
 PRESETS: dict[str, Recipe] = {
     "paper": Recipe(ModelConfig(motion="concat"), TrainConfig()),
-    # Two CPU cores: a quarter of the rays, all at 256 px; under 2 minutes of training here (docs/pipeline.md).
+    # Two CPU cores: a quarter of the rays, all at 256 px; 3000 steps, 3 to 5 minutes of training here: twice the
+    # 1500 of before gave +0.07 to +0.69 dB on every clip and seed, 6000 little more (docs/training.md, "The
+    # iteration budget").
     # Rare expressions drawn more often: the eyes and the mouth follow better (docs/training.md). The matte loss
     # clears fog, so that fewer samples are evaluated (docs/training.md, "Speed on every clip"). The authors'
     # code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
     # iteration as `concat` at 1.7x fewer seconds per iteration, and with 32^3 grids instead of 16^3 the eyes
     # follow the person's (docs/training.md, "Expression fidelity").
     "cpu": Recipe(ModelConfig(motion="sum", motion_resolution=32), TrainConfig(
-        iterations=1500, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
+        iterations=3000, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
         log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0, matte_weight=0.5,
     )),
 }
@@ -196,7 +198,7 @@ class RunConfig:
     """Everything a run was made from; saved as ``config.json`` in the run folder."""
 
     dataset: Annotated[str, Field(min_length=1), NO_FLAG]
-    # paper: the paper's recipe, 10k iterations of 4096 rays; cpu: 1500 iterations of 1024 rays at 256 px for a
+    # paper: the paper's recipe, 10k iterations of 4096 rays; cpu: 3000 iterations of 1024 rays at 256 px for a
     # laptop CPU
     preset: Preset
     model: ModelConfig = field(default_factory=ModelConfig)
