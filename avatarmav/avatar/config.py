@@ -133,8 +133,7 @@ class TrainConfig:
     rare_frames: NonNegativeFloat = 0.0
     # the last finish_steps iterations (at most half of them) give half of each step's rays to one of the rarest
     # training frames and half to a frame drawn as before (sampler.RaySampler): the eyes close at the blinks and
-    # the mouth opens wider, at 0.2-0.4 dB of held-out PSNR, so no preset has it (docs/training.md, "A closed
-    # eye"); 0: no finish
+    # the mouth opens wider (docs/training.md, "A closed eye"); 0: no finish
     finish_steps: NonNegativeInt = 0
     finish_share: Fraction = 0.03  # of the training frames, those of largest |theta|^2, the finish's rarest
     preview_every: PositiveInt = 1000  # iterations between preview images (previews/)
@@ -178,7 +177,8 @@ PRESETS: dict[str, Recipe] = {
     "paper": Recipe(ModelConfig(motion="concat"), TrainConfig()),
     # Two CPU cores: a quarter of the rays, all at 256 px; 3000 steps, 3 to 5 minutes of training here: twice the
     # 1500 of before gave +0.07 to +0.69 dB on every clip and seed, 6000 little more (docs/training.md, "The
-    # iteration budget").
+    # iteration budget"). The last 200 on the rarest frames: at 3000 steps this finish moves held-out PSNR by -0.14 to
+    # +0.15 dB and a driven blink closes the avatar's eyes (docs/training.md, "A closed eye").
     # Rare expressions drawn more often: the eyes and the mouth follow better (docs/training.md). The matte loss
     # clears fog, so that fewer samples are evaluated (docs/training.md, "Speed on every clip"). The authors'
     # code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
@@ -187,6 +187,7 @@ PRESETS: dict[str, Recipe] = {
     "cpu": Recipe(ModelConfig(motion="sum", motion_resolution=32), TrainConfig(
         iterations=3000, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
         log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0, matte_weight=0.5,
+        finish_steps=200,
     )),
 }
 Preset = Literal[tuple(PRESETS)]
