@@ -118,19 +118,26 @@ def test_the_face_square_is_centred_on_the_landmarks():
 @pytest.mark.skipif(not VIDEOS.is_dir(), reason="../shared/data/videos not present")
 @pytest.mark.skipif(LANDMARKER_MODEL.installed() is None, reason="needs the model (avatarmav get-models)")
 def test_a_frames_scores_barely_depend_on_its_framing_or_on_the_frames_before():
-    """mt_wojtek's talking frames scored forwards and backwards, and in another framing (a tenth smaller,
-    shifted): the 52 scores follow each other at 0.99 and 0.998 (image mode, one look where the face detector
-    says, framed so: 0.93; one look per frame 40 ms apart, backwards: 0.77)."""
+    """mt_wojtek's talking frames scored forwards and backwards, in another framing (a tenth smaller, shifted), and
+    in a framing that wanders from frame to frame (by 2 % of the side, 3 % in size), as a webcam's landmarks move
+    the square: the 52 scores follow each other at 0.998, 0.998 and 0.995 (with three looks instead of five: 0.991,
+    0.998 and 0.984; image mode, one look where the face detector says, framed so: 0.93; one look per frame 40 ms
+    apart, backwards: 0.77)."""
     frames = [rgb for _, rgb in read_frames(VIDEOS / "mt_wojtek.mp4", 0, 60, 2, None)]
     box, other = CropBox(40.0, 40.0, 450.0), CropBox(70.0, 30.0, 405.0)
+    wander = [CropBox(40 + 9 * dx, 40 + 9 * dy, 450 * (1 + 0.03 * ds))
+              for dx, dy, ds in np.random.default_rng(0).normal(size=(len(frames), 3))]
     with BlendshapeScorer() as scorer:
         forward = np.stack([scorer(box.crop(rgb, 512)) for rgb in frames])
     with BlendshapeScorer() as scorer:
         backward = np.stack([scorer(box.crop(rgb, 512)) for rgb in frames[::-1]])[::-1]
     with BlendshapeScorer() as scorer:
         framed = np.stack([scorer(other.crop(rgb, 512)) for rgb in frames])
+    with BlendshapeScorer() as scorer:
+        wandering = np.stack([scorer(b.crop(rgb, 512)) for b, rgb in zip(wander, frames)])
     assert np.ptp(forward, axis=0).max() > 0.2  # he talks: the scores move
     assert centred_correlation(forward, backward) >= 0.98 and centred_correlation(forward, framed) >= 0.98
+    assert centred_correlation(forward, wandering) >= 0.99
 
 
 # ---------------------------------------------------------------------------------------------- the model file

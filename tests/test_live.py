@@ -217,8 +217,8 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
         again = np.stack([scorer(square) for _, _, _, square in stills])
     print(f"ARKit scores of the page's squares, page against Python: correlation "
           f"{centred_correlation(got, again):.4f}, largest difference {np.abs(got - again).max():.4f}")
-    # 0.995-0.998 measured (largest difference 0.02-0.04): Python saw every other square the page saw, and each
-    # look starts where the last found the face
+    # 0.999 measured (largest difference 0.02; 0.995-0.998 with three looks): Python saw every other square the page
+    # saw, and each look starts where the last found the face
     assert centred_correlation(got, again) >= 0.99 and np.abs(got - again).max() < 0.1
 
     # Against the driver's dataset (what preprocessing read from the clip), for the frame each still shows (the
@@ -231,7 +231,9 @@ def test_webcam_driving_follows_render_drive(tmp_path_factory, tmp_path):
     print(f"ARKit scores through the camera against the dataset's: correlation {score_correlation:.4f} over "
           f"{len(stills)} stills of {len(set(shown))} frames, "
           f"mean difference {np.abs(got - driver_scores[shown]).mean():.4f}")
-    assert score_correlation >= 0.99  # 0.993-0.996 measured (the issue's target: 0.99)
+    # 0.995 measured; 0.9897-0.996 with three looks at the square, where the stills' framing showed (at one still
+    # per frame, as on a loaded machine, 0.989-0.991 of the stills taken; 0.993-0.995 with five)
+    assert score_correlation >= 0.99  # the issue's target
 
     # The page's expression: LiveScores (use/semantic.py) of its own scores, step by step since the start
     exported = load_export(folder)

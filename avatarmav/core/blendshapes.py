@@ -36,9 +36,11 @@ LANDMARKER_MODEL = PinnedFiles(
 
 
 # Video mode, LOOKS looks per frame, each where the look before found the face (image mode looks where its face
-# detector's coarse box says: two framings of the same frames read 0.92-0.96 alike, three looks 0.98-0.998), the
-# looks LOOK_MS apart so that the model's temporal filter smooths nothing (one 40 ms apart: the frames' order shows).
-LOOKS = 3
+# detector's coarse box says: two framings of the same frames read 0.92-0.96 alike; a square that wanders by 2 % of
+# its side from frame to frame, as a webcam's landmarks make it, reads 0.984 alike with three looks, 0.992 with
+# four, 0.995 with five), the looks LOOK_MS apart so that the model's temporal filter smooths nothing (one 40 ms
+# apart: the frames' order shows).
+LOOKS = 5
 LOOK_MS = 1000
 # The square the model sees: FACE_SQUARE times the larger side of the face mesh landmarks' box, around its centre,
 # at FACE_SQUARE_SIZE px; from a dataset's video frame and a camera's alike (live.js).
