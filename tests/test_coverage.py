@@ -4,7 +4,7 @@ lids, lips and pose are set by hand, and the advice that follows."""
 import numpy as np
 import pytest
 
-from avatarmav.capture.coverage import MIN_MOUTH_OPEN, clip_coverage
+from avatarmav.capture.coverage import MIN_MOUTH_OPEN, clip_coverage, cut_off
 from avatarmav.capture.talking import still_landmarks
 from avatarmav.core.facemesh import INNER_LIP_PAIRS, LID_PAIRS, MOUTH_CORNERS, mouth_openness
 from avatarmav.core.geometry import head_rotations
@@ -64,3 +64,22 @@ def test_a_blink_at_the_first_frame_counts():
     shown = clip_coverage(faces(frames, closed=[0, 1], open_mouth={i: 0.2 for i in range(0, frames, 2)}),
                           turning(frames, 30), FPS)
     assert shown["blinks"] == 1 and shown["advice"] == []
+
+
+def test_a_head_the_video_cuts_off_at_its_top_is_said():
+    """A head crop padded above and to the left of the video's frame (its pixels within the frame: rows 10 on,
+    columns 5 on); the head reaches the frame's top in 30 of 100 frames and its left edge in 5: the top is said,
+    the left (5 %) is not, and the right and the bottom, which the crop does not pass, are not measured."""
+    alphas = np.zeros((100, 40, 40), np.uint8)
+    alphas[:, 14:36, 8:30] = 255  # the head, within the frame
+    alphas[:30, 10:14, 12:20] = 255  # hair up to the frame's top
+    alphas[:5, 20:24, 5:8] = 200  # an ear at its left edge
+    alphas[:, 0:10, :] = 0  # the padding
+    cut = cut_off(alphas, (5, 10, 40, 40))
+    assert cut == {"top": 0.3, "left": 0.05}
+    frames = int(20 * FPS)
+    shown = clip_coverage(faces(frames, closed=[0, 1], open_mouth={i: 0.2 for i in range(0, frames, 2)}),
+                          turning(frames, 30), FPS, cut)
+    assert shown["cut_off"] == cut and len(shown["advice"]) == 1
+    assert "cuts the head off at its top (30% of the frames)" in shown["advice"][0]
+    assert cut_off(alphas, (0, 0, 40, 40)) == {}  # a crop within the frame: nothing cut by the video

@@ -465,6 +465,23 @@ def test_focus_boxes_round_trip_and_are_checked(tmp_path):
             load_dataset(tmp_path / "d", progress=False)
 
 
+def test_the_observed_part_round_trips_and_is_checked(tmp_path):
+    """``observed``: where a padded head crop saw the video, in native pixels; at a training width the whole
+    pixels within it."""
+    make_dataset(n=4, observed=(1.5, 0.0, 8.0, 4.25)).save(tmp_path / "d")
+    loaded = load_dataset(tmp_path / "d", progress=False)
+    assert loaded.observed == (1.5, 0.0, 8.0, 4.25) and loaded.observed_at(WIDTH) == (2, 0, 8, 4)
+    assert load_dataset(tmp_path / "d", progress=False).observed_at(4) == (1, 0, 4, 2)  # the 4x3 training size
+    make_dataset(n=4).save(tmp_path / "plain")
+    plain = load_dataset(tmp_path / "plain", progress=False)
+    assert plain.observed is None and plain.observed_at(WIDTH) == (0, 0, WIDTH, 6)
+    meta = json.loads((tmp_path / "d" / DATASET_FILE).read_text())
+    for observed in ([0, 0, WIDTH + 1, 6], [3, 0, 3, 6], [0, 0, 4], "all"):
+        (tmp_path / "d" / DATASET_FILE).write_text(json.dumps({**meta, "observed": observed}))
+        with pytest.raises(DatasetError, match="observed"):
+            load_dataset(tmp_path / "d", progress=False)
+
+
 def test_focus_boxes_surround_the_eyes_and_mouth_landmarks():
     from avatarmav.core.dataset import EYE_MARGIN, EYE_POINTS, LIP_POINTS, MOUTH_MARGIN, focus_boxes
 

@@ -14,7 +14,7 @@ import torch
 from avatarmav.avatar.config import PRESETS, ModelConfig, RunConfig
 from avatarmav.avatar.train import Trainer
 from avatarmav.capture.config import PrepareConfig, PreprocessConfig, TrackingConfig
-from avatarmav.capture.coverage import clip_coverage
+from avatarmav.capture.coverage import clip_coverage, cut_off
 from avatarmav.capture.prepare import _check_fit, prepare_dataset, score_square
 from avatarmav.capture.preprocess import CropBox
 from avatarmav.capture.tracking import FaceModel, align_rigidly, canonical_frame, crop_intrinsics, expression_signals
@@ -70,6 +70,7 @@ def test_wojtek_gives_a_valid_dataset_and_report(wojtek):
     assert torch.allclose(std[:6], torch.ones(6), atol=0.02)
     assert (std[6:12] < 1.0).all() and (std[6:12].diff() <= 1e-3).all()
     assert len(ds.focus_boxes) == 80 and ds.focus_boxes.shape[1:] == (3, 4)
+    assert ds.observed == (0.0, 0.0, 256.0, 256.0)  # mt_wojtek's head crop lies within the 512x512 frame
 
 
 @needs_videos
@@ -79,11 +80,13 @@ def test_the_report_says_what_the_clip_shows(wojtek):
     learnt = len(ds.train_indices)
     landmarks = np.load(out / "landmarks.npz")["detected"][:learnt]
     shown = json.loads((out / "report.json").read_text())["coverage"]
-    again = clip_coverage(landmarks, ds.rotations[:learnt].numpy(), ds.fps)  # the poses as stored: float32
-    assert shown == report["coverage"]
+    cut = cut_off(ds.images[:learnt, ..., 3].numpy(), ds.observed_at(256))
+    again = clip_coverage(landmarks, ds.rotations[:learnt].numpy(), ds.fps, cut)  # the poses as stored: float32
+    assert shown == report["coverage"] and shown["cut_off"] == {}  # the crop lies within his 512x512 frame
     assert "to learn from" in shown["advice"][0]  # 80 frames: 2.7 s
     assert shown["seconds"] == pytest.approx(learnt / 25.0) and shown["mouth_open_p95"] > 0.1  # he talks
-    assert shown.pop("advice") == again.pop("advice") and shown == pytest.approx(again, abs=0.11)
+    assert shown.pop("advice") == again.pop("advice") and shown.pop("cut_off") == again.pop("cut_off")
+    assert shown == pytest.approx(again, abs=0.11)
 
 
 @needs_videos
@@ -155,6 +158,25 @@ def test_wide_shot_is_cropped_around_the_head(tmp_path_factory):
     assert report["crop"]["side"] < 0.5 * 1080  # a small region of the 1920x1080 frame
     assert report["reprojection_px"]["median"] < MEDIAN_REPROJECTION_BOUND_PX
     load_dataset(out, progress=False)
+
+
+@needs_videos
+def test_a_head_the_video_cuts_off_is_observed_only_within_the_frame(tmp_path_factory):
+    """lp_d3's head fills its 512x512 frame: the head crop reaches beyond it on every side, and the dataset says
+    which of its pixels the video saw (the padding is white with alpha 0, but no background)."""
+    out, report = prepared(tmp_path_factory, "lp_d3.mp4", frames=12)
+    ds = load_dataset(out, progress=False)
+    crop, scale = report["crop"], 256 / report["crop"]["side"]
+    assert crop["x0"] < 0 and crop["y0"] < 0 and crop["x0"] + crop["side"] > 512  # padded left, top and right
+    u0, v0, u1, v1 = ds.observed
+    assert (u0, v0) == pytest.approx((-crop["x0"] * scale, -crop["y0"] * scale), abs=1e-3)
+    assert u1 == pytest.approx((512 - crop["x0"]) * scale, abs=1e-3) and 0 < u0 < u1 < 256 and 0 < v0 < v1
+    c0, r0, c1, r1 = ds.observed_at(256)
+    outside, inside = ds.images[:, :, : c0 - 1], ds.images[:, r0:r1, c0:c1]
+    assert (outside[..., 3] == 0).all() and (outside[..., :3] == 255).all()
+    assert (inside[..., 3] == 255).any()  # the head, up to the frame's edge
+    assert (ds.images[:, r1 - 1, c0:c1, 3] > 0).any()  # the neck reaches the frame's lower edge: cut off by the video
+    assert set(report["coverage"]["cut_off"]) == {"top", "left", "right"}  # the sides the crop passes
 
 
 @needs_videos

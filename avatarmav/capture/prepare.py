@@ -46,7 +46,7 @@ from ..core.resources import require_memory, require_space
 from ..core.validation import conforming
 from ..core.video import VideoInfo, probe_video, read_frames, write_video
 from .config import PrepareConfig, PreprocessConfig
-from .coverage import clip_coverage
+from .coverage import clip_coverage, cut_off
 from .preprocess import CropBox, FrameProcessor, draw_overlay, find_head_crop, require_enough_frames
 from .preprocessreport import PreprocessReport
 from .tracking import head_box, track
@@ -120,6 +120,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         frames = tqdm(_frames(video, image_cfg), total=total, desc="matting and landmarks", unit="frame",
                       disable=not progress)
         for index, rgb in frames:
+            frame_size = rgb.shape[1], rgb.shape[0]  # the decoded frames', which the crop pads
             result = processor.process_source(rgb, crop)
             if isinstance(result, str):
                 dropped.append({"frame": index, "reason": result})
@@ -151,6 +152,7 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         extra={"source": {"kind": "video", "video": str(video.resolve()), "sha256": file_sha256(video, follow=True),
                           "frames": kept_index, "crop": crop.as_dict()}},
         focus_boxes=torch.from_numpy(focus_boxes(np.stack(landmarks), image_cfg.size, image_cfg.size)),
+        observed=crop.frame_in_crop(*frame_size, image_cfg.size, clip=True),
     )
     arkit, arkit_missing = fill_missing(scores)
     take = ArkitTake(arkit, np.ones(len(NAMES), bool), head_angles(tracked.rotations), fps)
@@ -164,7 +166,8 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
         "arkit_missing": arkit_missing,
         "reprojection_px": {"median": float(np.median(errors)), "p95": float(np.percentile(errors, 95)),
                             "per_frame": [round(float(e), 3) for e in errors]},
-        "coverage": clip_coverage(np.stack(landmarks)[learnt], tracked.rotations[learnt], fps),
+        "coverage": clip_coverage(np.stack(landmarks)[learnt], tracked.rotations[learnt], fps,
+                                  cut_off(alphas[learnt], dataset.observed_at(image_cfg.size))),
         "camera": {"fov_degrees": cfg.tracking.fov_degrees, **asdict(tracked.intrinsics)},
         "crop": crop.as_dict(),
         "bbox_min": bbox_min.tolist(),

@@ -94,15 +94,20 @@ class CropBox:
         The white padding outside the frame is no background the segmenter knows: below a chin at the frame's
         edge it reads as more torso. Multiplying alpha by this keeps the padding transparent.
         """
-        scale = size / self.side
         centres = np.arange(size, dtype=np.float64) + 0.5
+        u0, v0, u1, v1 = self.frame_in_crop(width, height, size)
 
         def axis(lo: float, hi: float) -> np.ndarray:  # frame [lo, hi) in crop pixels -> per-pixel overlap
             return np.clip(np.minimum(centres + 0.5, hi) - np.maximum(centres - 0.5, lo), 0.0, 1.0)
 
-        along_x = axis(-self.x0 * scale, (width - self.x0) * scale)
-        along_y = axis(-self.y0 * scale, (height - self.y0) * scale)
-        return np.outer(along_y, along_x).astype(np.float32)
+        return np.outer(axis(v0, v1), axis(u0, u1)).astype(np.float32)
+
+    def frame_in_crop(self, width: int, height: int, size: int, clip: bool = False) -> tuple[float, ...]:
+        """``(u0, v0, u1, v1)``: a ``width x height`` frame in the pixels of the crop at ``size``; ``clip``: the
+        part of it within the crop (the crop's pixels that saw the video)."""
+        scale = size / self.side
+        box = (-self.x0 * scale, -self.y0 * scale, (width - self.x0) * scale, (height - self.y0) * scale)
+        return tuple(float(np.clip(x, 0, size)) for x in box) if clip else box
 
     def as_dict(self) -> dict:
         return {"x0": float(self.x0), "y0": float(self.y0), "side": float(self.side)}

@@ -35,6 +35,7 @@ class Coverage(TypedDict):
     mouth_open_p95: float
     yaw_range_deg: float
     pitch_range_deg: float
+    cut_off: NotRequired[dict[str, float]]  # the share of frames whose head reaches each side of the video's frame
     advice: list[str]  # a sentence per thing the clip shows too little of
 
 

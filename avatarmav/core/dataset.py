@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
@@ -73,6 +74,10 @@ class TrackedDataset:
         focus_boxes: ``(N, K, 4)`` float32 boxes ``u0, v0, u1, v1`` in native pixels around the parts of each
             frame where training draws more rays (the eyes and the mouth, :func:`focus_boxes`); None: no such
             parts, rays drawn uniformly.
+        observed: ``(u0, v0, u1, v1)`` in native pixels, the part of every frame the video saw (a head crop
+            that reaches beyond the video's frame is padded, and the padding is no background: the head may be
+            there); None: all of it. What the report says of a head the video cuts off (capture/coverage.py);
+            training and eval use the whole frame (docs/training.md, "Where the rays go").
     """
 
     intrinsics: Intrinsics
@@ -88,6 +93,7 @@ class TrackedDataset:
     extra: dict = field(default_factory=dict)
     fingerprint: str | None = None
     focus_boxes: torch.Tensor | None = None
+    observed: tuple[float, float, float, float] | None = None
     _resized: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -121,6 +127,17 @@ class TrackedDataset:
         """Intrinsics at a training width (height follows the aspect ratio)."""
         height = round(width * self.intrinsics.height / self.intrinsics.width)
         return self.intrinsics.scaled_to(width, height)
+
+    def observed_at(self, width: int) -> tuple[int, int, int, int]:
+        """``(u0, v0, u1, v1)``: the pixels of a frame at a training ``width`` that lie wholly within
+        :attr:`observed` (all of them when it is None), as slice bounds."""
+        intr = self.intrinsics_at(width)
+        if self.observed is None:
+            return 0, 0, intr.width, intr.height
+        s = width / self.intrinsics.width
+        u0, v0, u1, v1 = self.observed
+        return (min(math.ceil(u0 * s - 1e-6), intr.width), min(math.ceil(v0 * s - 1e-6), intr.height),
+                max(math.floor(u1 * s + 1e-6), 0), max(math.floor(v1 * s + 1e-6), 0))
 
     def images_at(self, width: int) -> torch.Tensor:
         """``(N, h, w, 4)`` uint8 images at ``width`` (area-averaged when smaller), computed once."""
@@ -172,6 +189,7 @@ class TrackedDataset:
             "expression_dim": self.expression_dim,
             "eval_fraction": self.eval_fraction,
             "fps": self.fps,
+            **({} if self.observed is None else {"observed": [round(float(x), 3) for x in self.observed]}),
             **self.extra,
             "frames": frames,
         }
@@ -282,6 +300,7 @@ def load_dataset(path: Path, progress: bool = True) -> TrackedDataset:
         extra=dict(meta.model_extra),
         fingerprint=fingerprint(meta_bytes),
         focus_boxes=stacked("focus") if meta.frames[0].focus is not None else None,
+        observed=None if meta.observed is None else tuple(float(x) for x in meta.observed),
     )
 
 

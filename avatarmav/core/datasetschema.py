@@ -136,6 +136,7 @@ ExpressionDim = whole(1, MAX_EXPRESSION_DIM)
 EvalFraction = numbers((), rule=_in(0, 1, "[0, 1)"))
 FrameRate = numbers((), rule=_in(0, 1000, "(0, 1000]"))
 Boxes = numbers((None, 4))  # as many as frame 0's, within the frame (DatasetFile)
+Box = numbers((4,))  # within the frame (DatasetFile)
 
 
 class _Object(BaseModel):
@@ -192,6 +193,7 @@ class DatasetFile(_Object):
     expression_dim: ExpressionDim
     eval_fraction: EvalFraction = DEFAULT_EVAL_FRACTION
     fps: FrameRate = DEFAULT_FPS
+    observed: Box | None = None  # [u0, v0, u1, v1]: the part of the frames the video saw (None: all of them)
     frames: list[Frame]
 
     @model_validator(mode="before")
@@ -220,6 +222,10 @@ class DatasetFile(_Object):
         """The rules across fields: the box's order, each frame's expression length and focus boxes, the split."""
         if not (self.bbox_max > self.bbox_min).all():
             raise _sentence("bbox_max must be larger than bbox_min on every axis")
+        if self.observed is not None and not (self._within(self.observed[None])
+                                              and (self.observed[2:] > self.observed[:2]).all()):
+            raise _sentence(f"observed is not {BOX} of some width and height within the {self.width}x{self.height} "
+                            "frame")
         for i, frame in enumerate(self.frames):
             if len(frame.expression) != self.expression_dim:
                 raise _sentence(f"frame {i}: expression has {len(frame.expression)} coefficients but expression_dim "
