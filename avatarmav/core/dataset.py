@@ -136,8 +136,7 @@ class TrackedDataset:
             return 0, 0, intr.width, intr.height
         s = width / self.intrinsics.width
         u0, v0, u1, v1 = self.observed
-        return (min(math.ceil(u0 * s - 1e-6), intr.width), min(math.ceil(v0 * s - 1e-6), intr.height),
-                max(math.floor(u1 * s + 1e-6), 0), max(math.floor(v1 * s + 1e-6), 0))
+        return math.ceil(u0 * s - 1e-6), math.ceil(v0 * s - 1e-6), math.floor(u1 * s + 1e-6), math.floor(v1 * s + 1e-6)
 
     def images_at(self, width: int) -> torch.Tensor:
         """``(N, h, w, 4)`` uint8 images at ``width`` (area-averaged when smaller), computed once."""
