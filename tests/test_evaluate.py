@@ -23,6 +23,7 @@ from avatarmav.core.errors import AvatarMavError, RunError
 from avatarmav.core.metrics import lpips_metric, lpips_unavailable, mse, psnr, ssim
 from avatarmav.use.config import EvalConfig
 from avatarmav.use.evaluate import detail_boxes, evaluate_run, hair_box, write_side_by_side
+from avatarmav.use.heldout import distances
 from avatarmav.use.reenact import Avatar
 
 TINY_TRAIN = TrainConfig(
@@ -31,7 +32,8 @@ TINY_TRAIN = TrainConfig(
 )
 SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset",
                 "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
-                "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed", "side_by_side"}
+                "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed", "side_by_side",
+                "within_training"}
 CPU = {"device": "cpu"}
 
 
@@ -152,6 +154,12 @@ def test_eval_writes_csv_summary_and_comparison(run, dataset, evaluated):
     assert evaluated["psnr"] == pytest.approx(np.mean([float(r["psnr"]) for r in rows]))
     assert evaluated["ssim"] == pytest.approx(np.mean([float(r["ssim"]) for r in rows]))
     assert evaluated["psnr"] > 15.0 and 0.0 < evaluated["ssim"] <= 1.0 and evaluated["render_ms_per_frame"] > 0
+    # the frames within the training frames' expressions and poses, and their PSNR (tests/test_heldout.py)
+    inside = distances(load_dataset(dataset, progress=False), eval_frames)[2]
+    within, psnrs = evaluated["within_training"], np.array([float(r["psnr"]) for r in rows])
+    assert within["frames"] == inside.sum()
+    for part, key in ((inside, "psnr"), (~inside, "rest_psnr")):
+        assert within[key] == (pytest.approx(psnrs[part].mean()) if part.any() else None)
 
     # 3 eval frames < grid_frames = 4: one row each, columns ground truth | render | error map.
     grid = np.array(Image.open(run / "eval" / "comparison.png"))
@@ -258,14 +266,16 @@ def test_eval_and_render_default_to_the_width_of_the_last_step(dataset, tmp_path
 def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, tmp_path, capsys):
     copy = shutil.copytree(run, tmp_path / "run")
     assert main(["eval", str(copy), "--device", "cpu"]) == 0
-    metrics, fidelity = capsys.readouterr().out.strip().splitlines()
+    metrics, within, fidelity = capsys.readouterr().out.strip().splitlines()
     for fragment in ("PSNR", "SSIM", "MSE", "LPIPS", "3 held-out frames", "24 px", "ms/frame", str(copy / "eval")):
         assert fragment in metrics
+    assert within.startswith(f"{evaluated['within_training']['frames']} of 3 held-out frames show expressions and "
+                             "head poses like the training frames': ")
     assert ("unavailable (" in metrics) == (evaluated["lpips"] is None)
     for fragment in ("Eyes: correlation", "blinks caught", "mouth: correlation", "landmark error", "no face found"):
         assert fragment in fidelity
     assert main(["eval", str(copy), "--device", "cpu", "--no-fidelity"]) == 0
-    assert len(capsys.readouterr().out.strip().splitlines()) == 1
+    assert len(capsys.readouterr().out.strip().splitlines()) == 2
     summary = json.loads((copy / "eval" / "summary.json").read_text())
     assert "eye_corr" not in summary and all(not r["eye_gt"] for r in read_rows(copy))
 

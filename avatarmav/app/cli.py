@@ -143,6 +143,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     cfg = EVAL.build(args)
     from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SIDE_BY_SIDE_FILE, SUMMARY_FILE
+    from ..use.evalfiles import within_text
     from ..use.evaluate import evaluate_run
     from ..use.fidelity import summary_line
 
@@ -153,6 +154,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"held-out frames at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
         f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE}, {SIDE_BY_SIDE_FILE})"
     )
+    print(f"{within_text(s['within_training'], s['frames'])} (where they do not, the avatar draws what it never saw)")
     if "eye_corr" in s:
         print(summary_line(s))
     return 0
@@ -257,7 +259,9 @@ def _finished(out: Path, summary: dict, started: float) -> int:
     from .pipelinefolder import DATA_DIR
     from .reportdata import clip_advice
 
-    print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames. "
+    within = summary.get("within_training")
+    within = f" ({within['frames']} of them like the training frames' expressions and head poses)" if within else ""
+    print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames{within}. "
           f"Open {out / REPORT_FILE} ({time.perf_counter() - started:.0f} s in this call)")
     _advise(clip_advice(out / DATA_DIR))
     return 0

@@ -33,6 +33,7 @@ from ..core.dataset import load_dataset
 from ..core.errors import AvatarMavError, DatasetError, RunError
 from ..core.fileio import atomic_path, check_output_file, read_file
 from ..core.metrics import spread
+from ..use.evalfiles import within_text
 from .reportdata import MAX_EMBEDDED_BYTES, advice_of, gather, source_stills
 from .reportplots import openness_curves_svg, svg, training_curve_svg
 
@@ -124,6 +125,9 @@ def _evaluation(data: dict) -> dict | None:
             ("held-out frames", str(summary["frames"])), ("resolution", f"{summary['resolution']} px"),
             ("checkpoint step", str(summary["step"])),
             ("render time", f"{summary['render_ms_per_frame']:.0f} ms per frame")]
+    within = summary.get("within_training")
+    if within is not None:
+        rows.append(("like the training frames", within_text(within, summary["frames"])))
     per_frame = data["eval_frames"].get("psnr")
     if per_frame:
         rows.append(("PSNR per frame: min / median / max",

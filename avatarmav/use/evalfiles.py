@@ -27,6 +27,16 @@ class SideBySide(TypedDict):
 
 
 @with_config(READS)
+class WithinTraining(TypedDict):
+    """How many held-out frames lie within the expressions and head poses of the training frames (heldout.py),
+    their mean PSNR and the other frames' (None where there are none)."""
+
+    frames: int
+    psnr: float | None
+    rest_psnr: float | None
+
+
+@with_config(READS)
 class Scores(TypedDict):
     """The image metrics of ``summary.json`` and how they were measured."""
 
@@ -41,6 +51,7 @@ class Scores(TypedDict):
     step: int
     dataset: str
     side_by_side: NotRequired[SideBySide]  # evaluations since 2026-12-22
+    within_training: NotRequired[WithinTraining]  # evaluations since 2026-12-25
     reference_face_missed: NotRequired[int]  # held-out frames without a face, left out of the fidelity
 
 
@@ -49,3 +60,11 @@ EvalSummary = with_config(READS)(TypedDict("EvalSummary", {
     **get_type_hints(Scores, include_extras=True),
     **{name: NotRequired[kind] for name, kind in get_type_hints(FidelitySummary).items()},
 }))
+
+
+def within_text(within: WithinTraining, frames: int) -> str:
+    """``within_training`` of ``frames`` held-out frames in words, for the report and eval's last lines."""
+    scores = [f"{value:.2f} dB on {whom}" for value, whom in ((within["psnr"], "them"),
+              (within["rest_psnr"], f"the other {frames - within['frames']}")) if value is not None]
+    return (f"{within['frames']} of {frames} held-out frames show expressions and head poses like the training "
+            f"frames': {', '.join(scores)}")

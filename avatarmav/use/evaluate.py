@@ -43,6 +43,7 @@ from ..core.validation import conforming
 from .config import EvalConfig
 from .evalfiles import FRAME_FIELDS, EvalSummary
 from .fidelity import fidelity_meter, summarise
+from .heldout import within_training
 
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
 MAX_ZOOM = 4  # the side-by-side's crops are magnified to the image's width, at most this many times
@@ -219,6 +220,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         "step": avatar.step,
         "dataset": config.dataset,
         "side_by_side": side_by_side,
+        "within_training": within_training(dataset, [r["frame"] for r in rows], [r["psnr"] for r in rows]),
     }
     if lpips_fn is None:
         summary["lpips_unavailable"] = lpips_unavailable()

@@ -66,7 +66,7 @@ class TransferTarget:
         gram = basis @ basis.T
         neutral_signals, jac = _signals_and_jacobian(avatar, np.zeros((1, len(basis))))  # at the neutral
         own_signals = expression_signals(avatar.shape(own.astype(np.float64)))
-        mean, precision = _own_distribution(own)
+        mean, precision = own_distribution(own)
         return TransferTarget(
             model=avatar, mean=mean, prior=TRANSFER_PRIOR * max(np.trace(gram) / len(gram), 1e-12) * precision,
             signal_weight=SIGNAL_WEIGHT * np.trace(gram) / max(float(np.square(jac).sum()), 1e-12),
@@ -118,7 +118,7 @@ def transfer_shapes(target: TransferTarget, driver_neutral: np.ndarray, driver_s
     return np.clip(theta, target.low, target.high)
 
 
-def _own_distribution(own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def own_distribution(own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean ``(E,)`` and inverse covariance ``(E, E)`` of ``(T, E)`` coefficients, the covariance floored by
     :data:`COVARIANCE_FLOOR` (a short video has fewer frames than coefficients)."""
     own = own.astype(np.float64)
