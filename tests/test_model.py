@@ -11,7 +11,7 @@ from avatarmav.avatar.model import AvatarField
 from avatarmav.avatar.model.kernels import FAST, REFERENCE, Kernels
 from avatarmav.avatar.model.mlp import MLP, matmul_dtype
 from avatarmav.avatar.model.encoding import encoded_dim, positional_encoding, reference_encoding
-from avatarmav.avatar.model.field import ConcatMotion
+from avatarmav.avatar.model.field import ConcatMotion, SumMotion
 from avatarmav.avatar.model.grids import multi_distance_sample, sample_grid
 
 SMALL = dict(appearance_resolution=8, motion_resolution=4, expression_dim=5)
@@ -208,6 +208,24 @@ def test_concat_motion_equals_per_sample_weighting():
     feats = torch.cat([sample_grid(motion.basis[:, ::s, ::s, ::s], points) for s in (1, 2, 4)], dim=1)
     weights = theta.repeat_interleave(cfg.motion_channels).repeat(3)
     expected = motion.f_d(feats * weights[None, :, None])
+    assert torch.allclose(motion(points, theta), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("freqs, encoded", [(None, 4), (0, 0), (2, 2)])
+def test_the_sum_motion_encodes_its_features_with_motion_freqs_or_else_n_freqs(freqs, encoded):
+    torch.manual_seed(5)
+    cfg = ModelConfig(motion="sum", n_freqs=4, motion_freqs=freqs, mlp_precision="float32", **SMALL)
+    motion = SumMotion(cfg)
+    with torch.no_grad():
+        for p in motion.parameters():
+            p.normal_()
+    theta, points = torch.randn(cfg.expression_dim), torch.rand(1, 10, 3) * 2 - 1
+    grid = motion.mean + torch.einsum("n,ncxyz->cxyz", theta, motion.basis)
+    feats = torch.cat([sample_grid(grid[:, ::s, ::s, ::s], points) for s in (1, 2, 4)], dim=1)  # (1, 2 * 3, 10)
+    layers = motion.f_d.layers
+    assert layers[0].in_features == encoded_dim(feats.shape[1], encoded)
+    hidden = torch.relu(layers[0](reference_encoding(feats[0], encoded).T))
+    expected = cfg.sum_offset_scale * layers[1](hidden).T[None]
     assert torch.allclose(motion(points, theta), expected, atol=1e-5)
 
 

@@ -56,6 +56,17 @@ def test_the_page_draws_what_the_python_renderer_draws(exported, tmp_path):
                                                  "/avatar.bin", "/report"}
 
 
+def test_the_page_draws_a_sum_motion_whose_features_go_unencoded(tmp_path):
+    """The `cpu` preset's motion: f_d on the motion features without their positional encoding (motion_freqs 0)."""
+    expressions = torch.tensor([v[2] for v in VIEWS])
+    folder = export_random_field(tmp_path / "web", "sum", expressions, motion_freqs=0)
+    for yaw, pitch, theta in VIEWS:
+        drawn, expected = page_image(page_report(folder, query(yaw, pitch, theta))[0]), python_image(folder, yaw,
+                                                                                                   pitch, theta)
+        assert 0.05 < float(expected.std()) and psnr(mse(drawn, expected)) >= 35.0, (yaw, pitch)
+    assert json.loads((folder / MANIFEST_FILE).read_text())["model"]["motion_freqs"] == 0  # what the page reads
+
+
 def test_a_wrong_export_fails_the_comparison(exported, tmp_path):
     """The appearance grid's x and y axes swapped in avatar.bin: the page's image no longer matches."""
     wrong = tmp_path / "wrong"

@@ -24,13 +24,15 @@ MODEL = ModelConfig(motion="sum", expression_dim=4, appearance_resolution=8, mot
 MEAN_POSE = HeadPose(torch.tensor(FRONTAL_ROTATION), torch.tensor([0.0, 0.0, 4.0]), 1.0)
 
 
-def export_random_field(out: Path, motion: str, expressions: torch.Tensor, expression_dim: int = 4, **extras) -> Path:
-    """An export of a field of ``motion`` with random grids and weights (structure everywhere: a wrong axis
-    shows), its occupancy grid refreshed for ``(N, E)`` expressions, seen frontally from 4 units at SIZE px;
-    ``extras``: build_export's drive and target."""
+def export_random_field(out: Path, motion: str, expressions: torch.Tensor, expression_dim: int = 4,
+                        motion_freqs: int | None = None, **extras) -> Path:
+    """An export of a field of ``motion`` (and ``motion_freqs``) with random grids and weights (structure
+    everywhere: a wrong axis shows), its occupancy grid refreshed for ``(N, E)`` expressions, seen frontally from
+    4 units at SIZE px; ``extras``: build_export's drive and target."""
     torch.manual_seed(0)
     box_min, box_max = torch.tensor([-1.0, -1.1, -0.9]), torch.tensor([1.0, 1.2, 1.0])
-    field = AvatarField(replace(MODEL, motion=motion, expression_dim=expression_dim), box_min, box_max)
+    model = replace(MODEL, motion=motion, expression_dim=expression_dim, motion_freqs=motion_freqs)
+    field = AvatarField(model, box_min, box_max)
     with torch.no_grad():
         for name, p in field.named_parameters():
             p.normal_(0.0, 1.0 if name in ("appearance", "motion.basis", "motion.mean") else 0.4)

@@ -55,6 +55,9 @@ class ModelConfig:
     motion_resolution: GridCells = 16  # cells per axis of each motion voxel grid
     interp_levels: Annotated[int, Field(ge=1, le=8)] = 3  # K of K-distance interpolation
     n_freqs: Annotated[int, Field(ge=0, le=16)] = 4  # positional encoding frequencies (features, view directions)
+    # positional encoding frequencies of the `sum` motion's f_d input, the motion features; None: n_freqs, as the
+    # authors' code (the `cpu` preset: 0, docs/model.md)
+    motion_freqs: Annotated[int | None, Field(ge=0, le=16)] = None
     mlp_width: Width = 64  # units of the hidden layers of F_a and f_d
     mlp_depth: Depth = 1  # hidden layers: the paper's "2-layer" MLPs are two linear layers (as the authors' code)
     deform_mlp_width: Width = 128  # the "mlp" ablation's deformation network: "4-layer", 128 units
@@ -183,8 +186,10 @@ PRESETS: dict[str, Recipe] = {
     # clears fog, so that fewer samples are evaluated (docs/training.md, "Speed on every clip"). The authors'
     # code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
     # iteration as `concat` at 1.7x fewer seconds per iteration, and with 32^3 grids instead of 16^3 the eyes
-    # follow the person's (docs/training.md, "Expression fidelity").
-    "cpu": Recipe(ModelConfig(motion="sum", motion_resolution=32), TrainConfig(
+    # follow the person's (docs/training.md, "Expression fidelity"); f_d sees the motion features without their
+    # positional encoding: held-out PSNR -0.14 to +0.60 dB on five clips (+0.20 on average), and Obama clip 1's
+    # held-out eyes close at 5 of 6 closed frames, none before (docs/training.md, "Where the held-out PSNR goes").
+    "cpu": Recipe(ModelConfig(motion="sum", motion_resolution=32, motion_freqs=0), TrainConfig(
         iterations=3000, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
         log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0, matte_weight=0.5,
         finish_steps=200,

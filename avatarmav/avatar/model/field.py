@@ -84,7 +84,8 @@ class ConcatMotion(nn.Module):
 
 
 class SumMotion(nn.Module):
-    """Authors' code: V_d(theta) = V_mean + sum_i theta_i V_i, offsets = 0.1 * f_d(gamma(T_K(x, V_d)))."""
+    """Authors' code: V_d(theta) = V_mean + sum_i theta_i V_i, offsets = 0.1 * f_d(gamma(T_K(x, V_d))), gamma of
+    ``motion_freqs`` frequencies (``n_freqs`` when None)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -92,8 +93,9 @@ class SumMotion(nn.Module):
         n = grid_vertices(cfg.motion_resolution, cfg.interp_levels)
         self.basis = nn.Parameter(torch.zeros(cfg.expression_dim, cfg.motion_channels, n, n, n))
         self.mean = _zero_grid(cfg.motion_channels, cfg.motion_resolution, cfg.interp_levels)
+        freqs = cfg.n_freqs if cfg.motion_freqs is None else cfg.motion_freqs
         self.f_d = MLP(cfg.motion_channels * self.levels, cfg.mlp_width, cfg.mlp_depth, 3, zero_last=True,
-                       precision=cfg.mlp_precision, n_freqs=cfg.n_freqs)
+                       precision=cfg.mlp_precision, n_freqs=freqs)
 
     def forward(self, points_norm: torch.Tensor, expression: torch.Tensor, kernels: Kernels = FAST) -> torch.Tensor:
         grid = self.mean + torch.einsum("n,ncxyz->cxyz", expression, self.basis)  # once per frame, on the grids

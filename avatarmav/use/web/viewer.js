@@ -50,12 +50,13 @@ function glslFloat(x) { const s = String(x); return /[.e]/.test(s) ? s : `${s}.0
 
 function fragmentSource(m, stop) {  // stop: the manifest's early_stop
   const L = m.interp_levels, F = m.n_freqs, H = m.mlp_width;
+  const FD = m.motion_freqs ?? F;                  // f_d's frequencies (sum; exports before 2026-12-25: F)
   const A = m.appearance_channels * L;            // appearance features
   const AE = A * (1 + 2 * F);                     // ... encoded
   const concat = m.motion === "concat";
   const MC = concat ? m.expression_dim * m.motion_channels : m.motion_channels;  // motion grid channels
   const MF = MC * L;                               // motion features
-  const MFE = concat ? MF : MF * (1 + 2 * F);      // f_d's input (sum: encoded)
+  const MFE = concat ? MF : MF * (1 + 2 * FD);     // f_d's input (sum: encoded)
   const MG = Math.ceil(MC / 4);                    // RGBA groups of motion channels
   const AG = Math.ceil(m.appearance_channels / 4);
   return `#version 300 es
@@ -106,11 +107,11 @@ bool cell(sampler3D t, vec3 pc) {  // canonical point in a set cell of an occupa
   return texelFetch(t, ivec3(c), 0).r > 0.5;
 }
 
-void encode(inout float x[${Math.max(AE, MFE, 1)}], int d) {  // gamma in place: [x, sin 2^k x, cos 2^k x]
-  for (int k = 0; k < ${F}; k++) for (int j = 0; j < d; j++) {
+void encode(inout float x[${Math.max(AE, MFE, 1)}], int d, int f) {  // gamma of f frequencies in place:
+  for (int k = 0; k < f; k++) for (int j = 0; j < d; j++) {                // [x, sin 2^k x, cos 2^k x]
     float a = x[j] * float(1 << k);
     x[d + k * d + j] = sin(a);
-    x[d + ${F} * d + k * d + j] = cos(a);
+    x[d + f * d + k * d + j] = cos(a);
   }
 }
 
@@ -126,7 +127,7 @@ vec3 offsets(vec3 pn) {
       if (ch < ${MC}) x[l * ${MC} + ch] = lv[l][c] * motionWeights[ch];
     }
   }
-  ${concat ? "" : `encode(x, ${MF});`}
+  ${concat ? "" : `encode(x, ${MF}, ${FD});`}
   float h[${H}];
   for (int j = 0; j < ${H}; j++) {
     float s = wt(fdB0 + j);
@@ -153,7 +154,7 @@ vec4 shade(vec3 wn, float rayPart[${H}]) {  // raw F_a output at warped normalis
       if (ch < ${m.appearance_channels}) x[l * ${m.appearance_channels} + ch] = lv[l][c];
     }
   }
-  encode(x, ${A});
+  encode(x, ${A}, ${F});
   float h[${H}];
   for (int j = 0; j < ${H}; j++) {
     float s = rayPart[j];
