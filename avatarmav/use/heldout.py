@@ -3,7 +3,7 @@
 The held-out frames are the end of the clip (docs/conventions.md): where the person looks or moves there as they
 did nowhere before, the avatar draws what it never saw, and its PSNR there says how it extrapolates, not how it
 fits. On the shared clips a held-out frame's PSNR falls with its distance from the training frames (correlation
--0.3 to -0.9), and the frames within what the training frames show score 1 to 2.7 dB above the others
+-0.3 to -0.9), and the frames within what the training frames show score 0.9 to 2.7 dB above the others
 (docs/training.md, "Where the held-out PSNR goes"). ``avatarmav eval`` says how many lie within, so that a
 score can be read (``summary.json``'s ``within_training``).
 """
