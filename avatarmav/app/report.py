@@ -127,7 +127,7 @@ def _evaluation(data: dict) -> dict | None:
             ("render time", f"{summary['render_ms_per_frame']:.0f} ms per frame")]
     within = summary.get("within_training")
     if within is not None:
-        rows.append(("like the training frames", within_text(within, summary["frames"])))
+        rows.append(("within what it learnt from", within_text(within, summary["frames"])))
     per_frame = data["eval_frames"].get("psnr")
     if per_frame:
         rows.append(("PSNR per frame: min / median / max",
