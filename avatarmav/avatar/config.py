@@ -187,8 +187,8 @@ PRESETS: dict[str, Recipe] = {
     # code's `sum` motion with its 32^3 motion grids: on 2 CPU cores `sum` reached the same held-out PSNR per
     # iteration as `concat` at 1.7x fewer seconds per iteration, and with 32^3 grids instead of 16^3 the eyes
     # follow the person's (docs/training.md, "Expression fidelity"); f_d sees the motion features without their
-    # positional encoding: held-out PSNR -0.14 to +0.60 dB on five clips (+0.20 on average), and Obama clip 1's
-    # held-out eyes close at 5 of 6 closed frames, none before (docs/training.md, "Where the held-out PSNR goes").
+    # positional encoding: held-out PSNR -0.14 to +0.60 dB on seven clips (+0.16 on average), and the held-out eyes
+    # close at 15 of 16 closed frames, 7 before (docs/training.md, "Where the held-out PSNR goes").
     "cpu": Recipe(ModelConfig(motion="sum", motion_resolution=32, motion_freqs=0), TrainConfig(
         iterations=3000, rays_per_batch=1024, samples_per_ray=64, resolution_schedule=((0, 256),),
         log_every=10, eval_every=500, preview_every=500, checkpoint_every=250, rare_frames=1.0, matte_weight=0.5,
