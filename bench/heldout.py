@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import sys
 from pathlib import Path
 
@@ -24,6 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avatarmav.avatar.runfolder import EVAL_DIR, FRAMES_FILE, load_run_config, load_run_dataset  # noqa: E402
+from avatarmav.core.errors import AvatarMavError, RunError  # noqa: E402
+from avatarmav.core.fileio import check_tree, read_file  # noqa: E402
 from avatarmav.use.heldout import distances, within_distance  # noqa: E402
 
 HEADER = ("| run | held-out frames | PSNR | corr with expression distance | corr with pose gap | expression distance:"
@@ -32,9 +35,12 @@ HEADER = ("| run | held-out frames | PSNR | corr with expression distance | corr
 
 
 def held_out_psnr(run: Path) -> tuple[np.ndarray, np.ndarray]:
-    """The dataset frame indices ``(M,)`` and PSNR ``(M,)`` of the run's eval."""
-    with open(run / EVAL_DIR / FRAMES_FILE, newline="") as f:
-        rows = list(csv.DictReader(f))
+    """The dataset frame indices ``(M,)`` and PSNR ``(M,)`` of the run's eval: a run folder someone else may have
+    made, so nothing in it may be a link or a pipe (``check_tree``) and the file is read as a regular file of at
+    most 64 MiB (``read_file``)."""
+    check_tree(run, RunError)
+    text = read_file(run / EVAL_DIR / FRAMES_FILE, RunError, max_bytes=1 << 26).decode("utf-8")
+    rows = list(csv.DictReader(io.StringIO(text)))
     return np.array([int(r["frame"]) for r in rows]), np.array([float(r["psnr"]) for r in rows])
 
 
@@ -60,8 +66,12 @@ def main() -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders that `avatarmav eval` has scored")
     args = parser.parse_args()
     print(HEADER)
-    for run in args.runs:
-        print(row(run), flush=True)
+    try:
+        for run in args.runs:
+            print(row(run), flush=True)
+    except AvatarMavError as exc:
+        print(f"bench/heldout.py: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
