@@ -1,0 +1,128 @@
+"""What the held-out frames' tracked poses cost (issue 36): held-out PSNR with the tracked poses, and with each
+pose registered to the frame's matte by the avatar's own silhouette.
+
+    python bench/register.py RUN [RUN ...] [--motion translation|scale] [--rounds 2] [--every 1]
+
+The tracker fits a frame's pose to its face landmarks; the head's outline (hair, ears, chin) is not among them,
+and on frames the avatar never trained on the outline lands a pixel or so off (bench/silhouette.py). For each
+held-out frame (every ``--every``-th) this renders the avatar's alpha at the tracked pose, finds the 2D motion
+that maps it onto the frame's matte (OpenCV's ECC: a shift, or a shift and a scale), turns it into the pose
+correction that moves the image so (a shift parallel to the image plane at the head's depth, a scale about the
+head's origin; camera conventions in docs/conventions.md), repeats ``--rounds`` times, and renders the colours at
+the corrected pose. Only the matte is fitted, never the colours: what it gains is what better held-out poses
+would. Prints a Markdown row per run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from avatarmav.avatar.render import render_image  # noqa: E402
+from avatarmav.avatar.runfolder import load_run  # noqa: E402
+from avatarmav.core.geometry import HeadPose, Intrinsics  # noqa: E402
+from avatarmav.core.metrics import mse, psnr  # noqa: E402
+
+ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-5)
+ECC_BLUR = 5  # pixels of ECC's Gaussian pre-filter: it sees the outline's neighbourhood
+MAX_MOVE = 0.1  # a larger scale change or shift (of the image's width) in one round keeps the pose so far
+
+HEADER = ("| run | held-out frames | motion | PSNR: tracked / registered | frames better | median shift, px | "
+          "median scale change |\n|---|---|---|---|---|---|---|")
+
+
+@dataclass(frozen=True)
+class Move:
+    """An image move about a centre ``c``: ``p' - c = scale * (p - c) + shift`` (pixels, x right, y down)."""
+
+    scale: float
+    shift: tuple[float, float]
+
+
+def silhouette_move(alpha: np.ndarray, matte: np.ndarray, centre: tuple[float, float], motion: str) -> Move | None:
+    """The move that brings a render's ``(H, W)`` alpha onto a frame's ``(H, W)`` matte (float32 in [0, 1]),
+    about ``centre``; None where the ECC does not converge."""
+    warp = np.eye(2, 3, dtype=np.float32)
+    kind = cv2.MOTION_TRANSLATION if motion == "translation" else cv2.MOTION_AFFINE
+    try:  # ECC's warp W maps the matte's pixels to the render's (render(W p) ~ matte(p)): the render moves by W^-1
+        _, warp = cv2.findTransformECC(matte, alpha, warp, kind, ECC_CRITERIA, None, ECC_BLUR)
+    except cv2.error:
+        return None
+    inverse = cv2.invertAffineTransform(warp).astype(np.float64)
+    m, b = inverse[:, :2], inverse[:, 2]
+    scale = math.sqrt(abs(np.linalg.det(m)))  # the affine's rotation and shear are left out
+    c = np.asarray(centre)
+    shift = m @ c + b - c
+    return Move(scale, (float(shift[0]), float(shift[1])))
+
+
+def origin_pixel(pose: HeadPose, intr: Intrinsics) -> tuple[float, float]:
+    x, y, z = (float(v) for v in pose.translation)
+    return intr.fx * x / z + intr.cx, intr.fy * y / z + intr.cy
+
+
+def moved_pose(pose: HeadPose, intr: Intrinsics, move: Move) -> HeadPose:
+    """The pose whose image is ``pose``'s moved by ``move`` about the projection of the head's origin: exact
+    for the origin, and for the rest of a head small against its distance from the camera."""
+    depth = float(pose.translation[2])
+    shift = pose.translation.new_tensor([move.shift[0] * depth / intr.fx, move.shift[1] * depth / intr.fy, 0.0])
+    return HeadPose(pose.rotation, pose.translation + shift, pose.scale * move.scale)
+
+
+def register(avatar, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor, matte: np.ndarray, motion: str,
+             rounds: int) -> tuple[HeadPose, float, float]:
+    """The pose registered to ``matte``, and its total shift (pixels) and scale change."""
+    samples, start = avatar.config.train.samples_per_ray, pose
+    for _ in range(rounds):
+        alpha = render_image(avatar.field, intr, pose, expression, samples, grid=avatar.grid)["alpha"]
+        move = silhouette_move(np.ascontiguousarray(alpha.numpy(), dtype=np.float32), matte,
+                               origin_pixel(pose, intr), motion)
+        if move is None or max(abs(move.scale - 1), math.hypot(*move.shift) / intr.width) > MAX_MOVE:
+            break
+        pose = moved_pose(pose, intr, move)
+    a, b = origin_pixel(start, intr), origin_pixel(pose, intr)
+    return pose, math.hypot(b[0] - a[0], b[1] - a[1]), pose.scale / start.scale - 1
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="trained run folders")
+    parser.add_argument("--motion", choices=("translation", "scale"), default="scale",
+                        help="what the registration may change: the shift, or the shift and the scale")
+    parser.add_argument("--rounds", type=int, default=2, help="renders of the alpha per frame")
+    parser.add_argument("--every", type=int, default=1, help="every n-th held-out frame")
+    args = parser.parse_args()
+    print(HEADER)
+    for run in args.runs:
+        avatar, dataset = load_run(run, torch.device("cpu"), progress=False)
+        width = avatar.config.train.final_width(dataset.resolution)
+        intr, images = dataset.intrinsics_at(width), dataset.images_at(width)
+        samples = avatar.config.train.samples_per_ray
+        tracked, registered, shifts, scales = [], [], [], []
+        for frame in dataset.eval_indices[:: args.every]:
+            expression, truth = dataset.expressions[frame], images[frame].float() / 255.0
+            pose, shift, scale = register(avatar, intr, dataset.pose(frame), expression,
+                                          np.ascontiguousarray(truth[..., 3].numpy()), args.motion, args.rounds)
+            for p, out in ((dataset.pose(frame), tracked), (pose, registered)):
+                rgb = render_image(avatar.field, intr, p, expression, samples, grid=avatar.grid)["rgb"]
+                out.append(psnr(mse(rgb, truth[..., :3])))
+            shifts.append(shift)
+            scales.append(abs(scale))
+        better = int(np.sum(np.array(registered) > np.array(tracked)))
+        print(f"| {run} | {len(tracked)} | {args.motion} | {np.mean(tracked):.2f} / {np.mean(registered):.2f} | "
+              f"{better} | {np.median(shifts):.2f} | {np.median(scales):.4f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
