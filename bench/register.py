@@ -29,9 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avatarmav.avatar.render import render_image  # noqa: E402
-from avatarmav.avatar.runfolder import load_run  # noqa: E402
 from avatarmav.core.geometry import HeadPose, Intrinsics  # noqa: E402
 from avatarmav.core.metrics import mse, psnr  # noqa: E402
+from silhouette import load_at_eval_width  # noqa: E402  (bench/, this script's folder)
 
 ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-5)
 ECC_BLUR = 5  # pixels of ECC's Gaussian pre-filter: it sees the outline's neighbourhood
@@ -104,9 +104,7 @@ def main() -> int:
     args = parser.parse_args()
     print(HEADER)
     for run in args.runs:
-        avatar, dataset = load_run(run, torch.device("cpu"), progress=False)
-        width = avatar.config.train.final_width(dataset.resolution)
-        intr, images = dataset.intrinsics_at(width), dataset.images_at(width)
+        avatar, dataset, intr, images = load_at_eval_width(run)
         samples = avatar.config.train.samples_per_ray
         tracked, registered, shifts, scales = [], [], [], []
         for frame in dataset.eval_indices[:: args.every]:

@@ -60,6 +60,14 @@ def measure(rgb: np.ndarray, alpha: np.ndarray, truth_rgb: np.ndarray, truth_alp
             error[head & ~ring].mean(), *width]
 
 
+def load_at_eval_width(run: Path):
+    """A run's avatar and dataset on the CPU, with the dataset's intrinsics and ``(N, H, W, 4)`` images at the run's
+    final training width (`avatarmav eval`'s default)."""
+    avatar, dataset = load_run(run, torch.device("cpu"), progress=False)
+    width = avatar.config.train.final_width(dataset.resolution)
+    return avatar, dataset, dataset.intrinsics_at(width), dataset.images_at(width)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="trained run folders")
@@ -68,9 +76,7 @@ def main() -> int:
     args = parser.parse_args()
     print(HEADER)
     for run in args.runs:
-        avatar, dataset = load_run(run, torch.device("cpu"), progress=False)
-        width = avatar.config.train.final_width(dataset.resolution)
-        intr, images = dataset.intrinsics_at(width), dataset.images_at(width)
+        avatar, dataset, intr, images = load_at_eval_width(run)
         for split, frames in (("training", dataset.train_indices), ("held-out", dataset.eval_indices)):
             figures = []
             for i in spread(len(frames), args.frames):
