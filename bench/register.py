@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avatarmav.avatar.render import render_image  # noqa: E402
+from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.geometry import HeadPose, Intrinsics  # noqa: E402
 from avatarmav.core.metrics import mse, psnr  # noqa: E402
 from silhouette import load_at_eval_width  # noqa: E402  (bench/, this script's folder)
@@ -94,31 +95,46 @@ def register(avatar, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor,
     return pose, math.hypot(b[0] - a[0], b[1] - a[1]), pose.scale / start.scale - 1
 
 
+def row(run: Path, motion: str, rounds: int, every: int) -> str:
+    """The Markdown row of one run: every ``every``-th held-out frame at its tracked and its registered pose."""
+    avatar, dataset, intr, images = load_at_eval_width(run)
+    samples = avatar.config.train.samples_per_ray
+    tracked, registered, shifts, scales = [], [], [], []
+    for frame in dataset.eval_indices[::every]:
+        expression, truth = dataset.expressions[frame], images[frame].float() / 255.0
+        pose, shift, scale = register(avatar, intr, dataset.pose(frame), expression,
+                                      np.ascontiguousarray(truth[..., 3].numpy()), motion, rounds)
+        for p, out in ((dataset.pose(frame), tracked), (pose, registered)):
+            rgb = render_image(avatar.field, intr, p, expression, samples, grid=avatar.grid)["rgb"]
+            out.append(psnr(mse(rgb, truth[..., :3])))
+        shifts.append(shift)
+        scales.append(abs(scale))
+    better = int(np.sum(np.array(registered) > np.array(tracked)))
+    return (f"| {run} | {len(tracked)} | {motion} | {np.mean(tracked):.2f} / {np.mean(registered):.2f} | {better} | "
+            f"{np.median(shifts):.2f} | {np.median(scales):.4f} |")
+
+
+def positive(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of at least 1")
+    return int(text)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="trained run folders")
     parser.add_argument("--motion", choices=("translation", "scale"), default="scale",
                         help="what the registration may change: the shift, or the shift and the scale")
-    parser.add_argument("--rounds", type=int, default=2, help="renders of the alpha per frame")
-    parser.add_argument("--every", type=int, default=1, help="every n-th held-out frame")
+    parser.add_argument("--rounds", type=positive, default=2, help="renders of the alpha per frame")
+    parser.add_argument("--every", type=positive, default=1, help="every n-th held-out frame")
     args = parser.parse_args()
     print(HEADER)
-    for run in args.runs:
-        avatar, dataset, intr, images = load_at_eval_width(run)
-        samples = avatar.config.train.samples_per_ray
-        tracked, registered, shifts, scales = [], [], [], []
-        for frame in dataset.eval_indices[:: args.every]:
-            expression, truth = dataset.expressions[frame], images[frame].float() / 255.0
-            pose, shift, scale = register(avatar, intr, dataset.pose(frame), expression,
-                                          np.ascontiguousarray(truth[..., 3].numpy()), args.motion, args.rounds)
-            for p, out in ((dataset.pose(frame), tracked), (pose, registered)):
-                rgb = render_image(avatar.field, intr, p, expression, samples, grid=avatar.grid)["rgb"]
-                out.append(psnr(mse(rgb, truth[..., :3])))
-            shifts.append(shift)
-            scales.append(abs(scale))
-        better = int(np.sum(np.array(registered) > np.array(tracked)))
-        print(f"| {run} | {len(tracked)} | {args.motion} | {np.mean(tracked):.2f} / {np.mean(registered):.2f} | "
-              f"{better} | {np.median(shifts):.2f} | {np.median(scales):.4f} |", flush=True)
+    try:
+        for run in args.runs:
+            print(row(run, args.motion, args.rounds, args.every), flush=True)
+    except AvatarMavError as exc:
+        print(f"bench/register.py: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
