@@ -27,12 +27,13 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))  # its neighbour silhouette.py, however this script is started
 
 from avatarmav.avatar.render import render_image  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.geometry import HeadPose, Intrinsics  # noqa: E402
 from avatarmav.core.metrics import mse, psnr  # noqa: E402
-from silhouette import load_at_eval_width  # noqa: E402  (bench/, this script's folder)
+from silhouette import load_at_eval_width  # noqa: E402
 
 ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-5)
 ECC_BLUR = 5  # pixels of ECC's Gaussian pre-filter: it sees the outline's neighbourhood

@@ -12,7 +12,6 @@ import torch
 
 from avatarmav.core.geometry import FRONTAL_ROTATION, HeadPose, Intrinsics, project
 
-sys.path.insert(0, str(Path(__file__).parents[1] / "bench"))  # where the script finds its neighbour
 _spec = importlib.util.spec_from_file_location("register_bench", Path(__file__).parents[1] / "bench" / "register.py")
 register = sys.modules["register_bench"] = importlib.util.module_from_spec(_spec)  # dataclasses look it up
 _spec.loader.exec_module(register)
