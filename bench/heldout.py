@@ -25,9 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avatarmav.avatar.runfolder import EVAL_DIR, FRAMES_FILE, load_run_config, load_run_dataset  # noqa: E402
-from avatarmav.core.errors import AvatarMavError, RunError  # noqa: E402
+from avatarmav.core.errors import RunError  # noqa: E402
 from avatarmav.core.fileio import check_tree, read_file  # noqa: E402
 from avatarmav.use.heldout import distances, within_distance  # noqa: E402
+from runs import print_table  # noqa: E402  (bench/)
 
 HEADER = ("| run | held-out frames | PSNR | corr with expression distance | corr with pose gap | expression distance:"
           " held-out median (training quantile) | pose gap, median | within both: frames, PSNR | the rest: PSNR |\n"
@@ -65,14 +66,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run folders that `avatarmav eval` has scored")
     args = parser.parse_args()
-    print(HEADER)
-    try:
-        for run in args.runs:
-            print(row(run), flush=True)
-    except AvatarMavError as exc:
-        print(f"bench/heldout.py: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return print_table("bench/heldout.py", HEADER, args.runs, row)
 
 
 if __name__ == "__main__":

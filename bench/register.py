@@ -27,13 +27,12 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))  # its neighbour silhouette.py, however this script is started
+sys.path.insert(0, str(ROOT / "bench"))  # its neighbour runs.py, however this script is started
 
 from avatarmav.avatar.render import render_image  # noqa: E402
-from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.geometry import HeadPose, Intrinsics  # noqa: E402
 from avatarmav.core.metrics import mse, psnr  # noqa: E402
-from silhouette import load_at_eval_width  # noqa: E402
+from runs import load_at_eval_width, print_table  # noqa: E402
 
 ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-5)
 ECC_BLUR = 5  # pixels of ECC's Gaussian pre-filter: it sees the outline's neighbourhood
@@ -129,14 +128,7 @@ def main() -> int:
     parser.add_argument("--rounds", type=positive, default=2, help="renders of the alpha per frame")
     parser.add_argument("--every", type=positive, default=1, help="every n-th held-out frame")
     args = parser.parse_args()
-    print(HEADER)
-    try:
-        for run in args.runs:
-            print(row(run, args.motion, args.rounds, args.every), flush=True)
-    except AvatarMavError as exc:
-        print(f"bench/register.py: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return print_table("bench/register.py", HEADER, args.runs, lambda run: row(run, args.motion, args.rounds, args.every))
 
 
 if __name__ == "__main__":

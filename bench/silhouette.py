@@ -23,14 +23,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avatarmav.avatar.render import render_image  # noqa: E402
-from avatarmav.avatar.runfolder import load_run  # noqa: E402
 from avatarmav.core.metrics import spread  # noqa: E402
+from runs import load_at_eval_width  # noqa: E402  (bench/)
 
 HEADER = ("| run | frames | ring: top / middle / bottom | ring | ring, aligned | inside | edge width: truth / render |\n"
           "|---|---|---|---|---|---|---|")
@@ -58,14 +57,6 @@ def measure(rgb: np.ndarray, alpha: np.ndarray, truth_rgb: np.ndarray, truth_alp
     width = [((a > 0.1) & (a < 0.9)).sum() / length for a in (truth_alpha, alpha)]
     return [*(error[p].mean() for p in parts), error[ring].mean(), np.abs(aligned - truth_rgb).mean(-1)[ring].mean(),
             error[head & ~ring].mean(), *width]
-
-
-def load_at_eval_width(run: Path):
-    """A run's avatar and dataset on the CPU, with the dataset's intrinsics and ``(N, H, W, 4)`` images at the run's
-    final training width (`avatarmav eval`'s default)."""
-    avatar, dataset = load_run(run, torch.device("cpu"), progress=False)
-    width = avatar.config.train.final_width(dataset.resolution)
-    return avatar, dataset, dataset.intrinsics_at(width), dataset.images_at(width)
 
 
 def main() -> int:
