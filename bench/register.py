@@ -18,19 +18,19 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))  # its neighbour runs.py, however this script is started
 
 from avatarmav.avatar.render import render_image  # noqa: E402
-from avatarmav.core.geometry import HeadPose, Intrinsics  # noqa: E402
+from avatarmav.core.geometry import HeadPose, Intrinsics, project  # noqa: E402
 from avatarmav.core.metrics import mse, psnr  # noqa: E402
 from runs import load_at_eval_width, print_table  # noqa: E402
 
@@ -68,8 +68,8 @@ def silhouette_move(alpha: np.ndarray, matte: np.ndarray, centre: tuple[float, f
 
 
 def origin_pixel(pose: HeadPose, intr: Intrinsics) -> tuple[float, float]:
-    x, y, z = (float(v) for v in pose.translation)
-    return intr.fx * x / z + intr.cx, intr.fy * y / z + intr.cy
+    """Where the head's origin (the pose's translation) projects, pixels."""
+    return tuple(project(intr, pose.translation).tolist())
 
 
 def moved_pose(pose: HeadPose, intr: Intrinsics, move: Move) -> HeadPose:
@@ -80,19 +80,21 @@ def moved_pose(pose: HeadPose, intr: Intrinsics, move: Move) -> HeadPose:
     return HeadPose(pose.rotation, pose.translation + shift, pose.scale * move.scale)
 
 
-def register(avatar, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor, matte: np.ndarray, motion: str,
-             rounds: int) -> tuple[HeadPose, float, float]:
-    """The pose registered to ``matte``, and its total shift (pixels) and scale change."""
-    samples, start = avatar.config.train.samples_per_ray, pose
+def register(render: Callable[[HeadPose], dict], intr: Intrinsics, pose: HeadPose, matte: np.ndarray, motion: str,
+             rounds: int) -> tuple[HeadPose, float, float, dict]:
+    """``pose`` registered to ``matte``; ``render(pose)`` gives render_image's ``rgb`` and ``alpha``. Returns the
+    registered pose, its total shift (pixels) and scale change, and the render at ``pose`` (the first round's)."""
+    start, first = pose, None
     for _ in range(rounds):
-        alpha = render_image(avatar.field, intr, pose, expression, samples, grid=avatar.grid)["alpha"]
-        move = silhouette_move(np.ascontiguousarray(alpha.numpy(), dtype=np.float32), matte,
+        out = render(pose)
+        first = out if first is None else first
+        move = silhouette_move(np.ascontiguousarray(out["alpha"].numpy(), dtype=np.float32), matte,
                                origin_pixel(pose, intr), motion)
         if move is None or max(abs(move.scale - 1), math.hypot(*move.shift) / intr.width) > MAX_MOVE:
             break
         pose = moved_pose(pose, intr, move)
     a, b = origin_pixel(start, intr), origin_pixel(pose, intr)
-    return pose, math.hypot(b[0] - a[0], b[1] - a[1]), pose.scale / start.scale - 1
+    return pose, math.hypot(b[0] - a[0], b[1] - a[1]), pose.scale / start.scale - 1, first
 
 
 def row(run: Path, motion: str, rounds: int, every: int) -> str:
@@ -102,11 +104,14 @@ def row(run: Path, motion: str, rounds: int, every: int) -> str:
     tracked, registered, shifts, scales = [], [], [], []
     for frame in dataset.eval_indices[::every]:
         expression, truth = dataset.expressions[frame], images[frame].float() / 255.0
-        pose, shift, scale = register(avatar, intr, dataset.pose(frame), expression,
-                                      np.ascontiguousarray(truth[..., 3].numpy()), motion, rounds)
-        for p, out in ((dataset.pose(frame), tracked), (pose, registered)):
-            rgb = render_image(avatar.field, intr, p, expression, samples, grid=avatar.grid)["rgb"]
-            out.append(psnr(mse(rgb, truth[..., :3])))
+
+        def render(pose: HeadPose) -> dict:
+            return render_image(avatar.field, intr, pose, expression, samples, grid=avatar.grid)
+
+        pose, shift, scale, at_tracked = register(render, intr, dataset.pose(frame),
+                                                  np.ascontiguousarray(truth[..., 3].numpy()), motion, rounds)
+        tracked.append(psnr(mse(at_tracked["rgb"], truth[..., :3])))
+        registered.append(psnr(mse(render(pose)["rgb"], truth[..., :3])))
         shifts.append(shift)
         scales.append(abs(scale))
     better = int(np.sum(np.array(registered) > np.array(tracked)))
