@@ -25,6 +25,7 @@ from avatarmav.use.config import EvalConfig
 from avatarmav.use.evaluate import detail_boxes, evaluate_run, hair_box, write_side_by_side
 from avatarmav.use.heldout import distances
 from avatarmav.use.reenact import Avatar
+from avatarmav.use.register import Move, moved_pose, score_registered
 
 TINY_TRAIN = TrainConfig(
     iterations=60, rays_per_batch=128, samples_per_ray=16, resolution_schedule=((0, 24),), log_every=1000,
@@ -33,7 +34,7 @@ TINY_TRAIN = TrainConfig(
 SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset",
                 "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
                 "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed", "side_by_side",
-                "within_training"}
+                "within_training", "registered"}
 CPU = {"device": "cpu"}
 
 
@@ -161,6 +162,11 @@ def test_eval_writes_csv_summary_and_comparison(run, dataset, evaluated):
     for part, key in ((inside, "psnr"), (~inside, "rest_psnr")):
         assert within[key] == (pytest.approx(psnrs[part].mean()) if part.any() else None)
 
+    # 3 eval frames < registered_frames = 20: all three also scored at their registered poses
+    registered = evaluated["registered"]
+    assert registered["frames"] == 3 and registered["tracked_psnr"] == pytest.approx(evaluated["psnr"])
+    assert registered["median_shift_px"] >= 0 and registered["median_scale_change"] >= 0
+
     # 3 eval frames < grid_frames = 4: one row each, columns ground truth | render | error map.
     grid = np.array(Image.open(run / "eval" / "comparison.png"))
     assert grid.shape == (3 * 24, 3 * 24, 3)
@@ -181,6 +187,27 @@ def test_rendering_a_runs_own_eval_split_matches_what_eval_scores(run, dataset, 
     row = next(r for r in read_rows(run) if int(r["frame"]) == frame)
     assert psnr(mse(render, target)) == pytest.approx(float(row["psnr"]), abs=1e-4)
     assert ssim(render, target) == pytest.approx(float(row["ssim"]), abs=1e-6)
+
+
+def test_a_pose_off_by_a_pixel_is_registered_back_onto_the_avatars_own_render(run, dataset):
+    # the truth is the avatar's own render at a held-out pose, its alpha the matte: registered from that pose
+    # moved 1.5 px and 3 % in scale, the render at the registered pose is the truth again
+    avatar, data = load_avatar(run, torch.device("cpu")), load_dataset(dataset, progress=False)
+    frame = data.eval_indices[0]
+    intr, pose, expression = data.intrinsics_at(24), data.pose(frame), data.expressions[frame]
+
+    def render_at(at):
+        return render_image(avatar.field, intr, at, expression, avatar.config.train.samples_per_ray,
+                            grid=avatar.grid)
+
+    own = render_at(pose)
+    truth = torch.cat([own["rgb"], own["alpha"][..., None]], dim=-1)
+    off = moved_pose(pose, intr, Move(0.97, (1.5, 0.0)))
+    before = psnr(mse(render_at(off)["rgb"], own["rgb"]))
+    scored = score_registered(render_at, off, render_at(off)["alpha"], truth, intr, rounds=2)
+    assert scored["shift_px"] == pytest.approx(1.5, abs=0.1)
+    assert scored["scale_change"] == pytest.approx(1 / 0.97 - 1, abs=0.003)
+    assert before < 20 and scored["psnr"] > 40
 
 
 def test_the_side_by_side_shows_the_median_frame_at_full_size(run, dataset, evaluated):
@@ -266,18 +293,21 @@ def test_eval_and_render_default_to_the_width_of_the_last_step(dataset, tmp_path
 def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, tmp_path, capsys):
     copy = shutil.copytree(run, tmp_path / "run")
     assert main(["eval", str(copy), "--device", "cpu"]) == 0
-    metrics, within, fidelity = capsys.readouterr().out.strip().splitlines()
+    metrics, within, registered, fidelity = capsys.readouterr().out.strip().splitlines()
     for fragment in ("PSNR", "SSIM", "MSE", "LPIPS", "3 held-out frames", "24 px", "ms/frame", str(copy / "eval")):
         assert fragment in metrics
     assert within.startswith(f"{evaluated['within_training']['frames']} of 3 held-out frames show expressions and "
                              "head poses like the training frames': ")
     assert ("unavailable (" in metrics) == (evaluated["lpips"] is None)
+    assert registered.startswith(f"Held-out PSNR {evaluated['registered']['psnr']:.2f} dB against "
+                                 f"{evaluated['psnr']:.2f} on 3 of them at their poses fitted to their silhouettes")
     for fragment in ("Eyes: correlation", "blinks caught", "mouth: correlation", "landmark error", "no face found"):
         assert fragment in fidelity
-    assert main(["eval", str(copy), "--device", "cpu", "--no-fidelity"]) == 0
+    assert main(["eval", str(copy), "--device", "cpu", "--no-fidelity", "--registered-frames", "0"]) == 0
     assert len(capsys.readouterr().out.strip().splitlines()) == 2
     summary = json.loads((copy / "eval" / "summary.json").read_text())
     assert "eye_corr" not in summary and all(not r["eye_gt"] for r in read_rows(copy))
+    assert "registered" not in summary
 
 
 # ---------------------------------------------------------------------------------------------- errors

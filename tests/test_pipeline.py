@@ -23,7 +23,7 @@ from avatarmav.avatar.runfolder import read_metrics
 from avatarmav.avatar.train import Trainer
 from avatarmav.core.errors import AvatarMavError
 from avatarmav.core.video import probe_video
-from avatarmav.use.evalfiles import within_text
+from avatarmav.use.evalfiles import registered_text, within_text
 
 # The shortened demo: a 2 s clip, 64 px crops, 30 iterations of 128 rays, 32 px videos.
 TINY = ["--seconds", "2", "--size", "64", "--iterations", "30", "--rays", "128", "--render-resolution", "32",
@@ -118,6 +118,7 @@ def test_the_report_shows_the_real_numbers(demo):
     assert f"{summary['psnr']:.2f} dB" in page and f"{summary['ssim']:.4f}" in page
     within = summary["within_training"]
     assert html.escape(within_text(within, summary["frames"])) in page
+    assert html.escape(registered_text(summary["registered"])) in page
     assert f"{summary['frames']} held-out frames ({within['frames']} of them like the training frames'" in demo["printed"]
     metrics = read_metrics(out / "run")
     assert [c["psnr"] for c in data["training"]["curve"]] == [m["psnr"] for m in metrics]

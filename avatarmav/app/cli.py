@@ -143,7 +143,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     cfg = EVAL.build(args)
     from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SIDE_BY_SIDE_FILE, SUMMARY_FILE
-    from ..use.evalfiles import within_text
+    from ..use.evalfiles import registered_text, within_text
     from ..use.evaluate import evaluate_run
     from ..use.fidelity import summary_line
 
@@ -155,6 +155,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE}, {SIDE_BY_SIDE_FILE})"
     )
     print(f"{within_text(s['within_training'], s['frames'])} (where they do not, the avatar draws what it never saw)")
+    if "registered" in s:
+        print(f"Held-out PSNR {registered_text(s['registered'])}")
     if "eye_corr" in s:
         print(summary_line(s))
     return 0

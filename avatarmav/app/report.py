@@ -33,7 +33,7 @@ from ..core.dataset import load_dataset
 from ..core.errors import AvatarMavError, DatasetError, RunError
 from ..core.fileio import atomic_path, check_output_file, read_file
 from ..core.metrics import spread
-from ..use.evalfiles import within_text
+from ..use.evalfiles import registered_text, within_text
 from .reportdata import MAX_EMBEDDED_BYTES, advice_of, gather, source_stills
 from .reportplots import openness_curves_svg, svg, training_curve_svg
 
@@ -128,6 +128,8 @@ def _evaluation(data: dict) -> dict | None:
     within = summary.get("within_training")
     if within is not None:
         rows.append(("within what it learnt from", within_text(within, summary["frames"])))
+    if "registered" in summary:
+        rows.append(("at poses fitted to the silhouette", registered_text(summary["registered"])))
     per_frame = data["eval_frames"].get("psnr")
     if per_frame:
         rows.append(("PSNR per frame: min / median / max",

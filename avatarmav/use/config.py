@@ -11,7 +11,7 @@ from pydantic import Field
 
 from ..avatar.config import RENDER_CHUNK
 from ..core.resources import AUTO_DEVICE
-from ..core.validation import NO_FLAG, Flag, PositiveInt, config
+from ..core.validation import NO_FLAG, Flag, NonNegativeInt, PositiveInt, config
 
 DriverFrames = Literal["eval", "all"]  # a driving dataset's frames that play: its held-out ones or all
 
@@ -28,6 +28,9 @@ class EvalConfig:
     # the expression fidelity measures: eyes, mouth and landmarks by mediapipe's face mesh on each render and
     # its ground truth (fidelity.py)
     fidelity: bool = True
+    # held-out frames, spread over them, also scored at their poses registered to their mattes by the avatar's
+    # silhouette (register.py: what the tracked poses cost; a render and an ECC more each); 0: none
+    registered_frames: NonNegativeInt = 20
 
 
 @config

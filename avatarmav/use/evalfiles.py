@@ -37,6 +37,19 @@ class WithinTraining(TypedDict):
 
 
 @with_config(READS)
+class Registered(TypedDict):
+    """Some held-out frames scored at their tracked poses and at those poses registered to their mattes by the
+    avatar's silhouette (register.py): their mean PSNRs, SSIM at the registered poses, and the median move."""
+
+    frames: int
+    tracked_psnr: float
+    psnr: float
+    ssim: float
+    median_shift_px: float  # of the head's origin in the image, pixels
+    median_scale_change: float  # |registered scale / tracked scale - 1|
+
+
+@with_config(READS)
 class Scores(TypedDict):
     """The image metrics of ``summary.json`` and how they were measured."""
 
@@ -52,6 +65,7 @@ class Scores(TypedDict):
     dataset: str
     side_by_side: NotRequired[SideBySide]  # evaluations since 2026-12-22
     within_training: NotRequired[WithinTraining]  # evaluations since 2026-12-25
+    registered: NotRequired[Registered]  # evaluations since 2026-12-25 that registered frames
     reference_face_missed: NotRequired[int]  # held-out frames without a face, left out of the fidelity
 
 
@@ -68,3 +82,10 @@ def within_text(within: WithinTraining, frames: int) -> str:
               (within["rest_psnr"], f"the other {frames - within['frames']}")) if value is not None]
     return (f"{within['frames']} of {frames} held-out frames show expressions and head poses like the training "
             f"frames': {', '.join(scores)}")
+
+
+def registered_text(registered: Registered) -> str:
+    """``registered`` in words, for the report and eval's last lines."""
+    return (f"{registered['psnr']:.2f} dB against {registered['tracked_psnr']:.2f} on {registered['frames']} of them "
+            f"at their poses fitted to their silhouettes (median move {registered['median_shift_px']:.2f} px, "
+            f"{100 * registered['median_scale_change']:.2f} % in scale): what the tracked poses cost")

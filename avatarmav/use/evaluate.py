@@ -4,7 +4,9 @@ The metrics are the paper's (MSE, PSNR, SSIM and LPIPS) and the expression fidel
 landmarks). Results go to ``RUN/eval/``:
     frames.csv       frame, mse, psnr, ssim and the fidelity measures of every held-out frame
     summary.json     their means and sequence measures, LPIPS (or why it is unavailable), resolution, render time,
-                     checkpoint step (evalfiles.EvalSummary, the schema its readers check it by too)
+                     checkpoint step, and the PSNR of some frames at poses registered to their mattes by the
+                     avatar's silhouette (register.py) beside their tracked poses' (evalfiles.EvalSummary, the
+                     schema its readers check it by too)
     comparison.png   ground truth | render | error map of a few held-out frames
     side_by_side.png the held-out frame of median PSNR at the dataset's full size, ground truth | render, and
                      below them the eyes, the mouth and the top of the hair of both, magnified pixel for pixel
@@ -36,6 +38,7 @@ from ..avatar.runfolder import (
 )
 from ..core.dataset import TrackedDataset, clip_boxes
 from ..core.errors import AvatarMavError, RunError
+from ..core.geometry import HeadPose
 from ..core.fileio import atomic_path, require_writable, write_json
 from ..core.metrics import SSIM_WINDOW, lpips_metric, lpips_unavailable, mse, psnr, spread, ssim
 from ..core.resources import resolve_device, sharing_cpu
@@ -44,6 +47,7 @@ from .config import EvalConfig
 from .evalfiles import FRAME_FIELDS, EvalSummary
 from .fidelity import fidelity_meter, summarise
 from .heldout import within_training
+from .register import score_registered
 
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
 MAX_ZOOM = 4  # the side-by-side's crops are magnified to the image's width, at most this many times
@@ -165,6 +169,15 @@ def _side_by_side(avatar: TrainedAvatar, dataset: TrackedDataset, rows: list[dic
     return {"frame": frame, "psnr": typical["psnr"], "resolution": dataset.resolution, "zoom": zooms}
 
 
+def _registered_summary(frames: list[dict]) -> dict:
+    """``summary.json``'s ``registered`` (evalfiles.Registered) of frames scored by register.score_registered,
+    each with its ``tracked_psnr``."""
+    return {"frames": len(frames), "tracked_psnr": float(np.mean([f["tracked_psnr"] for f in frames])),
+            "psnr": float(np.mean([f["psnr"] for f in frames])), "ssim": float(np.mean([f["ssim"] for f in frames])),
+            "median_shift_px": float(np.median([f["shift_px"] for f in frames])),
+            "median_scale_change": float(np.median([abs(f["scale_change"]) for f in frames]))}
+
+
 def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = True) -> dict:
     """Render every held-out frame of a run's dataset, score it, write ``RUN/eval/``; returns the summary."""
     cfg = cfg or EvalConfig()
@@ -184,19 +197,27 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     lpips_fn = lpips_metric(device)
     shown = {frames[i] for i in spread(len(frames), cfg.grid_frames)}
 
-    rows, lpips_values, render_ms, pairs, fidelity = [], [], [], [], []
+    registering = {frames[i] for i in spread(len(frames), cfg.registered_frames)}
+
+    rows, lpips_values, render_ms, pairs, fidelity, registered = [], [], [], [], [], []
     # load_avatar returns the model in eval mode and render_image runs under no_grad
     with fidelity_meter() if cfg.fidelity else nullcontext() as measure:
         for frame in sharing_cpu(tqdm(frames, desc="evaluating", unit="frame", disable=not progress)):
             t0 = time.perf_counter()
-            render = render_image(
-                model, intr, dataset.pose(frame, device), dataset.expressions[frame].to(device), samples, cfg.chunk,
-                grid=avatar.grid,
-            )["rgb"].cpu()  # the copy to the CPU waits for the GPU, so the time is the whole render's
+            pose, expression = dataset.pose(frame, device), dataset.expressions[frame].to(device)
+
+            def render_at(at: HeadPose) -> dict[str, torch.Tensor]:
+                return render_image(model, intr, at, expression, samples, cfg.chunk, grid=avatar.grid)
+
+            out = render_at(pose)
+            render = out["rgb"].cpu()  # the copy to the CPU waits for the GPU, so the time is the whole render's
             render_ms.append((time.perf_counter() - t0) * 1000.0)
             target = targets[frame, ..., :3].float() / 255.0
             error = mse(render, target)
             rows.append({"frame": frame, "mse": error, "psnr": psnr(error), "ssim": ssim(render, target)})
+            if frame in registering:
+                registered.append({"tracked_psnr": rows[-1]["psnr"], **score_registered(
+                    render_at, pose, out["alpha"], targets[frame].float() / 255.0, intr)})
             measured = None if measure is None else measure(to_uint8(render), targets[frame, ..., :3].numpy())
             if measured is not None:
                 fidelity.append(measured)
@@ -222,6 +243,8 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         "side_by_side": side_by_side,
         "within_training": within_training(dataset, [r["frame"] for r in rows], [r["psnr"] for r in rows]),
     }
+    if registered:
+        summary["registered"] = _registered_summary(registered)
     if lpips_fn is None:
         summary["lpips_unavailable"] = lpips_unavailable()
     if cfg.fidelity:
