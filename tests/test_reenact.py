@@ -7,6 +7,7 @@ import math
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -36,6 +37,7 @@ from avatarmav.use.reenact import (
     render_orbit,
     render_view,
 )
+from avatarmav.use.register import Move, moved_pose, origin_pixel
 from avatarmav.use.transfer import transfer_expressions
 
 SIZE = 24
@@ -189,6 +191,41 @@ def test_self_reenactment_renders_the_held_out_frames(trained, tmp_path):
     own = render_image(avatar.field, ds.intrinsics_at(SIZE), ds.pose(20), ds.expressions[20], TRAIN.samples_per_ray,
                        grid=avatar.grid)
     assert np.array_equal(frames[0, :, SIZE:], (own["rgb"].clamp(0, 1) * 255).round().byte().numpy())
+
+
+def test_registered_self_reenactment_lies_on_the_frames_mattes(trained, tmp_path):
+    dataset, run = trained
+    avatar = Avatar.load(run, "cpu", progress=False)
+    ds, intr = avatar.dataset, avatar.intrinsics(None)
+    # a pose 1.2 px and 4 % off the avatar's own alpha at a held-out frame's pose is registered back onto it
+    pose, expression = ds.pose(21), ds.expressions[21]
+    matte = avatar.render_rgba(intr, pose, expression)[..., 3].numpy()
+    off = moved_pose(pose, intr, Move(1.04, (0.0, 1.2)))
+    found, shift = avatar.registered_pose(intr, off, expression, matte)
+    assert shift == pytest.approx(1.2, abs=0.15) and found.scale == pytest.approx(pose.scale, abs=0.01)
+    assert np.subtract(origin_pixel(found, intr), origin_pixel(pose, intr)) == pytest.approx((0, 0), abs=0.15)
+    # the synthetic head's poses are exact: registered to the frames' own mattes they move under a pixel (this
+    # avatar of 150 steps at 24 px draws a soft outline), and the render comes out as rendering at that pose does
+    report = render_driven(run, dataset, tmp_path / "reg.mp4", DriveConfig(register=True, png_dir=tmp_path / "png",
+                                                                          **CPU))
+    assert report["frames"] == 4 and report["registered_median_shift_px"] < 1.0
+    _, frames = read_pngs(tmp_path / "png")
+    truth = cv2.resize(ds.images[20, ..., 3].numpy(), (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+    at, _ = avatar.registered_pose(intr, ds.pose(20), ds.expressions[20], truth.astype(np.float32) / 255.0)
+    assert np.array_equal(frames[0], (avatar.render(intr, at, ds.expressions[20]) * 255).round().byte().numpy())
+    with pytest.raises(AvatarMavError, match="--register .* needs the avatar's own dataset as the driver"):
+        render_driven(run, dataset, tmp_path / "no.mp4", DriveConfig(register=True, head_motion=False, **CPU))
+    assert not (tmp_path / "no.mp4").exists()
+
+
+def test_command_says_how_far_the_registration_moved_the_head(trained, tmp_path, capsys):
+    dataset, run = trained
+    assert cmd_render(parse(run, "--drive", dataset, "--out", tmp_path / "r.mp4", "--device", "cpu", "--register",
+                            "--max-frames", 2)) == 0
+    wrote, moved = capsys.readouterr().out.strip().splitlines()
+    assert wrote.startswith("wrote 2 frames")
+    assert re.fullmatch(r"each pose registered to its frame's matte: the head moved \d\.\d\d px from its tracked "
+                        r"place \(median\)", moved)
 
 
 def test_head_motion_is_relative_to_the_drivers_mean_pose():

@@ -196,6 +196,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     else:
         report = render_driven(Path(args.run), Path(args.drive), Path(args.out), cfg)
     print(f"wrote {report['frames']} frames to {report['out']} ({report['ms_per_frame']:.0f} ms per frame)")
+    if "registered_median_shift_px" in report:
+        print(f"each pose registered to its frame's matte: the head moved {report['registered_median_shift_px']:.2f} "
+              "px from its tracked place (median)")
     if "fidelity" in report:
         print(summary_line(report["fidelity"]))
     return 0

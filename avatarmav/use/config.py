@@ -74,6 +74,9 @@ class DriveConfig(RenderConfig):
     # apply the driver's head motion; None: yes for self reenactment, no (the avatar's mean pose) for another
     head_motion: bool | None = None
     side_by_side: bool = False  # the driver's frame on the left, resized to the render's size
+    # self reenactment only: each frame's tracked pose registered to the frame's matte by the avatar's silhouette
+    # (register.py), so that the render lies on the video (a render and an ECC more per frame)
+    register: bool = False
     max_frames: PositiveInt | None = None  # render only the first this many of the selected frames
     # measure how the render's eyes and mouth follow the driver's (docs/evaluation.md, "Expression fidelity")
     fidelity: bool = False

@@ -3,7 +3,8 @@
 Driving (``render_driven``):
 
 - **Self reenactment**: the driver is the run's own dataset. Its frames (by default the held-out ones) are
-  rendered with their own poses and expressions, the frames an evaluation compares with the ground truth.
+  rendered with their own poses and expressions, the frames an evaluation compares with the ground truth; with
+  ``register``, each pose registered to the frame's matte first (:mod:`~avatarmav.use.register`).
 - **Another sequence**: expressions are transferred through the two face models when both datasets have a
   ``face_model.npz`` (preprocessed videos, docs/preprocessing.md), see :func:`~avatarmav.use.transfer.transfer_shapes`, or through
   ARKit's blendshapes (``arkit.csv``, :mod:`~avatarmav.use.semantic`), as :class:`DriveConfig`'s ``through``
@@ -49,6 +50,7 @@ from ..core.video import write_video
 from .config import ArkitDriveConfig, DriveConfig, OrbitConfig, RenderConfig, ViewConfig
 from .fidelity import SequenceFidelity, fidelity_meter, summarise
 from .poses import dataset_mean_pose, driven_poses, mean_rotation, orbit_angles, relative_rotations, view_pose
+from .register import register
 from .semantic import Calibration, ScoreMap, retarget
 from .transfer import TransferTarget, dataset_face_model, transfer_shapes
 
@@ -155,9 +157,21 @@ class Avatar:
 
     def render(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
         """``(H, W, 3)`` float image in [0, 1] over white, on the CPU."""
+        return self.render_rgba(intr, pose, expression)[..., :3]
+
+    def render_rgba(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor) -> torch.Tensor:
+        """``(H, W, 4)`` colour over white and alpha, in [0, 1], on the CPU."""
         pose = HeadPose(pose.rotation.to(self.device), pose.translation.to(self.device), pose.scale)
         out = render_image(self.field, intr, pose, expression.to(self.device), self.samples, grid=self.grid)
-        return out["rgb"].clamp(0, 1).cpu()
+        return torch.cat([out["rgb"], out["alpha"][..., None]], dim=-1).clamp(0, 1).cpu()
+
+    def registered_pose(self, intr: Intrinsics, pose: HeadPose, expression: torch.Tensor,
+                        matte: np.ndarray) -> tuple[HeadPose, float]:
+        """``pose`` registered to a frame's ``(H, W)`` matte in [0, 1] at ``intr``'s size (register.py), and how
+        far it moved the head's origin, pixels."""
+        moved = register(pose, self.render_rgba(intr, pose, expression)[..., 3], matte, intr,
+                         lambda at: self.render_rgba(intr, at, expression)[..., 3])
+        return moved.pose, moved.shift_px
 
 
 def _write_frames(
@@ -269,14 +283,18 @@ def render_driven(run_dir: Path, drive_dataset_dir: Path, out_path: Path, cfg: D
     Returns ``frames``, ``seconds``, ``ms_per_frame``, ``out``, ``expressions`` (``own``, ``arkit``, ``face
     models`` or ``passed through``) and ``head_motion``; with ``cfg.fidelity`` also ``fidelity``, the sequence
     measures of :func:`~avatarmav.use.fidelity.summarise` of every render against its driving frame (another
-    person's landmarks are not the avatar's: the landmark error is left out then).
+    person's landmarks are not the avatar's: the landmark error is left out then); with ``cfg.register``
+    ``registered_median_shift_px``, how far the registration moved the head's origin (median over the frames).
     """
     out_path = check_output_file(out_path, ".mp4")
     avatar = Avatar.load(run_dir, cfg.device, cfg.samples, cfg.progress)
     intr = avatar.intrinsics(cfg.resolution)
     sequence = driving_sequence(avatar, Path(drive_dataset_dir), cfg.frames, cfg.head_motion, cfg.max_frames,
                                 cfg.progress, cfg.through)
-    return _render_sequence(avatar, intr, sequence, out_path, cfg, cfg.side_by_side, cfg.fidelity)
+    if cfg.register and not (sequence.mode == "own" and sequence.head_motion):
+        raise AvatarMavError("--register fits each frame's pose to its matte: it needs the avatar's own dataset as "
+                             "the driver, with its head motion")
+    return _render_sequence(avatar, intr, sequence, out_path, cfg, cfg.side_by_side, cfg.fidelity, cfg.register)
 
 
 def render_arkit(run_dir: Path, csv_path: Path, out_path: Path, cfg: ArkitDriveConfig = ArkitDriveConfig()) -> dict:
@@ -308,13 +326,21 @@ def arkit_sequence(avatar: Avatar, take: ArkitTake, head_motion: bool = True,
 
 
 def _render_sequence(avatar: Avatar, intr: Intrinsics, sequence: DrivingSequence, out_path: Path,
-                     cfg: RenderConfig, side_by_side: bool = False, fidelity: bool = False) -> dict:
-    """Render ``sequence`` into ``out_path``; ``side_by_side`` and ``fidelity`` need its driver's frames."""
+                     cfg: RenderConfig, side_by_side: bool = False, fidelity: bool = False,
+                     registered: bool = False) -> dict:
+    """Render ``sequence`` into ``out_path``; ``side_by_side``, ``fidelity`` and ``registered`` (each pose
+    registered to its frame's matte first) need its driver's frames."""
     driver, same = sequence.driver, sequence.mode == "own"
     pairs = []  # (render, driving frame) for the fidelity measure
+    shifts = []  # of the registered poses, pixels
 
     def frames() -> Iterator[tuple[int, np.ndarray]]:
         for i, pose, expression in zip(sequence.indices, sequence.poses, sequence.expressions):
+            if registered:
+                matte = cv2.resize(driver.images[i, ..., 3].numpy(), (intr.width, intr.height),
+                                   interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+                pose, shift = avatar.registered_pose(intr, pose, expression, matte)
+                shifts.append(shift)
             rgb = to_uint8(avatar.render(intr, pose, expression))
             if not (side_by_side or fidelity):
                 yield i, rgb
@@ -327,6 +353,8 @@ def _render_sequence(avatar: Avatar, intr: Intrinsics, sequence: DrivingSequence
 
     report = {**_write_frames(frames(), len(sequence.indices), out_path, sequence.fps, cfg),
               "expressions": sequence.mode, "head_motion": sequence.head_motion}
+    if registered:
+        report["registered_median_shift_px"] = float(np.median(shifts))
     if fidelity:
         report["fidelity"] = measure_sequence(pairs, landmarks=same)
     return report
