@@ -25,7 +25,7 @@ from avatarmav.use.config import EvalConfig
 from avatarmav.use.evaluate import detail_boxes, evaluate_run, hair_box, write_side_by_side
 from avatarmav.use.heldout import distances
 from avatarmav.use.reenact import Avatar
-from avatarmav.use.register import Move, moved_pose, score_registered
+from avatarmav.use.register import Move, moved_pose, register, score_registered
 
 TINY_TRAIN = TrainConfig(
     iterations=60, rays_per_batch=128, samples_per_ray=16, resolution_schedule=((0, 24),), log_every=1000,
@@ -217,10 +217,18 @@ def test_the_side_by_side_shows_the_median_frame_at_full_size(run, dataset, eval
     assert side["frame"] == int(median["frame"]) and side["psnr"] == pytest.approx(float(median["psnr"]))
     data = load_dataset(dataset, progress=False)
     avatar = load_avatar(run, torch.device("cpu"))
-    render = render_image(avatar.field, data.intrinsics, data.pose(side["frame"]), data.expressions[side["frame"]],
-                          avatar.config.train.samples_per_ray, grid=avatar.grid)["rgb"]
-    image = np.array(Image.open(run / "eval" / "side_by_side.png"))
     truth = data.images[side["frame"]].numpy()
+
+    def render_at(pose):
+        return render_image(avatar.field, data.intrinsics, pose, data.expressions[side["frame"]],
+                            avatar.config.train.samples_per_ray, grid=avatar.grid)
+
+    # the render is at the frame's pose registered to its matte, and says how far that moved the head
+    tracked = data.pose(side["frame"])
+    moved = register(tracked, render_at(tracked)["alpha"], truth[..., 3] / 255.0, data.intrinsics, None)
+    assert side["registered_shift_px"] == pytest.approx(moved.shift_px)
+    render = render_at(moved.pose)["rgb"]
+    image = np.array(Image.open(run / "eval" / "side_by_side.png"))
     assert side["resolution"] == 24 and image.shape[1] == 48
     assert np.array_equal(image[:24, :24], truth[..., :3])
     assert np.abs(image[:24, 24:].astype(int) - to_uint8(render).astype(int)).max() <= 1
@@ -307,7 +315,7 @@ def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, t
     assert len(capsys.readouterr().out.strip().splitlines()) == 2
     summary = json.loads((copy / "eval" / "summary.json").read_text())
     assert "eye_corr" not in summary and all(not r["eye_gt"] for r in read_rows(copy))
-    assert "registered" not in summary
+    assert "registered" not in summary and "registered_shift_px" not in summary["side_by_side"]
 
 
 # ---------------------------------------------------------------------------------------------- errors

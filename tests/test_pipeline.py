@@ -138,6 +138,7 @@ def test_the_report_embeds_its_images_and_videos(demo):
     side = json.loads((demo["out"] / "run" / "eval" / "summary.json").read_text())["side_by_side"]
     assert (f"Held-out frame {side['frame']} (the median PSNR, {side['psnr']:.2f} dB)" in page
             and '<div class="full"><img alt="side by side"' in page)
+    assert f"registered to its matte (the head moved {side['registered_shift_px']:.1f} px" in page
     assert page.count('src="data:image/jpeg;base64,') == 12  # input and matted stills
     assert "<svg" in page  # the training curve
     arkit = page.index("What the face does: ARKit blendshapes")  # and the dataset's blendshapes over time

@@ -143,8 +143,10 @@ def _side_by_side(data: dict) -> dict | None:
     side = data["eval"].get("side_by_side")
     if not (side and data["side_by_side"]):
         return None
+    shift = side.get("registered_shift_px")
     return {"frame": side["frame"], "psnr": f"{side['psnr']:.2f}", "resolution": side["resolution"],
-            "crops": list(side["zoom"].items()), "image": _file_uri(data["side_by_side"])}
+            "crops": list(side["zoom"].items()), "image": _file_uri(data["side_by_side"]),
+            "registered": None if shift is None else f"{shift:.1f}"}
 
 
 def _fidelity(summary: dict, columns: dict) -> dict | None:

@@ -18,12 +18,14 @@ FRAME_FIELDS = ("frame", "mse", "psnr", "ssim", *FIDELITY_FIELDS)  # frames.csv'
 
 @with_config(READS)
 class SideBySide(TypedDict):
-    """What ``side_by_side.png`` shows: the frame, its PSNR, its width and each crop's magnification."""
+    """What ``side_by_side.png`` shows: the frame, its PSNR, its width, each crop's magnification and, where the
+    render is at the frame's pose registered to its matte, how far that moved the head (pixels at full size)."""
 
     frame: int
     psnr: float
     resolution: int
     zoom: dict[str, int]
+    registered_shift_px: NotRequired[float]  # evaluations since 2026-12-25 that registered frames
 
 
 @with_config(READS)

@@ -8,8 +8,9 @@ landmarks). Results go to ``RUN/eval/``:
                      avatar's silhouette (register.py) beside their tracked poses' (evalfiles.EvalSummary, the
                      schema its readers check it by too)
     comparison.png   ground truth | render | error map of a few held-out frames
-    side_by_side.png the held-out frame of median PSNR at the dataset's full size, ground truth | render, and
-                     below them the eyes, the mouth and the top of the hair of both, magnified pixel for pixel
+    side_by_side.png the held-out frame of median PSNR at the dataset's full size, ground truth | render (at
+                     its pose registered to its matte), and below them the eyes, the mouth and the top of the
+                     hair of both, magnified pixel for pixel
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from .config import EvalConfig
 from .evalfiles import FRAME_FIELDS, EvalSummary
 from .fidelity import fidelity_meter, summarise
 from .heldout import within_training
-from .register import score_registered
+from .register import register, score_registered
 
 ERROR_MAP_FULL_SCALE = 0.25  # mean absolute RGB error shown at full brightness
 MAX_ZOOM = 4  # the side-by-side's crops are magnified to the image's width, at most this many times
@@ -155,18 +156,29 @@ def write_frames_csv(path: Path, rows: list[dict]) -> None:
 
 
 def _side_by_side(avatar: TrainedAvatar, dataset: TrackedDataset, rows: list[dict], samples: int, chunk: int,
-                  device: torch.device, path: Path) -> dict:
+                  device: torch.device, path: Path, registered: bool) -> dict:
     """Write :func:`write_side_by_side` of the held-out frame of median PSNR, rendered at the dataset's native
-    size; returns what the report says of it: ``frame``, its ``psnr`` (at the eval's width), ``resolution``,
-    ``zoom`` per crop."""
+    size, at its pose registered to its matte when ``registered`` (so that the crops compare the detail, not the
+    tracker's fraction of a pixel); returns what the report says of it: ``frame``, its ``psnr`` (at the eval's
+    width and its tracked pose), ``resolution``, ``zoom`` per crop and, registered, ``registered_shift_px``."""
     typical = sorted(rows, key=lambda row: row["psnr"])[len(rows) // 2]
     frame = typical["frame"]
-    render = render_image(avatar.field, dataset.intrinsics, dataset.pose(frame, device),
-                          dataset.expressions[frame].to(device), samples, chunk, grid=avatar.grid)["rgb"].cpu()
-    truth = dataset.images[frame].numpy()
+    expression, pose, truth = dataset.expressions[frame].to(device), dataset.pose(frame, device), dataset.images[frame]
+
+    def render_at(at: HeadPose) -> dict[str, torch.Tensor]:
+        return render_image(avatar.field, dataset.intrinsics, at, expression, samples, chunk, grid=avatar.grid)
+
+    moved = None
+    if registered:
+        moved = register(pose, render_at(pose)["alpha"], truth[..., 3].numpy() / 255.0, dataset.intrinsics,
+                         lambda at: render_at(at)["alpha"])
+        pose = moved.pose
+    render = render_at(pose)["rgb"].cpu()
+    truth = truth.numpy()
     focus = None if dataset.focus_boxes is None else dataset.focus_boxes[frame].numpy()
     zooms = write_side_by_side(path, truth[..., :3], to_uint8(render), detail_boxes(truth[..., 3] / 255.0, focus))
-    return {"frame": frame, "psnr": typical["psnr"], "resolution": dataset.resolution, "zoom": zooms}
+    shown = {"frame": frame, "psnr": typical["psnr"], "resolution": dataset.resolution, "zoom": zooms}
+    return shown if moved is None else {**shown, "registered_shift_px": moved.shift_px}
 
 
 def _registered_summary(frames: list[dict]) -> dict:
@@ -228,7 +240,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
                 pairs.append((target, render))
 
     side_by_side = _side_by_side(avatar, dataset, rows, samples, cfg.chunk, device,
-                                 run_dir / EVAL_DIR / SIDE_BY_SIDE_FILE)
+                                 run_dir / EVAL_DIR / SIDE_BY_SIDE_FILE, cfg.registered_frames > 0)
     timed = render_ms[1:] if len(render_ms) > 1 else render_ms  # the first render warms up caches and kernels
     summary = {
         "psnr": float(np.mean([r["psnr"] for r in rows])),
