@@ -34,7 +34,7 @@ TINY_TRAIN = TrainConfig(
 SUMMARY_KEYS = {"psnr", "ssim", "mse", "lpips", "frames", "resolution", "render_ms_per_frame", "step", "dataset",
                 "eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "mouth_corr", "mouth_amplitude",
                 "landmark_error_pct", "face_missed", "fidelity_frames", "reference_face_missed", "side_by_side",
-                "within_training", "registered"}
+                "within_training", "registered", "held_out_frames"}
 CPU = {"device": "cpu"}
 
 
@@ -276,6 +276,17 @@ def test_write_side_by_side_magnifies_crops_pixel_for_pixel(tmp_path):
     hair = image[59:]
     assert np.array_equal(hair[:, 14:46], target[0:4, 0:8].repeat(4, 0).repeat(4, 1))  # in the middle of its half
     assert (hair[:, :14] == 255).all() and (hair[:, 46:60] == 255).all()
+
+
+def test_eval_scores_at_most_max_frames_spread_over_the_held_out_ones(run, evaluated, tmp_path, capsys):
+    copy = shutil.copytree(run, tmp_path / "run")
+    assert main(["eval", str(copy), "--device", "cpu", "--max-frames", "2", "--no-fidelity"]) == 0
+    assert "on 2 of 3 held-out frames (spread over them) at 24 px" in capsys.readouterr().out
+    summary = json.loads((copy / "eval" / "summary.json").read_text())
+    assert (summary["frames"], summary["held_out_frames"]) == (2, 3) and evaluated["held_out_frames"] == 3
+    assert [int(r["frame"]) for r in read_rows(copy)] == [17, 19]  # the first and the last
+    scores = {int(r["frame"]): r["psnr"] for r in read_rows(run)}
+    assert [r["psnr"] for r in read_rows(copy)] == [scores[17], scores[19]]
 
 
 def test_eval_at_another_resolution_and_sample_count(run, evaluated, tmp_path):

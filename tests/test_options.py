@@ -31,7 +31,7 @@ class Toy:
     mode: Literal["fast", "exact"] = "fast"
     limit: PositiveInt | None = None  # stop after this many; None: never
     ratio: Annotated[float, Field(gt=0, le=1)] = 0.5
-    verbose: bool = False  # print every step
+    verbose: bool = False  # print every step, 100 % of them
 
 
 @config
@@ -59,13 +59,13 @@ def parser_for(*options: ConfigOptions) -> argparse.ArgumentParser:
 def test_help_comes_from_the_field_comments_and_defaults_from_the_config():
     docs = field_docs(Toy)
     assert docs == {"width": "image width, px", "mode": "how the samples are placed",
-                    "limit": "stop after this many; None: never", "ratio": "", "verbose": "print every step"}
+                    "limit": "stop after this many; None: never", "ratio": "", "verbose": "print every step, 100 % of them"}
     assert field_docs(Child)["width"] == "image width of the child, px"
     text = parser_for(ConfigOptions(Toy)).format_help()
     flat = " ".join(text.split())
     for fragment in ("--size N image width, px (default: 64)", "--mode {fast,exact} how the samples are placed "
                      "(default: fast)", "--limit N stop after this many (default: never)", "--ratio X (default: 0.5)",
-                     "--verbose, --no-verbose print every step (default: off)"):
+                     "--verbose, --no-verbose print every step, 100 % of them (default: off)"):
         assert fragment in flat
 
 

@@ -237,6 +237,27 @@ def test_too_short_and_too_few_faces_fail_cleanly(tmp_path):
     assert_clean_failure(cli(tmp_path / "mostly_blank.mp4", out), out, "in only 4 of 30 frames")
 
 
+@pytest.mark.parametrize("fps, stride, max_fps, expected", [
+    (25, 1, 30, 1), (30.02, 1, 30, 1), (44, 1, 30, 1), (50, 1, 30, 2), (60, 1, 30, 2), (120, 1, 30, 4),
+    (60, 2, 30, 2), (120, 2, 30, 4), (60, 3, 30, 3), (60, 1, None, 1), (60, 2, None, 2), (24, 1, 10, 2),
+])
+def test_a_fast_clip_is_read_at_about_max_fps(fps, stride, max_fps, expected):
+    cfg = PreprocessConfig(stride=stride, max_fps=max_fps)
+    assert cfg.frame_stride(fps) == expected
+    assert replace(cfg, stride=expected).frame_stride(fps) == expected  # the report's stride reads the same
+
+
+@needs_videos
+def test_a_60_fps_clip_is_read_every_second_frame(tmp_path):
+    face = frames_of("mt_wojtek.mp4", 24)
+    write_video(tmp_path / "fast.mp4", face, fps=60)
+    report = prepare_dataset(tmp_path / "fast.mp4", tmp_path / "dataset", PrepareConfig(
+        image=PreprocessConfig(size=128)), progress=False)
+    assert report["frames_in"] == 12 and report["config"]["image"]["stride"] == 2
+    ds = load_dataset(tmp_path / "dataset", progress=False)
+    assert ds.num_frames == 12 and ds.fps == pytest.approx(30.0)  # the 24 frames' every second, at 30 fps
+
+
 def test_existing_output_is_not_replaced_without_overwrite(tmp_path):
     out = tmp_path / "dataset"
     out.mkdir()

@@ -143,15 +143,15 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     cfg = EVAL.build(args)
     from ..avatar.runfolder import COMPARISON_FILE, EVAL_DIR, FRAMES_FILE, SIDE_BY_SIDE_FILE, SUMMARY_FILE
-    from ..use.evalfiles import registered_text, within_text
+    from ..use.evalfiles import frames_text, registered_text, within_text
     from ..use.evaluate import evaluate_run
     from ..use.fidelity import summary_line
 
     s = evaluate_run(Path(args.run), cfg)
     lpips_text = f"{s['lpips']:.4f}" if s["lpips"] is not None else f"unavailable ({s['lpips_unavailable']})"
     print(
-        f"PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}, MSE {s['mse']:.5f}, LPIPS {lpips_text} on {s['frames']} "
-        f"held-out frames at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
+        f"PSNR {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}, MSE {s['mse']:.5f}, LPIPS {lpips_text} on "
+        f"{frames_text(s)} at {s['resolution']} px (step {s['step']}), {s['render_ms_per_frame']:.0f} ms/frame. "
         f"Files: {Path(args.run) / EVAL_DIR}/ ({FRAMES_FILE}, {SUMMARY_FILE}, {COMPARISON_FILE}, {SIDE_BY_SIDE_FILE})"
     )
     print(f"{within_text(s['within_training'], s['frames'])} (where they do not, the avatar draws what it never saw)")
@@ -261,12 +261,13 @@ def cmd_get_models(args: argparse.Namespace) -> int:
 
 def _finished(out: Path, summary: dict, started: float) -> int:
     from ..avatar.runfolder import REPORT_FILE
+    from ..use.evalfiles import frames_text
     from .pipelinefolder import DATA_DIR
     from .reportdata import clip_advice
 
     within = summary.get("within_training")
     within = f" ({within['frames']} of them like the training frames' expressions and head poses)" if within else ""
-    print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {summary['frames']} held-out frames{within}. "
+    print(f"PSNR {summary['psnr']:.2f} dB, SSIM {summary['ssim']:.3f} on {frames_text(summary)}{within}. "
           f"Open {out / REPORT_FILE} ({time.perf_counter() - started:.0f} s in this call)")
     _advise(clip_advice(out / DATA_DIR))
     return 0

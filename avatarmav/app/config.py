@@ -26,6 +26,8 @@ class PipelineConfig:
 
     size: ImageSide = PreprocessConfig.size  # side of the head crop, px (preprocess --size)
     max_frames: PositiveInt | None = None  # use at most this many frames of the video
+    # frames per second read at most, about (preprocess --max-fps: a 60 fps clip every second frame); None: all
+    max_fps: PositiveFloat | None = PreprocessConfig.max_fps
     preset: Preset | None = None  # training recipe; None: cpu on a CPU, paper on a GPU
     motion: MotionKind | None = None  # motion model; None: the preset's
     iterations: PositiveInt | None = None  # training iterations; None: the preset's
@@ -35,7 +37,10 @@ class PipelineConfig:
     # width of the rendered videos, px; None: CPU_RENDER_WIDTH on a CPU, the training width on a GPU
     render_resolution: PositiveInt | None = None
     samples: PositiveInt | None = None  # samples per ray when rendering; None: the run's
-    self_frames: PositiveInt | None = None  # re-render at most this many held-out frames; None: all
+    # held-out frames eval scores at most, spread over them (a long clip's 15 % held out costs a second each);
+    # None: all
+    eval_frames: PositiveInt | None = 150
+    self_frames: PositiveInt | None = 150  # held-out frames the self reenactment re-renders at most, the first; None: all
     orbit_views: PositiveInt = 48  # frames of the yaw sweep
     orbit_yaw: Annotated[float, Field(ge=0, le=180)] = 20.0  # the clips turn less than 10 degrees: farther views blur
     # also render the avatar driven by this video's expressions

@@ -301,7 +301,7 @@ def _help(doc: str, default: Any) -> str | None:
     if default is None and means:
         default = means
     shown = "" if default is None else f" (default: {_words(default)})"
-    return (text + shown).strip() or None
+    return (text + shown).strip().replace("%", "%%") or None  # argparse formats help with %
 
 
 def _metavar(kind: type) -> str:

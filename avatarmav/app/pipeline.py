@@ -122,11 +122,13 @@ class Pipeline:
         return self.out / RUN_DIR
 
 
-def _preprocess(video: Path, out: Path, size: int, max_frames: int | None,
+def _preprocess(video: Path, out: Path, size: int, max_frames: int | None, max_fps: float | None,
                 eval_fraction: float = DEFAULT_EVAL_FRACTION) -> dict:
-    cfg = PrepareConfig(image=PreprocessConfig(size=size, max_frames=max_frames), eval_fraction=eval_fraction)
-    report = prepare_dataset(video, out, cfg, overwrite=True)  # a folder left without its record is redone
+    image = PreprocessConfig(size=size, max_frames=max_frames, max_fps=max_fps)
+    report = prepare_dataset(video, out, PrepareConfig(image=image, eval_fraction=eval_fraction),
+                             overwrite=True)  # a folder left without its record is redone
     return {"frames_in": report["frames_in"], "frames_kept": report["frames_kept"],
+            "stride": report["config"]["image"]["stride"],
             "reprojection_px_median": report["reprojection_px"]["median"]}
 
 
@@ -182,14 +184,15 @@ def run_stages(pipe: Pipeline, video: Path, cfg: PipelineConfig, driver_video: P
     from .report import write_report
 
     run_dir, renders = pipe.run_dir, pipe.run_dir / RENDERS_DIR
-    pipe.stage("preprocess", lambda: _preprocess(video, pipe.out / DATA_DIR, cfg.size, cfg.max_frames))
+    pipe.stage("preprocess", lambda: _preprocess(video, pipe.out / DATA_DIR, cfg.size, cfg.max_frames, cfg.max_fps))
     if driver_video is not None:
         pipe.stage("preprocess driver", lambda: _preprocess(driver_video, pipe.out / DRIVER_DIR, cfg.size,
-                                                            cfg.drive_frames, eval_fraction=0.0))
+                                                            cfg.drive_frames, cfg.max_fps, eval_fraction=0.0))
     if prepare_only:
         return None
     pipe.stage("train", lambda: _train(pipe, cfg))
-    summary = pipe.stage("eval", lambda: evaluate_run(run_dir, EvalConfig(samples=cfg.samples, device=cfg.device)))
+    summary = pipe.stage("eval", lambda: evaluate_run(run_dir, EvalConfig(samples=cfg.samples, device=cfg.device,
+                                                                          max_frames=cfg.eval_frames)))
     common = {"resolution": _render_width(cfg), "samples": cfg.samples, "device": cfg.device}
     data_dir = pipe.out / DATA_DIR
     pipe.stage("render self", lambda: _record_render(

@@ -33,7 +33,7 @@ from ..core.dataset import load_dataset
 from ..core.errors import AvatarMavError, DatasetError, RunError
 from ..core.fileio import atomic_path, check_output_file, read_file
 from ..core.metrics import spread
-from ..use.evalfiles import registered_text, within_text
+from ..use.evalfiles import frames_text, registered_text, within_text
 from .reportdata import MAX_EMBEDDED_BYTES, advice_of, gather, source_stills
 from .reportplots import openness_curves_svg, svg, training_curve_svg
 
@@ -122,7 +122,7 @@ def _evaluation(data: dict) -> dict | None:
              else f"unavailable ({summary.get('lpips_unavailable', '')})")
     rows = [("PSNR", f"{summary['psnr']:.2f} dB"), ("SSIM", f"{summary['ssim']:.4f}"),
             ("MSE", f"{summary['mse']:.5f}"), ("LPIPS", lpips),
-            ("held-out frames", str(summary["frames"])), ("resolution", f"{summary['resolution']} px"),
+            ("scored on", frames_text(summary)), ("resolution", f"{summary['resolution']} px"),
             ("checkpoint step", str(summary["step"])),
             ("render time", f"{summary['render_ms_per_frame']:.0f} ms per frame")]
     within = summary.get("within_training")

@@ -44,7 +44,7 @@ class PreprocessConfig:
     """Settings of the image part of preprocessing.
 
     Frame selection (applied by the caller's frame reader): ``start``, ``stop`` (exclusive), ``stride``,
-    ``max_frames``.
+    ``max_frames``; ``max_fps`` multiplies the stride for a fast clip (:func:`frame_stride`).
 
     Crop (pass 1). The head box of a frame is the face detector's box grown by ``head_top`` face heights
     upwards (hair), ``head_bottom`` downwards (chin, neck cut and its ramp, mouth opening) and ``head_side``
@@ -69,6 +69,10 @@ class PreprocessConfig:
     start: NonNegativeInt = 0  # first frame to use
     stop: PositiveInt | None = None  # frame to stop before; None: the end
     stride: PositiveInt = 1  # use every N-th frame
+    # frames per second to read at most, about: a clip of 1.5 times this rate or more is read every n-th frame (n
+    # its rate over this, rounded: a 60 fps phone clip every second frame), so that its seconds cost what a 30 fps
+    # clip's do; blinks (100-150 ms) still span 3 frames or more; None: every frame
+    max_fps: PositiveFloat | None = 30.0
     max_frames: PositiveInt | None = None  # use at most this many frames
     detect_width: Annotated[int, Field(ge=64, le=4096)] = 640  # frames are scaled to this width for the face detector
     min_detection_confidence: Probability = 0.5  # of the face detector
@@ -92,6 +96,14 @@ class PreprocessConfig:
             raise ValueError(f"the stop frame ({self.stop}) must come after the start frame ({self.start})")
         if self.matte_low >= self.matte_high:
             raise ValueError(f"matte_low ({self.matte_low}) must be below matte_high ({self.matte_high})")
+
+    def frame_stride(self, fps: float) -> int:
+        """The stride a clip of ``fps`` frames per second is read at: ``stride`` times its rate after ``stride``
+        over ``max_fps``, rounded, at least 1 (a 30.02 fps clip reads every frame, 50 and 60 fps every second
+        one). Its own result as ``stride`` gives the same stride."""
+        if self.max_fps is None:
+            return self.stride
+        return self.stride * max(1, round(fps / (self.stride * self.max_fps)))
 
 
 @config

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -97,6 +97,8 @@ def prepare_dataset(video: Path, out: Path, cfg: PrepareConfig = PrepareConfig()
     LANDMARKER_MODEL.read(MODEL_FILE)  # a missing model fails at once, not after the first pass
     with timer.stage("probe"):
         info = probe_video(video)
+    image_cfg = replace(image_cfg, stride=image_cfg.frame_stride(info.fps))  # the stride used, in the report
+    cfg = replace(cfg, image=image_cfg)
     total = _expected_frames(info, image_cfg)
     if total is not None and total < image_cfg.min_face_frames:
         raise PreprocessError(

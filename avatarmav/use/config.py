@@ -23,6 +23,8 @@ class EvalConfig:
     resolution: PositiveInt | None = None  # image width in pixels; None: the run's final training width
     samples: PositiveInt | None = None  # samples per ray; None: the run's
     device: str = AUTO_DEVICE  # cpu, cuda, cuda:N or auto (a GPU when present)
+    # held-out frames scored at most, spread over them (first and last included); None: every one
+    max_frames: PositiveInt | None = None
     grid_frames: PositiveInt = 4  # rows of comparison.png
     chunk: PositiveInt = RENDER_CHUNK  # rays per rendering pass
     # the expression fidelity measures: eyes, mouth and landmarks by mediapipe's face mesh on each render and

@@ -61,6 +61,7 @@ class Scores(TypedDict):
     lpips: float | None
     lpips_unavailable: NotRequired[str]  # why LPIPS is None
     frames: int
+    held_out_frames: NotRequired[int]  # of which ``frames`` were scored (EvalConfig.max_frames; since 2026-12-25)
     resolution: int
     render_ms_per_frame: float
     step: int
@@ -91,3 +92,12 @@ def registered_text(registered: Registered) -> str:
     return (f"{registered['psnr']:.2f} dB against {registered['tracked_psnr']:.2f} on {registered['frames']} of them "
             f"at their poses fitted to their silhouettes (median move {registered['median_shift_px']:.2f} px, "
             f"{100 * registered['median_scale_change']:.2f} % in scale): what the tracked poses cost")
+
+
+def frames_text(summary: Scores) -> str:
+    """How many held-out frames were scored, in words: "136 held-out frames", or "150 of 540 held-out frames
+    (spread over them)" where eval scored a part."""
+    total = summary.get("held_out_frames", summary["frames"])
+    if total == summary["frames"]:
+        return f"{total} held-out frames"
+    return f"{summary['frames']} of {total} held-out frames (spread over them)"

@@ -198,9 +198,10 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
     avatar, dataset = load_run(run_dir, device, progress)
     config, model = avatar.config, avatar.field
     width = _eval_width(cfg, config, dataset)
-    frames = dataset.eval_indices
-    if not frames:
+    held_out = dataset.eval_indices
+    if not held_out:
         raise RunError(f"the dataset has no held-out frames (its eval_fraction is {dataset.eval_fraction})")
+    frames = held_out if cfg.max_frames is None else [held_out[i] for i in spread(len(held_out), cfg.max_frames)]
     samples = cfg.samples or config.train.samples_per_ray
     intr = dataset.intrinsics_at(width)
     require_render_memory(model, dataset.intrinsics, samples, cfg.chunk)  # the side-by-side's full size
@@ -248,6 +249,7 @@ def evaluate_run(run_dir: Path, cfg: EvalConfig | None = None, progress: bool = 
         "mse": float(np.mean([r["mse"] for r in rows])),
         "lpips": float(np.mean(lpips_values)) if lpips_fn is not None else None,
         "frames": len(rows),
+        "held_out_frames": len(held_out),
         "resolution": width,
         "render_ms_per_frame": float(np.mean(timed)),
         "step": avatar.step,
