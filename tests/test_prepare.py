@@ -13,6 +13,7 @@ import torch
 
 from avatarmav.avatar.config import PRESETS, ModelConfig, RunConfig
 from avatarmav.avatar.train import Trainer
+from avatarmav.app.report import _tracking
 from avatarmav.capture.config import PrepareConfig, PreprocessConfig, TrackingConfig
 from avatarmav.capture.coverage import clip_coverage, cut_off
 from avatarmav.capture.prepare import _check_fit, prepare_dataset, score_square
@@ -256,6 +257,8 @@ def test_a_60_fps_clip_is_read_every_second_frame(tmp_path):
     assert report["frames_in"] == 12 and report["config"]["image"]["stride"] == 2
     ds = load_dataset(tmp_path / "dataset", progress=False)
     assert ds.num_frames == 12 and ds.fps == pytest.approx(30.0)  # the 24 frames' every second, at 30 fps
+    rows = dict(_tracking({"preprocess": report, "contact_sheet": None, "overlay": None, "arkit": None})["rows"])
+    assert rows["frames kept / read"] == "12 / 12 (one frame in 2 of the clip's 60 fps: 30 fps)"
 
 
 def test_existing_output_is_not_replaced_without_overwrite(tmp_path):

@@ -97,7 +97,9 @@ def _tracking(data: dict) -> dict:
     overlay video and the ARKit scores' plot (None where absent)."""
     pre, rows = data["preprocess"], None
     if pre is not None:
-        rows = [("frames kept / read", f"{pre['frames_kept']} / {pre['frames_in']}"),
+        stride, fps = pre["config"]["image"].get("stride", 1), pre["video"].get("fps")
+        read = f" (one frame in {stride} of the clip's {fps:g} fps: {fps / stride:g} fps)" if stride > 1 and fps else ""
+        rows = [("frames kept / read", f"{pre['frames_kept']} / {pre['frames_in']}{read}"),
                 ("reprojection error, median", f"{pre['reprojection_px']['median']:.2f} px"),
                 ("reprojection error, 95th percentile", f"{pre['reprojection_px']['p95']:.2f} px")]
         if "coverage" in pre:
