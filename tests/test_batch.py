@@ -105,6 +105,7 @@ def test_the_table_has_a_row_per_subject_with_its_own_eval_numbers(batch):
         row = rows[name]
         assert row["status"] == "done" and row["error"] is None
         assert (row["psnr"], row["ssim"], row["eye_corr"]) == (summary["psnr"], summary["ssim"], summary["eye_corr"])
+        assert row["registered_psnr"] == summary["registered"]["psnr"]
         assert row["frames"] == 12 and row["steps"] == 60
         assert row["seconds_train"] == state["stages"]["train"]["seconds"]
     mean = data["mean"]

@@ -76,7 +76,7 @@ OBJECT_STORE_BYTES = 128 << 20
 METRICS = ("psnr", "ssim", "lpips", *FIDELITY_MEASURES)  # of the subject's eval/summary.json (use/evalfiles.py)
 STAGE_COLUMNS = {"preprocess": ("preprocess", "preprocess driver"), "train": ("train",), "eval": ("eval",),
                  "render": ("render self", "render orbit", "render driven")}  # seconds columns: their stages
-COLUMNS = ("subject", "video", "status", "error", "frames", "steps", *METRICS,
+COLUMNS = ("subject", "video", "status", "error", "frames", "steps", *METRICS, "registered_psnr",
            *(f"seconds_{name}" for name in STAGE_COLUMNS), "seconds_total")
 
 
@@ -425,6 +425,7 @@ def subject_row(out: Path, name: str, video: Path, error: str | None) -> dict:
     problems: list[str] = []
     summary = read_part(folder / RUN_DIR / EVAL_DIR / SUMMARY_FILE, EvalSummary, problems) or {}
     row.update({key: summary.get(key) for key in METRICS})
+    row["registered_psnr"] = summary.get("registered", {}).get("psnr")  # what the tracked poses cost, beside
     for column, names in STAGE_COLUMNS.items():  # None where no stage of the column ran
         ran = [stages[s]["seconds"] for s in names if s in stages]
         row[f"seconds_{column}"] = round(sum(ran), 2) if ran else None
