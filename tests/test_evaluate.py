@@ -318,8 +318,9 @@ def test_cmd_eval_prints_a_line_of_metrics_and_one_of_fidelity(run, evaluated, t
     assert within.startswith(f"{evaluated['within_training']['frames']} of 3 held-out frames show expressions and "
                              "head poses like the training frames': ")
     assert ("unavailable (" in metrics) == (evaluated["lpips"] is None)
-    assert registered.startswith(f"Held-out PSNR {evaluated['registered']['psnr']:.2f} dB against "
-                                 f"{evaluated['psnr']:.2f} on 3 of them at their poses fitted to their silhouettes")
+    assert registered.startswith(f"At poses fitted to the frames' silhouettes: {evaluated['registered']['psnr']:.2f} "
+                                 f"dB against {evaluated['psnr']:.2f} at the tracked poses, on 3 held-out frames")
+    assert registered.endswith(": what the tracked poses cost")
     for fragment in ("Eyes: correlation", "blinks caught", "mouth: correlation", "landmark error", "no face found"):
         assert fragment in fidelity
     assert main(["eval", str(copy), "--device", "cpu", "--no-fidelity", "--registered-frames", "0"]) == 0

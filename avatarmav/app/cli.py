@@ -156,7 +156,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
     print(f"{within_text(s['within_training'], s['frames'])} (where they do not, the avatar draws what it never saw)")
     if "registered" in s:
-        print(f"Held-out PSNR {registered_text(s['registered'])}")
+        print(f"At poses fitted to the frames' silhouettes: {registered_text(s['registered'])}: what the tracked "
+              "poses cost")
     if "eye_corr" in s:
         print(summary_line(s))
     return 0

@@ -131,7 +131,8 @@ def _evaluation(data: dict) -> dict | None:
     if within is not None:
         rows.append(("within what it learnt from", within_text(within, summary["frames"])))
     if "registered" in summary:
-        rows.append(("at poses fitted to the silhouette", registered_text(summary["registered"])))
+        rows.append(("at poses fitted to the silhouettes (what the tracked poses cost)",
+                     registered_text(summary["registered"])))
     per_frame = data["eval_frames"].get("psnr")
     if per_frame:
         rows.append(("PSNR per frame: min / median / max",

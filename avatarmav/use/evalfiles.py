@@ -89,9 +89,9 @@ def within_text(within: WithinTraining, frames: int) -> str:
 
 def registered_text(registered: Registered) -> str:
     """``registered`` in words, for the report and eval's last lines."""
-    return (f"{registered['psnr']:.2f} dB against {registered['tracked_psnr']:.2f} on {registered['frames']} of them "
-            f"at their poses fitted to their silhouettes (median move {registered['median_shift_px']:.2f} px, "
-            f"{100 * registered['median_scale_change']:.2f} % in scale): what the tracked poses cost")
+    return (f"{registered['psnr']:.2f} dB against {registered['tracked_psnr']:.2f} at the tracked poses, on "
+            f"{registered['frames']} held-out frames (median move {registered['median_shift_px']:.2f} px, "
+            f"{100 * registered['median_scale_change']:.2f} % in scale)")
 
 
 def frames_text(summary: Scores) -> str:
