@@ -259,6 +259,12 @@ def test_a_60_fps_clip_is_read_every_second_frame(tmp_path):
     assert ds.num_frames == 12 and ds.fps == pytest.approx(30.0)  # the 24 frames' every second, at 30 fps
     rows = dict(_tracking({"preprocess": report, "contact_sheet": None, "overlay": None, "arkit": None})["rows"])
     assert rows["frames kept / read"] == "12 / 12 (one frame in 2 of the clip's 60 fps: 30 fps)"
+    # a shared report's odd fields are no rate, not a traceback
+    for config, video in (({}, report["video"]), ({"image": {"stride": "2"}}, report["video"]),
+                          (report["config"], {"fps": "60"}), ({"image": []}, {})):
+        odd = {**report, "config": config, "video": video}
+        rows = dict(_tracking({"preprocess": odd, "contact_sheet": None, "overlay": None, "arkit": None})["rows"])
+        assert rows["frames kept / read"] == "12 / 12"
 
 
 def test_existing_output_is_not_replaced_without_overwrite(tmp_path):

@@ -92,14 +92,24 @@ def _stills(data: dict) -> dict:
             "matted": [_image_uri(dataset.images[i, ..., :3].numpy(), STILL_HEIGHT) for i in picks]}
 
 
+def _read_rate(pre: dict) -> str:
+    """What the frames-read row adds where preprocessing read a clip at a stride (``" (one frame in 2 of the clip's
+    60 fps: 30 fps)"``), else ``""``. A preprocessing report is a shared file: its config and video fields are read
+    only as the numbers they should be."""
+    image, video = pre["config"].get("image"), pre["video"]
+    stride = image.get("stride") if isinstance(image, dict) else None
+    fps = video.get("fps")
+    if not (type(stride) is int and stride > 1 and type(fps) in (int, float) and 0 < fps < float("inf")):
+        return ""
+    return f" (one frame in {stride} of the clip's {fps:g} fps: {fps / stride:g} fps)"
+
+
 def _tracking(data: dict) -> dict:
     """The matte and tracking section: the preprocessing report's rows (None without one), the contact sheet, the
     overlay video and the ARKit scores' plot (None where absent)."""
     pre, rows = data["preprocess"], None
     if pre is not None:
-        stride, fps = pre["config"]["image"].get("stride", 1), pre["video"].get("fps")
-        read = f" (one frame in {stride} of the clip's {fps:g} fps: {fps / stride:g} fps)" if stride > 1 and fps else ""
-        rows = [("frames kept / read", f"{pre['frames_kept']} / {pre['frames_in']}{read}"),
+        rows = [("frames kept / read", f"{pre['frames_kept']} / {pre['frames_in']}{_read_rate(pre)}"),
                 ("reprojection error, median", f"{pre['reprojection_px']['median']:.2f} px"),
                 ("reprojection error, 95th percentile", f"{pre['reprojection_px']['p95']:.2f} px")]
         if "coverage" in pre:
