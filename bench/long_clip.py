@@ -25,6 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from avatarmav.app.pipelinefolder import STATE_FILE, read_state  # noqa: E402
+from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.video import probe_video, read_frames, write_video  # noqa: E402
 
 DEFAULT_VIDEO = ROOT.parent / "shared" / "data" / "videos" / "styletalk_Obama_clip2.mp4"
@@ -33,9 +35,9 @@ DEFAULT_VIDEO = ROOT.parent / "shared" / "data" / "videos" / "styletalk_Obama_cl
 def write_long_clip(source: Path, out: Path, seconds: float, fps: float) -> int:
     """A ``seconds`` long clip at ``fps`` of ``source``'s frames played back and forth, each repeated to reach the
     frame rate (at least once); returns its frame count."""
-    frames = [rgb for _, rgb in read_frames(source)]
-    repeat = max(1, round(fps / probe_video(source).fps))
+    repeat = max(1, round(fps / probe_video(source).fps))  # probe_video refuses what is not a regular video file
     count = math.ceil(seconds * fps)
+    frames = [rgb for _, rgb in read_frames(source, max_frames=-(-count // repeat))]  # no more than it plays
     loop = frames + frames[::-1]
 
     def stream():
@@ -54,13 +56,17 @@ def main() -> int:
     parser.add_argument("--keep", type=Path, help="run into this folder and keep it (default: a temporary one)")
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "long_clip.json")
     args = parser.parse_args()
-    if not args.video.is_file():
+    if not args.video.exists():
         print(f"bench/long_clip.py: {args.video} not found (the shared test videos live in ../shared/data/videos)",
               file=sys.stderr)
         return 1
     with tempfile.TemporaryDirectory() as tmp:
         clip = Path(tmp) / "long.mp4"
-        frames = write_long_clip(args.video, clip, args.seconds, args.fps)
+        try:
+            frames = write_long_clip(args.video, clip, args.seconds, args.fps)
+        except AvatarMavError as exc:
+            print(f"bench/long_clip.py: {exc}", file=sys.stderr)
+            return 1
         out = args.keep or Path(tmp) / "out"
         command = [sys.executable, "-m", "avatarmav", "run", str(clip), str(out)]
         command += ["--iterations", str(args.iterations)] if args.iterations else []
@@ -71,7 +77,7 @@ def main() -> int:
             last = (ran.stderr.strip().splitlines() or ["no message"])[-1]
             print(f"bench/long_clip.py: avatarmav run failed: {last}", file=sys.stderr)
             return 1
-        state = json.loads((out / "pipeline.json").read_text())
+        state = read_state(out / STATE_FILE)  # a regular file of its folder, of bounded size, by its schema
     stages = {name: record["seconds"] for name, record in state["stages"].items()}
     pre = state["stages"]["preprocess"]["result"]
     record = {"video": str(args.video), "seconds": args.seconds, "fps": args.fps, "frames": frames,
