@@ -20,6 +20,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,37 +84,40 @@ def write_crops(path: Path, crops: list[np.ndarray]) -> None:
         Image.fromarray(sheet).save(tmp, format="PNG")
 
 
+def measure(avatar, dataset, intr, images: torch.Tensor, landmarks: np.ndarray, frame: int) -> dict:
+    """One frame rendered at its tracked pose with its own coefficients: its interior's error and brightness, its
+    mouth box's error, and the box's crops (truth beside render)."""
+    width = images.shape[2]
+    to_eval = width / dataset.resolution  # native pixels (landmarks, focus boxes) to the eval width's
+    rgb = render_image(avatar.field, intr, dataset.pose(frame), dataset.expressions[frame],
+                       avatar.config.train.samples_per_ray, grid=avatar.grid)["rgb"].clamp(0, 1).numpy()
+    truth = images[frame, ..., :3].numpy() / 255.0
+    error = np.abs(rgb - truth).mean(-1)
+    mask = interior_mask(landmarks[frame] * to_eval, width)
+    box = dataset.focus_boxes[frame, MOUTH_BOX].numpy() * to_eval
+    u0, v0, u1, v1 = np.round(box).astype(int)
+    return {"interior": error[mask].mean() if mask.any() else np.nan,
+            "box": error[max(v0, 0):v1, max(u0, 0):u1].mean(),
+            "truth": brightness(truth, mask), "render": brightness(rgb, mask),
+            "crop": mouth_crop((truth * 255).astype(np.uint8), (rgb * 255).astype(np.uint8), box)}
+
+
 def rows(run: Path, n: int, crops: list[np.ndarray]) -> str:
     """The Markdown rows of one run; the widest training and held-out frames' crops appended to ``crops``."""
     avatar, dataset, intr, images = load_at_eval_width(run)
     dataset_dir = Path(avatar.config.dataset)
     if not (dataset_dir / LANDMARKS_FILE).is_file() or dataset.focus_boxes is None:
         raise AvatarMavError(f"{run}'s dataset has no landmarks or focus boxes (a synthetic one?): nothing to crop")
-    width = images.shape[2]
-    to_eval = width / dataset.resolution  # native pixels (landmarks, focus boxes) to the eval width's
     landmarks = detected(dataset_dir, lambda points: points)
     openness = mouth_openness(landmarks)
-    samples = avatar.config.train.samples_per_ray
     lines = []
     for name, frames in groups(openness, dataset.train_indices, dataset.eval_indices, n).items():
-        interior, box_error, bright_truth, bright_render = [], [], [], []
-        for frame in frames:
-            rgb = render_image(avatar.field, intr, dataset.pose(frame), dataset.expressions[frame], samples,
-                               grid=avatar.grid)["rgb"].clamp(0, 1).numpy()
-            truth = images[frame, ..., :3].numpy() / 255.0
-            error = np.abs(rgb - truth).mean(-1)
-            mask = interior_mask(landmarks[frame] * to_eval, width)
-            u0, v0, u1, v1 = np.round(dataset.focus_boxes[frame, MOUTH_BOX].numpy() * to_eval).astype(int)
-            interior.append(error[mask].mean() if mask.any() else np.nan)
-            box_error.append(error[max(v0, 0):v1, max(u0, 0):u1].mean())
-            bright_truth.append(brightness(truth, mask))
-            bright_render.append(brightness(rgb, mask))
-            if "widest" in name and frame in frames[-CROPS:]:
-                crops.append(mouth_crop((truth * 255).astype(np.uint8), (rgb * 255).astype(np.uint8),
-                                        dataset.focus_boxes[frame, MOUTH_BOX].numpy() * to_eval))
-        lines.append(f"| {run} | {name} ({len(frames)}) | {np.mean(openness[frames]):.3f} | "
-                     f"{np.nanmean(interior):.3f} | {np.mean(box_error):.3f} | "
-                     f"{np.nanmean(bright_truth):.3f} / {np.nanmean(bright_render):.3f} |")
+        measured = [measure(avatar, dataset, intr, images, landmarks, frame) for frame in frames]
+        if "widest" in name:
+            crops += [m["crop"] for m in measured[-CROPS:]]
+        mean = {key: np.nanmean([m[key] for m in measured]) for key in ("interior", "box", "truth", "render")}
+        lines.append(f"| {run} | {name} ({len(frames)}) | {np.mean(openness[frames]):.3f} | {mean['interior']:.3f} | "
+                     f"{mean['box']:.3f} | {mean['truth']:.3f} / {mean['render']:.3f} |")
     return "\n".join(lines)
 
 
