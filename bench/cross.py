@@ -51,10 +51,15 @@ COLUMNS = ("eye_corr", "eye_amplitude", "blink_recall", "closed_frames", "blink_
            "mouth_amplitude", "mouth_ceiling", "mouth_reach", "mouth_render")
 
 
+def detected_landmarks(dataset: Path) -> np.ndarray:
+    """``(N, 478, 3)`` the face mesh landmarks detected in every frame of a preprocessed dataset (native pixels)."""
+    with np.load(dataset / LANDMARKS_FILE) as landmarks:
+        return landmarks["detected"]
+
+
 def detected(dataset: Path, openness) -> np.ndarray:
     """``(N,)`` ``openness`` (a facemesh measure) of every frame of a preprocessed dataset's detected landmarks."""
-    with np.load(dataset / LANDMARKS_FILE) as landmarks:
-        return openness(landmarks["detected"])
+    return openness(detected_landmarks(dataset))
 
 
 def blink_reach(avatar: Avatar, dataset: Path, sequence: DrivingSequence) -> float | None:

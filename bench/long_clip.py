@@ -14,7 +14,6 @@ do. Writes a JSON record to bench/results/long_clip.json.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import subprocess
 import sys
@@ -27,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from avatarmav.app.pipelinefolder import STATE_FILE, read_state  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
+from avatarmav.core.fileio import write_json  # noqa: E402
 from avatarmav.core.video import probe_video, read_frames, write_video  # noqa: E402
 
 DEFAULT_VIDEO = ROOT.parent / "shared" / "data" / "videos" / "styletalk_Obama_clip2.mp4"
@@ -86,8 +86,7 @@ def main() -> int:
     print(f"{args.seconds:g} s at {args.fps:g} fps ({frames} frames): {pre['frames_in']} read (stride "
           f"{record['stride']}); " + ", ".join(f"{name} {s:.0f} s" for name, s in stages.items())
           + f"; {wall:.0f} s in all (target: 600)")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(record, indent=1) + "\n")
+    write_json(args.json, record)
     return 0
 
 

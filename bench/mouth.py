@@ -32,7 +32,7 @@ from avatarmav.core.datasetformat import LANDMARKS_FILE  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.facemesh import LOWER_INNER_LIP, UPPER_INNER_LIP, mouth_openness  # noqa: E402
 from avatarmav.core.fileio import atomic_path  # noqa: E402
-from cross import detected  # noqa: E402
+from cross import detected_landmarks  # noqa: E402
 from register import positive  # noqa: E402
 from runs import load_at_eval_width, print_table  # noqa: E402
 
@@ -108,7 +108,7 @@ def rows(run: Path, n: int, crops: list[np.ndarray]) -> str:
     dataset_dir = Path(avatar.config.dataset)
     if not (dataset_dir / LANDMARKS_FILE).is_file() or dataset.focus_boxes is None:
         raise AvatarMavError(f"{run}'s dataset has no landmarks or focus boxes (a synthetic one?): nothing to crop")
-    landmarks = detected(dataset_dir, lambda points: points)
+    landmarks = detected_landmarks(dataset_dir)
     openness = mouth_openness(landmarks)
     lines = []
     for name, frames in groups(openness, dataset.train_indices, dataset.eval_indices, n).items():
