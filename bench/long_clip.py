@@ -23,11 +23,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))  # its neighbours, however this script is started
 
+from avatarmav.app.options import positive_float  # noqa: E402
 from avatarmav.app.pipelinefolder import STATE_FILE, read_state  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.fileio import write_json  # noqa: E402
 from avatarmav.core.video import probe_video, read_frames, write_video  # noqa: E402
+from register import positive  # noqa: E402
 
 DEFAULT_VIDEO = ROOT.parent / "shared" / "data" / "videos" / "styletalk_Obama_clip2.mp4"
 
@@ -50,9 +53,9 @@ def write_long_clip(source: Path, out: Path, seconds: float, fps: float) -> int:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("video", nargs="?", type=Path, default=DEFAULT_VIDEO)
-    parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--fps", type=float, default=60.0)
-    parser.add_argument("--iterations", type=int, help="training iterations (default: the preset's)")
+    parser.add_argument("--seconds", type=positive_float, default=60.0)
+    parser.add_argument("--fps", type=positive_float, default=60.0)
+    parser.add_argument("--iterations", type=positive, help="training iterations (default: the preset's)")
     parser.add_argument("--keep", type=Path, help="run into this folder and keep it (default: a temporary one)")
     parser.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "long_clip.json")
     args = parser.parse_args()
