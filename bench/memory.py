@@ -1,10 +1,11 @@
 """Memory estimates against measured peaks: what the checks of docs/safety.md assume a setting costs.
 
-For every motion variant (and both MLP precisions on a CPU with bfloat16), a training pass of RAYS rays x
-SAMPLES samples with nothing skipped (the first steps), and a full-frame render, each measured in a process of
-its own as the growth of the peak resident memory (Linux ``VmHWM``, reset through ``/proc/self/clear_refs``)
-over the state before it (after one warm-up pass, for training). The estimate (``sample_bytes`` for training, ``render_memory`` for rendering) must be
-above the measurement: the ratio column says by how much.
+For every motion variant and the `cpu` preset's model (and both MLP precisions on a CPU with bfloat16), a training
+pass of RAYS rays x SAMPLES samples with nothing skipped (the first steps), and a full-frame render, each measured in
+a process of its own as the growth of the peak resident memory (Linux ``VmHWM``, reset through
+``/proc/self/clear_refs``) over the state before it (after one warm-up pass, for training). The estimate
+(``sample_bytes`` for training, ``render_memory`` for rendering) must be above the measurement: the ratio column says
+by how much.
 
     python bench/memory.py [--rays 1024] [--samples 128] [--json bench/results/memory.json]
 """
@@ -16,9 +17,11 @@ import json
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
-MOTIONS = ("sum", "concat", "mlp", "direct", "none")
+# every motion variant with the paper's other settings, and the `cpu` preset's model (`sum` without f_d's encoding)
+MODELS = ("sum", "concat", "mlp", "direct", "none", "cpu")
 RENDER_WIDTH = 128
 
 
@@ -40,11 +43,12 @@ def measure(mode: str, motion: str, precision: str, rays: int, samples: int, dat
 
     from avatarmav.avatar.model.field import sample_bytes
     from avatarmav.avatar.render import render_image, render_memory
-    from avatarmav.avatar.config import ModelConfig, RunConfig, TrainConfig
+    from avatarmav.avatar.config import PRESETS, ModelConfig, RunConfig, TrainConfig
     from avatarmav.avatar.train import Trainer
 
     torch.set_num_threads(2)
-    model = ModelConfig(motion=motion, mlp_precision=precision)
+    model = (replace(PRESETS["cpu"].model, mlp_precision=precision) if motion == "cpu"
+             else ModelConfig(motion=motion, mlp_precision=precision))
     train = TrainConfig(rays_per_batch=rays, samples_per_ray=samples, ray_chunk=rays, occupancy=None,
                         resolution_schedule=((0, 64),))
     with tempfile.TemporaryDirectory() as tmp:
@@ -90,7 +94,7 @@ def main() -> None:
         print(f"{args.rays} rays x {args.samples} samples per training pass; renders of {RENDER_WIDTH} px\n")
         print(f"{'motion':8} {'precision':9} {'train MB':>9} {'estimate':>9} {'ratio':>6}   "
               f"{'render MB':>9} {'estimate':>9} {'ratio':>6}")
-        for motion in MOTIONS:
+        for motion in MODELS:
             for precision in precisions:
                 pair = []
                 for mode in ("train", "render"):

@@ -11,7 +11,7 @@ from avatarmav.avatar.model import AvatarField
 from avatarmav.avatar.model.kernels import FAST, REFERENCE, Kernels
 from avatarmav.avatar.model.mlp import MLP, matmul_dtype
 from avatarmav.avatar.model.encoding import encoded_dim, positional_encoding, reference_encoding
-from avatarmav.avatar.model.field import ConcatMotion, SumMotion
+from avatarmav.avatar.model.field import ConcatMotion, SumMotion, sample_bytes
 from avatarmav.avatar.model.grids import multi_distance_sample, sample_grid
 
 SMALL = dict(appearance_resolution=8, motion_resolution=4, expression_dim=5)
@@ -227,6 +227,15 @@ def test_the_sum_motion_encodes_its_features_with_motion_freqs_or_else_n_freqs(f
     hidden = torch.relu(layers[0](reference_encoding(feats[0], encoded).T))
     expected = cfg.sum_offset_scale * layers[1](hidden).T[None]
     assert torch.allclose(motion(points, theta), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("freqs, encoded", [(None, 4), (0, 0), (2, 2)])
+def test_the_memory_estimate_counts_the_sum_motions_encoding_as_built(freqs, encoded):
+    # f_d's input is the motion features encoded with motion_freqs (n_freqs when None): ten bytes per value
+    cfg = ModelConfig(motion="sum", n_freqs=4, motion_freqs=freqs, **SMALL)
+    unencoded = ModelConfig(motion="sum", n_freqs=4, motion_freqs=0, **SMALL)
+    features = cfg.motion_channels * cfg.interp_levels
+    assert sample_bytes(cfg) - sample_bytes(unencoded) == 10 * (encoded_dim(features, encoded) - features)
 
 
 @pytest.mark.parametrize("motion", MOTION_KINDS)

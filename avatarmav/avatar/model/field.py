@@ -48,13 +48,14 @@ SAMPLE_OVERHEAD_VALUES = 32
 def sample_bytes(cfg: ModelConfig) -> int:
     """An upper estimate of the memory one ray sample takes in a training step (forward and backward): ten
     bytes per value of its grid features, their encodings and the MLPs' hidden units. Measured peaks on a CPU
-    are 1.3 to 3.3 times lower for every motion variant and precision (``bench/memory.py``)."""
+    are 1.3 to 2.9 times lower for every motion variant and precision (``bench/memory.py``)."""
     levels, freqs, hidden = cfg.interp_levels, cfg.n_freqs, cfg.mlp_width * cfg.mlp_depth
+    motion_freqs = freqs if cfg.motion_freqs is None else cfg.motion_freqs  # the `sum` motion's f_d input
     n_app = cfg.expression_dim + 1 if cfg.motion == "none" else 1
     appearance = encoded_dim(n_app * cfg.appearance_channels * levels, freqs) + hidden + 4
     motion = {
         "concat": cfg.expression_dim * cfg.motion_channels * levels + hidden + 3,
-        "sum": encoded_dim(cfg.motion_channels * levels, freqs) + hidden + 3,
+        "sum": encoded_dim(cfg.motion_channels * levels, motion_freqs) + hidden + 3,
         "mlp": encoded_dim(3, freqs) + cfg.deform_mlp_width * cfg.deform_mlp_depth + 3,
         "direct": 3,
         "none": 0,
