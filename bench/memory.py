@@ -36,9 +36,9 @@ def _reset_peak() -> None:
     Path("/proc/self/clear_refs").write_text("5")
 
 
-def measure(mode: str, motion: str, precision: str, rays: int, samples: int, dataset: Path) -> dict:
+def measure(mode: str, name: str, precision: str, rays: int, samples: int, dataset: Path) -> dict:
     """One configuration in this (fresh) process: bytes measured and estimated for a training pass (``mode``
-    ``train``) or a full-frame render (``render``)."""
+    ``train``) or a full-frame render (``render``); ``name``: one of :data:`MODELS`."""
     import torch
 
     from avatarmav.avatar.model.field import sample_bytes
@@ -47,8 +47,8 @@ def measure(mode: str, motion: str, precision: str, rays: int, samples: int, dat
     from avatarmav.avatar.train import Trainer
 
     torch.set_num_threads(2)
-    model = (replace(PRESETS["cpu"].model, mlp_precision=precision) if motion == "cpu"
-             else ModelConfig(motion=motion, mlp_precision=precision))
+    model = (replace(PRESETS["cpu"].model, mlp_precision=precision) if name == "cpu"
+             else ModelConfig(motion=name, mlp_precision=precision))
     train = TrainConfig(rays_per_batch=rays, samples_per_ray=samples, ray_chunk=rays, occupancy=None,
                         resolution_schedule=((0, 64),))
     with tempfile.TemporaryDirectory() as tmp:
@@ -67,7 +67,7 @@ def measure(mode: str, motion: str, precision: str, rays: int, samples: int, dat
         else:
             render_image(field, intr, trainer.dataset.pose(0), trainer.dataset.expressions[0], samples)
         measured = _status("VmHWM") - base
-    return {"mode": mode, "motion": motion, "precision": precision, "measured": measured, "estimate": estimate}
+    return {"mode": mode, "model": name, "precision": precision, "measured": measured, "estimate": estimate}
 
 
 def main() -> None:
@@ -75,11 +75,11 @@ def main() -> None:
     parser.add_argument("--rays", type=int, default=1024)
     parser.add_argument("--samples", type=int, default=128)
     parser.add_argument("--json", type=Path, help="also write the figures here")
-    parser.add_argument("--one", nargs=4, metavar=("MODE", "MOTION", "PRECISION", "DATASET"), help=argparse.SUPPRESS)
+    parser.add_argument("--one", nargs=4, metavar=("MODE", "MODEL", "PRECISION", "DATASET"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        mode, motion, precision, dataset = args.one
-        print(json.dumps(measure(mode, motion, precision, args.rays, args.samples, Path(dataset))))
+        mode, name, precision, dataset = args.one
+        print(json.dumps(measure(mode, name, precision, args.rays, args.samples, Path(dataset))))
         return
 
     from avatarmav.avatar.config import SynthConfig
@@ -92,20 +92,20 @@ def main() -> None:
         dataset = Path(tmp) / "data"
         write_synthetic_dataset(SynthConfig(frames=8, size=64, samples=32), dataset, progress=False)
         print(f"{args.rays} rays x {args.samples} samples per training pass; renders of {RENDER_WIDTH} px\n")
-        print(f"{'motion':8} {'precision':9} {'train MB':>9} {'estimate':>9} {'ratio':>6}   "
+        print(f"{'model':8} {'precision':9} {'train MB':>9} {'estimate':>9} {'ratio':>6}   "
               f"{'render MB':>9} {'estimate':>9} {'ratio':>6}")
-        for motion in MODELS:
+        for name in MODELS:
             for precision in precisions:
                 pair = []
                 for mode in ("train", "render"):
                     out = subprocess.run(
                         [sys.executable, __file__, "--rays", str(args.rays), "--samples", str(args.samples),
-                         "--one", mode, motion, precision, str(dataset)], capture_output=True, text=True, check=True)
+                         "--one", mode, name, precision, str(dataset)], capture_output=True, text=True, check=True)
                     pair.append(json.loads(out.stdout.strip().splitlines()[-1]))
                 rows += pair
                 cells = [f"{r['measured'] / 1e6:9.0f} {r['estimate'] / 1e6:9.0f} "
                          f"{r['estimate'] / max(r['measured'], 1):6.2f}" for r in pair]
-                print(f"{motion:8} {precision:9} {cells[0]}   {cells[1]}")
+                print(f"{name:8} {precision:9} {cells[0]}   {cells[1]}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=2) + "\n")

@@ -27,11 +27,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))  # its neighbours, however this script is started
 
-from avatarmav.avatar.render import render_image  # noqa: E402
+from avatarmav.avatar.render import render_image, to_uint8  # noqa: E402
+from avatarmav.core.dataset import MOUTH_FOCUS  # noqa: E402
 from avatarmav.core.datasetformat import LANDMARKS_FILE  # noqa: E402
 from avatarmav.core.errors import AvatarMavError  # noqa: E402
 from avatarmav.core.facemesh import LOWER_INNER_LIP, UPPER_INNER_LIP, mouth_openness  # noqa: E402
 from avatarmav.core.fileio import atomic_path  # noqa: E402
+from avatarmav.use.evaluate import magnified, pixel_box  # noqa: E402
 from cross import detected_landmarks  # noqa: E402
 from register import positive  # noqa: E402
 from runs import load_at_eval_width, print_table  # noqa: E402
@@ -39,7 +41,6 @@ from runs import load_at_eval_width, print_table  # noqa: E402
 HEADER = ("| run | frames | openness | interior error | mouth box error | interior brightness: truth / render |\n"
           "|---|---|---|---|---|---|")
 INNER_LIPS = UPPER_INNER_LIP + tuple(reversed(LOWER_INNER_LIP[1:-1]))  # the outline, corner to corner and back
-MOUTH_BOX = 2  # the mouth's of a frame's focus boxes (right eye, left eye, mouth: core/dataset.focus_boxes)
 BRIGHTEST = 0.25  # the share of the interior's pixels whose brightness is its brightness
 CROP_ZOOM = 3  # a crop's magnification in --crops
 CROPS = 3  # the widest frames of each "widest" group that --crops shows
@@ -66,15 +67,6 @@ def groups(openness: np.ndarray, train: list[int], held_out: list[int], n: int) 
             "held-out, widest": sorted(held_out, key=lambda f: openness[f])[-n:]}
 
 
-def mouth_crop(truth: np.ndarray, render: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """The truth's and the render's ``(H, W, 3)`` uint8 crops of ``box`` (``u0, v0, u1, v1``), side by side."""
-    u0, v0, u1, v1 = np.round(box).astype(int)
-    u0, v0 = max(u0, 0), max(v0, 0)
-    pair = np.concatenate([truth[v0:v1, u0:u1], render[v0:v1, u0:u1]], 1)
-    return np.asarray(Image.fromarray(pair).resize((pair.shape[1] * CROP_ZOOM, pair.shape[0] * CROP_ZOOM),
-                                                   Image.LANCZOS))
-
-
 def write_crops(path: Path, crops: list[np.ndarray]) -> None:
     """The crops one under the other on white, written atomically as a PNG."""
     width = max(c.shape[1] for c in crops)
@@ -89,17 +81,17 @@ def measure(avatar, dataset, intr, images: torch.Tensor, landmarks: np.ndarray, 
     mouth box's error, and the box's crops (truth beside render)."""
     width = images.shape[2]
     to_eval = width / dataset.resolution  # native pixels (landmarks, focus boxes) to the eval width's
-    rgb = render_image(avatar.field, intr, dataset.pose(frame), dataset.expressions[frame],
-                       avatar.config.train.samples_per_ray, grid=avatar.grid)["rgb"].clamp(0, 1).numpy()
-    truth = images[frame, ..., :3].numpy() / 255.0
+    render = render_image(avatar.field, intr, dataset.pose(frame), dataset.expressions[frame],
+                          avatar.config.train.samples_per_ray, grid=avatar.grid)["rgb"]
+    truth_u8, render_u8 = images[frame, ..., :3].numpy(), to_uint8(render)
+    truth, rgb = truth_u8 / 255.0, render.clamp(0, 1).numpy()
     error = np.abs(rgb - truth).mean(-1)
     mask = interior_mask(landmarks[frame] * to_eval, width)
-    box = dataset.focus_boxes[frame, MOUTH_BOX].numpy() * to_eval
-    u0, v0, u1, v1 = np.round(box).astype(int)
-    return {"interior": error[mask].mean() if mask.any() else np.nan,
-            "box": error[max(v0, 0):v1, max(u0, 0):u1].mean(),
+    # the side-by-side's box and nearest-pixel magnification (use/evaluate.py), the crops one beside the other
+    u0, v0, u1, v1 = box = pixel_box(dataset.focus_boxes[frame, MOUTH_FOCUS].numpy() * to_eval, truth.shape)
+    return {"interior": error[mask].mean() if mask.any() else np.nan, "box": error[v0:v1, u0:u1].mean(),
             "truth": brightness(truth, mask), "render": brightness(rgb, mask),
-            "crop": mouth_crop((truth * 255).astype(np.uint8), (rgb * 255).astype(np.uint8), box)}
+            "crop": np.concatenate([magnified(image, box, CROP_ZOOM) for image in (truth_u8, render_u8)], 1)}
 
 
 def rows(run: Path, n: int, crops: list[np.ndarray]) -> str:

@@ -344,6 +344,7 @@ def missing_arkit(path: Path) -> DatasetError:
 # Margins of the focus boxes around the eyes' lids and irises (of the eye's width) and around the lips (of the
 # mouth's width), in every direction: the lids' and lips' travel, the brows' lower edge, the teeth.
 EYE_MARGIN, MOUTH_MARGIN = 0.35, 0.25
+MOUTH_FOCUS = 2  # the mouth's index among a frame's focus boxes (right eye, left eye, mouth)
 
 
 def focus_boxes(landmarks_px: np.ndarray, width: int, height: int) -> np.ndarray:

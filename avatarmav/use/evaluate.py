@@ -37,7 +37,7 @@ from ..avatar.runfolder import (
     TrainedAvatar,
     load_run,
 )
-from ..core.dataset import TrackedDataset, clip_boxes
+from ..core.dataset import MOUTH_FOCUS, TrackedDataset, clip_boxes
 from ..core.errors import AvatarMavError, RunError
 from ..core.geometry import HeadPose
 from ..core.fileio import atomic_path, require_writable, write_json
@@ -101,10 +101,10 @@ def hair_box(alpha: np.ndarray) -> tuple[int, int, int, int] | None:
     top, head = rows.min(), cols.max() - cols.min() + 1
     centre = cols[rows < top + HAIR_HEIGHT * head].mean()  # the crown's middle, not the shoulders'
     u0, v0 = centre - HAIR_WIDTH * head / 2, top - HAIR_ABOVE * head
-    return _pixel_box((u0, v0, u0 + HAIR_WIDTH * head, v0 + HAIR_HEIGHT * head), alpha.shape)
+    return pixel_box((u0, v0, u0 + HAIR_WIDTH * head, v0 + HAIR_HEIGHT * head), alpha.shape)
 
 
-def _pixel_box(box, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+def pixel_box(box, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
     """A float box ``u0, v0, u1, v1`` clipped to an image of ``shape`` ``(H, W, ...)`` and rounded outwards; None
     when less than 2 px remain on a side."""
     clipped = clip_boxes(np.floor(box[:2]).tolist() + np.ceil(box[2:]).tolist(), shape[1], shape[0])
@@ -119,10 +119,18 @@ def detail_boxes(alpha: np.ndarray, focus: np.ndarray | None) -> dict[str, tuple
     part the frame lacks is left out."""
     boxes = {}
     if focus is not None:
-        eyes = (focus[:2, 0].min(), focus[:2, 1].min(), focus[:2, 2].max(), focus[:2, 3].max())
-        boxes.update(eyes=_pixel_box(eyes, alpha.shape), mouth=_pixel_box(focus[2], alpha.shape))
+        eyes = focus[:MOUTH_FOCUS]
+        eyes = (eyes[:, 0].min(), eyes[:, 1].min(), eyes[:, 2].max(), eyes[:, 3].max())
+        boxes.update(eyes=pixel_box(eyes, alpha.shape), mouth=pixel_box(focus[MOUTH_FOCUS], alpha.shape))
     boxes["hair"] = hair_box(alpha)
     return {name: box for name, box in boxes.items() if box is not None}
+
+
+def magnified(image: np.ndarray, box: tuple[int, int, int, int], zoom: int) -> np.ndarray:
+    """The ``(H, W, C)`` image's pixel box ``u0, v0, u1, v1`` magnified ``zoom`` times, nearest pixel (a pixel stays
+    a pixel)."""
+    u0, v0, u1, v1 = box
+    return image[v0:v1, u0:u1].repeat(zoom, axis=0).repeat(zoom, axis=1)
 
 
 def write_side_by_side(path: Path, target: np.ndarray, render: np.ndarray,
@@ -133,9 +141,9 @@ def write_side_by_side(path: Path, target: np.ndarray, render: np.ndarray,
     height, width = target.shape[:2]
     line = np.full((2, 2 * width, 3), SEPARATOR, np.uint8)
     rows, zooms = [np.concatenate([target, render], axis=1)], {}
-    for name, (u0, v0, u1, v1) in boxes.items():
-        zooms[name] = zoom = int(np.clip(width // (u1 - u0), 1, MAX_ZOOM))
-        crops = [image[v0:v1, u0:u1].repeat(zoom, axis=0).repeat(zoom, axis=1) for image in (target, render)]
+    for name, box in boxes.items():
+        zooms[name] = zoom = int(np.clip(width // (box[2] - box[0]), 1, MAX_ZOOM))
+        crops = [magnified(image, box, zoom) for image in (target, render)]
         row = np.full((crops[0].shape[0], 2 * width, 3), 255, np.uint8)
         for half, crop in enumerate(crops):  # each crop in the middle of its image's half
             start = half * width + (width - crop.shape[1]) // 2
